@@ -1,0 +1,170 @@
+"""`calib`: the command-line entry point (Typer). Heavy imports happen inside commands."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from calibrefine_cli import __version__
+from calibrefine_cli.cli.common import console, emit_json, progress_bars, stage_line
+from calibrefine_cli.errors import CalibError, QualityGateError
+
+app = typer.Typer(
+    name="calib",
+    help="Automatic targetless LiDAR-camera calibration from ROS logs (CalibRefine).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+config_app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+WorkOption = Annotated[Path, typer.Option("--work", "-w", help="Work directory holding the stage artifacts.")]
+ForceOption = Annotated[bool, typer.Option("--force", help="Rerun the stage even if it is up to date; overwrite outputs.")]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print a JSON object with the results to stdout.")]
+QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"calib {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
+) -> None:
+    """calibrefine: calibrate a LiDAR to a camera from recorded logs, fully automatically."""
+
+
+@config_app.command("dump")
+def config_dump() -> None:
+    """Print every parameter with its default (YAML)."""
+    import yaml
+
+    from calibrefine_cli.config import Config, to_dict
+
+    sys.stdout.write(yaml.safe_dump(to_dict(Config()), sort_keys=False))
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Bag to write: a ROS2 bag folder (mcap/db3) or a .bag file.")],
+    seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same bag.")] = 0,
+    frames: Annotated[int, typer.Option(help="LiDAR sweeps to simulate.")] = 300,
+    objects: Annotated[int, typer.Option(help="Mean number of moving objects in the scene.")] = 14,
+    width: Annotated[int, typer.Option(help="Image width, pixels.")] = 1920,
+    height: Annotated[int, typer.Option(help="Image height, pixels.")] = 1080,
+    channels: Annotated[int, typer.Option(help="LiDAR channels.")] = 32,
+    azimuth_steps: Annotated[int, typer.Option(help="LiDAR azimuth steps per sweep.")] = 1800,
+    lidar_rate: Annotated[float, typer.Option(help="LiDAR rate, Hz.")] = 10.0,
+    camera_rate: Annotated[float, typer.Option(help="Camera rate, Hz.")] = 15.0,
+    clock_offset: Annotated[float, typer.Option(help="Seconds added to image header stamps (camera clock error).")] = 0.0,
+    camera_height: Annotated[float, typer.Option(help="Camera height above the road, m.")] = 6.6,
+    camera_yaw: Annotated[float, typer.Option(help="Camera heading, degrees counter-clockwise from east.")] = 45.0,
+    camera_pitch: Annotated[float, typer.Option(help="Camera downward tilt, degrees.")] = 16.0,
+    focal: Annotated[float, typer.Option(help="Focal length in pixels at 1920 px width.")] = 1150.0,
+    k1: Annotated[float, typer.Option(help="Radial distortion k1 (0: none).")] = 0.0,
+    k2: Annotated[float, typer.Option(help="Radial distortion k2.")] = 0.0,
+    bump_frame: Annotated[int | None, typer.Option(help="Sweep from which the camera is turned (decalibration).")] = None,
+    bump_deg: Annotated[float, typer.Option(help="Pan of the camera from --bump-frame on, degrees.")] = 0.5,
+    image_format: Annotated[str, typer.Option(help="jpeg | png (CompressedImage) or bgr8 | rgb8 (Image).")] = "jpeg",
+    bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",
+    compress: Annotated[bool, typer.Option(help="zstd-compress messages (ROS2 bags).")] = False,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Simulate an intersection into a real bag with exact ground truth beside it."""
+    from calibrefine_cli.sim.simulate import SimConfig
+    from calibrefine_cli.sim.simulate import simulate as run_simulation
+
+    config = SimConfig(
+        seed=seed, frames=frames, objects=objects, width=width, height=height, channels=channels,
+        azimuth_steps=azimuth_steps, lidar_rate_hz=lidar_rate, camera_rate_hz=camera_rate,
+        clock_offset_s=clock_offset, camera_height=camera_height, camera_yaw_deg=camera_yaw,
+        camera_pitch_deg=camera_pitch, focal_px=focal, distortion_k1=k1, distortion_k2=k2,
+        bump_frame=bump_frame, bump_deg=bump_deg if bump_frame is not None else 0.0,
+        image_format=image_format, bag_format=bag_format, compress=compress,
+    )
+    with progress_bars(not quiet) as progress:
+        result = run_simulation(config, out, progress("simulate"), force=force)
+    console.print(f"wrote {result['bag']} ({result['sweeps']} sweeps, {result['images']} images) and truth {result['truth']}")
+    if json_output:
+        emit_json(result)
+
+
+@app.command()
+def extract(
+    bag: Annotated[Path, typer.Argument(help="A .bag, .db3 or .mcap log, or a ROS2 bag folder.")],
+    work: WorkOption = Path("work"),
+    image_topic: Annotated[str | None, typer.Option(help="Image topic (default: the only Image/CompressedImage topic).")] = None,
+    cloud_topic: Annotated[str | None, typer.Option(help="PointCloud2 topic (default: the only one).")] = None,
+    max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
+    time_offset: Annotated[float, typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock.")] = 0.0,
+    max_frames: Annotated[int | None, typer.Option(help="Stop after this many pairs.")] = None,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Pair LiDAR sweeps with images by header stamp and write them to the work directory."""
+    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.pipeline import run_extract
+
+    config = build_config(work, extract={"image_topic": image_topic, "cloud_topic": cloud_topic, "max_dt_s": max_dt,
+                                         "time_offset_s": time_offset, "max_frames": max_frames})
+    with progress_bars(not quiet) as progress:
+        result = run_extract(bag, work, config, force, progress)
+    stage_line(result)
+    pairing = result.manifest["counts"]["pairing"]
+    console.print(
+        f"pairs {pairing['pairs']} of {pairing['clouds']} sweeps ({pairing['images']} images), dropped {pairing['dropped']}, "
+        f"|dt| median {pairing['dt_abs_median_s'] * 1e3:.1f} ms, max {pairing['dt_abs_max_s'] * 1e3:.1f} ms"
+    )
+    if json_output:
+        emit_json(result.manifest)
+
+
+def main() -> None:
+    """Console-script entry: one line and exit 2 for CalibError, exit 1 for a failed gate."""
+    try:  # Typer >= 0.16 vendors click as typer._click; older ones use click itself
+        from typer._click.exceptions import ClickException
+    except ImportError:  # pragma: no cover - depends on the installed Typer
+        from click.exceptions import ClickException
+
+    debug = "--debug" in sys.argv[1:]
+    try:
+        app(standalone_mode=False)
+    except QualityGateError as error:
+        console.print(f"[red]gate failed:[/red] {error}")
+        sys.exit(1)
+    except CalibError as error:
+        if debug:
+            raise
+        console.print(f"[red]error:[/red] {error}", soft_wrap=True)
+        sys.exit(error.exit_code)
+    except typer.Exit as exit_request:
+        sys.exit(exit_request.exit_code)
+    except typer.Abort:
+        console.print("[red]aborted[/red]")
+        sys.exit(130)
+    except ClickException as error:
+        error.show(file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        console.print("[red]interrupted[/red]; rerun the same command to resume (finished stages are cached)")
+        sys.exit(130)
+    except Exception as error:
+        if debug:
+            raise
+        console.print(f"[red]internal error:[/red] {type(error).__name__}: {error} (rerun with --debug for a traceback)")
+        sys.exit(3)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""The one typed configuration: every parameter, its default and its unit.
+
+Each stage reads its own section; a stage's manifest stores the section it ran with, so a result says
+how it was made. `calib config dump` prints the whole object as YAML.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    image_topic: str | None = None  # auto-detected by message type when None
+    cloud_topic: str | None = None  # auto-detected by message type when None
+    max_dt_s: float = 0.05  # seconds: largest |image stamp - cloud stamp| accepted for a pair
+    time_offset_s: float = 0.0  # seconds added to image stamps before pairing (camera clock lag)
+    max_frames: int | None = None  # stop after this many pairs (None: all)
+
+
+@dataclass(frozen=True)
+class CameraDetectConfig:
+    detector: str = "background"  # background | yolo | import
+    weights: str | None = None  # Ultralytics weights file for detector=yolo
+    detections_file: str | None = None  # CSV/Parquet of boxes for detector=import
+    background_frames: int = 40  # frames sampled over the bag for the median background
+    scale: float = 0.5  # processing scale of the foreground mask (1.0 = full resolution)
+    diff_threshold: float = 28.0  # grey levels (0-255) of brightness-normalized difference
+    min_box_px: int = 12  # pixels: smallest box side kept (full resolution)
+    min_area_px: int = 250  # pixels^2: smallest blob area kept (full resolution)
+    crop_px: int = 48  # side of the square crop handed to the matcher
+
+
+@dataclass(frozen=True)
+class LidarDetectConfig:
+    detector: str = "background"  # background | import
+    detections_file: str | None = None  # CSV/Parquet of 3D boxes for detector=import
+    background_frames: int = 60  # sweeps sampled over the bag for the range-image background
+    azimuth_bins: int = 1800  # range-image columns
+    foreground_margin_m: float = 0.5  # m: a point is foreground when this much nearer than background
+    ground_margin_m: float = 0.25  # m: points this close to the fitted ground plane are dropped
+    min_range_m: float = 1.0  # m
+    max_range_m: float = 80.0  # m
+    eps_m: float = 0.9  # m: DBSCAN neighbourhood radius
+    min_points: int = 6  # DBSCAN core-point neighbours
+    min_cluster_points: int = 8  # smallest cluster kept
+    max_cluster_extent_m: float = 16.0  # m: clusters larger than this are structure, not objects
+    sample_points: int = 128  # fixed-size point sample per cluster for the matcher
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    model: str | None = None  # CFD checkpoint; None: label-free bootstrap + train on the bag
+    labels: str | None = None  # label table of (frame, camera_id, lidar_id) pairs for training
+    threshold: float = 0.5  # same/differ probability above which a pair may be matched
+    epochs: int = 12  # CFD training epochs
+    batch_frames: int = 8  # frames per training batch
+    learning_rate: float = 1e-3
+    weight_decay: float = 5e-4
+    warmup_ratio: float = 0.05
+    ema_decay: float = 0.995
+    seed: int = 0
+    device: str = "cpu"
+    bootstrap_gate_px: float = 40.0  # pixels: a candidate pair is consistent with a hypothesis within this
+    bootstrap_hypotheses: int = 4000  # track-pair hypotheses tried by the label-free search
+    time_budget_s: float = 240.0  # CPU seconds allowed for CFD training
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    ransac_threshold_px: float = 25.0  # pixels: RANSAC inlier threshold
+    ransac_iterations: int = 5000
+    block_px: int = 80  # pixels: side of a block in block-based sampling
+    block_stride: int = 1  # keep every (stride+1)-th block in each direction (paper: skip one)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    interval_frames: int = 100  # N: recalibrate every N frames
+    gate_px: float = 40.0  # pixels: greedy-match distance gate
+    score_cap_px: float = 40.0  # pixels: truncation of the fair selection score
+    block_px: int = 80
+    block_stride: int = 0
+    monitor_window: int = 20  # frames in the decalibration monitor's window
+    monitor_z: float = 5.0  # z-score of the residual shift that flags a decalibration
+    monitor_min_shift_px: float = 3.0  # pixels: smallest mean residual shift that can flag
+    recovery_gate_px: float = 120.0  # pixels: wider gate used to re-acquire pairs after a flag
+
+
+@dataclass(frozen=True)
+class AttentionConfig:
+    enabled: bool = False
+    image_size: int = 224  # pixels: square side the image is resized to for the ViT
+    patch: int = 16
+    width: int = 64  # token dimension d
+    depth: int = 2  # self-attention blocks
+    heads: int = 4
+    tokens: int = 256  # max image points (queries) and LiDAR points (keys) per frame
+    epochs: int = 30
+    batch_size: int = 8
+    learning_rate: float = 5e-4
+    gate_px: float = 40.0  # pixels: pairs used by the self-supervised loss
+    holdout_every: int = 5  # every k-th frame is held out to decide whether H* is kept
+    every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames
+    seed: int = 0
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class Config:
+    extract: ExtractConfig = field(default_factory=ExtractConfig)
+    camera: CameraDetectConfig = field(default_factory=CameraDetectConfig)
+    lidar: LidarDetectConfig = field(default_factory=LidarDetectConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    attention: AttentionConfig = field(default_factory=AttentionConfig)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """A plain-dict view of a config dataclass (for manifests and `config dump`)."""
+    return dataclasses.asdict(obj)
+
+
+def with_updates(section: Any, **updates: Any) -> Any:
+    """A copy of a frozen config section with the non-None updates applied."""
+    kept = {key: value for key, value in updates.items() if value is not None}
+    return dataclasses.replace(section, **kept)

@@ -1,0 +1,1 @@
+"""Input/output: bags, point clouds, images and work-directory artifacts."""

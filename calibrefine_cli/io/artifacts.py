@@ -1,0 +1,245 @@
+"""Work-directory artifacts: atomic writes, Parquet/NPZ/JSON helpers and stage manifests.
+
+Every stage writes its outputs to temporary files and renames them into place, then writes
+`manifest.json` last. A stage without a manifest (killed, failed) is stale, so nothing half-written
+ever looks valid. The manifest records the stage parameters, its inputs' fingerprints, the tool
+version, timings and counts; `stage_is_current` compares all of these.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+import time
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from calibrefine_cli import __version__
+from calibrefine_cli.errors import ArtifactError
+
+MANIFEST = "manifest.json"
+
+
+@contextlib.contextmanager
+def atomic_path(target: Path) -> Iterator[Path]:
+    """Yield a temporary path beside `target`; rename it onto `target` only if the block succeeds."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(handle)
+    temp_path = Path(temporary)
+    try:
+        yield temp_path
+        os.replace(temp_path, target)
+    finally:
+        if temp_path.exists():
+            temp_path.unlink()
+
+
+@contextlib.contextmanager
+def atomic_open(target: Path, mode: str = "wb") -> Iterator[IO[Any]]:
+    """Open a temporary file for writing that replaces `target` atomically on success."""
+    with atomic_path(target) as temp_path, open(temp_path, mode) as stream:
+        yield stream
+
+
+def write_json(target: Path, payload: Mapping[str, Any]) -> None:
+    with atomic_open(target, "w") as stream:
+        json.dump(payload, stream, indent=2, sort_keys=False, default=_json_default)
+        stream.write("\n")
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    try:
+        with open(path) as stream:
+            data = json.load(stream)
+    except FileNotFoundError as error:
+        raise ArtifactError(f"{path}: missing; run the stage that writes it first") from error
+    except json.JSONDecodeError as error:
+        raise ArtifactError(f"{path}: not valid JSON ({error}); rerun its stage with --force") from error
+    if not isinstance(data, dict):
+        raise ArtifactError(f"{path}: expected a JSON object; rerun its stage with --force")
+    return data
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def write_table(target: Path, columns: Mapping[str, Any]) -> None:
+    """Write a dict of equal-length columns as a Parquet table, atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrays = {name: _to_arrow(value) for name, value in columns.items()}
+    table = pa.table(arrays)
+    with atomic_path(target) as temp_path:
+        pq.write_table(table, temp_path)
+
+
+def _to_arrow(value: Any) -> Any:
+    import pyarrow as pa
+
+    if isinstance(value, np.ndarray) and value.ndim == 2:
+        return pa.array(list(value), type=pa.list_(pa.from_numpy_dtype(value.dtype)))
+    if isinstance(value, np.ndarray):
+        return pa.array(value)
+    return pa.array(value)
+
+
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    """Read a Parquet table into a dict of numpy columns (list columns become 2-D arrays)."""
+    import pyarrow.parquet as pq
+
+    if not path.exists():
+        raise ArtifactError(f"{path}: missing; run the stage that writes it first")
+    try:
+        table = pq.read_table(path)
+    except Exception as error:  # pyarrow raises several unrelated types for corrupt files
+        raise ArtifactError(f"{path}: unreadable Parquet ({error}); rerun its stage with --force") from error
+    columns: dict[str, np.ndarray] = {}
+    for name in table.column_names:
+        column = table.column(name)
+        if str(column.type).startswith("list"):
+            values = column.to_pylist()
+            columns[name] = np.array(values) if values else np.zeros((0, 0))
+        else:
+            columns[name] = column.to_numpy(zero_copy_only=False)
+    return columns
+
+
+def write_npz(target: Path, arrays: Mapping[str, np.ndarray]) -> None:
+    with atomic_path(target) as temp_path:
+        with open(temp_path, "wb") as stream:
+            np.savez(stream, **{name: np.asarray(value) for name, value in arrays.items()})
+
+
+def read_npz(path: Path) -> dict[str, np.ndarray]:
+    if not path.exists():
+        raise ArtifactError(f"{path}: missing; run the stage that writes it first")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: data[name] for name in data.files}
+    except Exception as error:
+        raise ArtifactError(f"{path}: unreadable NPZ ({error}); rerun its stage with --force") from error
+
+
+def file_fingerprint(path: Path) -> str:
+    """A content fingerprint: SHA-256 over size, the first and last MiB (fast for large bags)."""
+    digest = hashlib.sha256()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for item in files:
+        size = item.stat().st_size
+        digest.update(f"{item.name}:{size}".encode())
+        with open(item, "rb") as stream:
+            digest.update(stream.read(1 << 20))
+            if size > 2 << 20:
+                stream.seek(-(1 << 20), os.SEEK_END)
+                digest.update(stream.read(1 << 20))
+    return digest.hexdigest()[:20]
+
+
+def params_digest(params: Mapping[str, Any]) -> str:
+    text = json.dumps(params, sort_keys=True, default=_json_default)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+@dataclass
+class StageRun:
+    """Book-keeping of one stage execution; `finish` writes the manifest atomically."""
+
+    stage_dir: Path
+    stage: str
+    params: dict[str, Any]
+    inputs: dict[str, str]
+    started: float
+
+    def finish(self, outputs: list[str], counts: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> str:
+        sizes = {}
+        for name in outputs:
+            path = self.stage_dir / name
+            if not path.exists():
+                raise ArtifactError(f"{path}: stage {self.stage} did not write it")
+            sizes[name] = path.stat().st_size
+        run_id = params_digest({"params": self.params, "inputs": self.inputs, "sizes": sizes, "t": time.time()})
+        manifest = {
+            "stage": self.stage,
+            "tool_version": __version__,
+            "run_id": run_id,
+            "params": self.params,
+            "params_digest": params_digest(self.params),
+            "inputs": self.inputs,
+            "outputs": sizes,
+            "counts": dict(counts),
+            "seconds": round(time.perf_counter() - self.started, 3),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        if extra:
+            manifest.update(extra)
+        write_json(self.stage_dir / MANIFEST, manifest)
+        return run_id
+
+
+def begin_stage(stage_dir: Path, stage: str, params: dict[str, Any], inputs: dict[str, str]) -> StageRun:
+    """Invalidate the stage's old manifest and return a run whose `finish` writes the new one."""
+    try:
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        probe = stage_dir / ".write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise ArtifactError(
+            f"{stage_dir}: cannot write the work directory ({error.strerror}); choose a writable --work"
+        ) from error
+    manifest = stage_dir / MANIFEST
+    if manifest.exists():
+        manifest.unlink()
+    return StageRun(stage_dir, stage, params, inputs, time.perf_counter())
+
+
+def load_manifest(stage_dir: Path) -> dict[str, Any] | None:
+    path = stage_dir / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        return read_json(path)
+    except ArtifactError:
+        return None
+
+
+def stage_is_current(stage_dir: Path, params: dict[str, Any], inputs: dict[str, str]) -> bool:
+    """True when the stage's manifest matches these parameters, inputs and tool version, outputs intact."""
+    manifest = load_manifest(stage_dir)
+    if manifest is None:
+        return False
+    if manifest.get("tool_version") != __version__:
+        return False
+    if manifest.get("params_digest") != params_digest(params) or manifest.get("inputs") != inputs:
+        return False
+    for name, size in manifest.get("outputs", {}).items():
+        path = stage_dir / name
+        if not path.exists() or path.stat().st_size != size:
+            return False
+    return True
+
+
+def stage_run_id(stage_dir: Path) -> str:
+    """The run id of a finished stage (what downstream stages fingerprint), or a clear error."""
+    manifest = load_manifest(stage_dir)
+    if manifest is None:
+        raise ArtifactError(
+            f"{stage_dir}: no finished '{stage_dir.name}' stage here; run `calib {stage_dir.name}` first"
+        )
+    return str(manifest["run_id"])

@@ -1,0 +1,246 @@
+"""`calib extract`: stream a bag into the work directory as paired frames.
+
+Layout of `<work>/extract/` (documented in docs/artifacts.md):
+    frames.parquet   one row per LiDAR sweep paired with an image
+    images.bin       image payloads exactly as recorded (JPEG/PNG bytes are not re-encoded)
+    clouds.bin       float32 (N, 5) x, y, z [m], intensity, ring per paired sweep, concatenated
+    camera_info.json K, D, size from a CameraInfo topic (when the bag has one)
+"""
+
+from __future__ import annotations
+
+import mmap
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.config import ExtractConfig
+from calibrefine_cli.errors import BagError, InputError
+from calibrefine_cli.io.artifacts import atomic_open, read_json, read_table, write_json, write_table
+from calibrefine_cli.io.bag import find_topics, iter_messages, open_bag, stamp_ns
+from calibrefine_cli.io.images import RAW_ENCODINGS, compressed_encoding, decode_image
+from calibrefine_cli.io.pointcloud import cloud_to_array
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class PairingStats:
+    clouds: int
+    images: int
+    pairs: int
+    dropped: int
+    dt_abs_median_s: float
+    dt_abs_max_s: float
+
+
+def pair_stamps(cloud_ns: np.ndarray, image_ns: np.ndarray, offset_s: float, max_dt_s: float) -> np.ndarray:
+    """Index of the nearest image (after adding `offset_s`) for each cloud, or -1 beyond `max_dt_s`.
+
+    Args:
+        cloud_ns: (C,) int64 header stamps of the sweeps, ns.
+        image_ns: (I,) int64 header stamps of the images, ns.
+    """
+    if image_ns.size == 0:
+        return np.full(cloud_ns.shape, -1, np.int64)
+    corrected = image_ns + int(round(offset_s * 1e9))
+    order = np.argsort(corrected, kind="stable")
+    sorted_stamps = corrected[order]
+    position = np.clip(np.searchsorted(sorted_stamps, cloud_ns), 1, max(len(sorted_stamps) - 1, 1))
+    left = np.clip(position - 1, 0, len(sorted_stamps) - 1)
+    right = np.clip(position, 0, len(sorted_stamps) - 1)
+    take_right = np.abs(sorted_stamps[right] - cloud_ns) < np.abs(sorted_stamps[left] - cloud_ns)
+    nearest = np.where(take_right, right, left)
+    dt = np.abs(sorted_stamps[nearest] - cloud_ns) / 1e9
+    return np.where(dt <= max_dt_s, order[nearest], -1).astype(np.int64)
+
+
+def _image_record(message: Any, msgtype: str, topic: str) -> tuple[bytes, str, int, int]:
+    if msgtype.endswith("CompressedImage"):
+        return bytes(message.data), compressed_encoding(str(message.format)), 0, 0
+    encoding = str(message.encoding).lower()
+    if encoding not in RAW_ENCODINGS:
+        raise InputError(
+            f"topic {topic}: unsupported image encoding '{message.encoding}'; supported: {', '.join(RAW_ENCODINGS)}"
+        )
+    width, height = int(message.width), int(message.height)
+    step = int(message.step)
+    channels = 3 if encoding in ("rgb8", "bgr8") else 1
+    data = np.asarray(message.data, np.uint8)
+    if step != width * channels:
+        data = data.reshape(height, step)[:, : width * channels].reshape(-1)
+    return data.tobytes(), encoding, width, height
+
+
+def extract_bag(
+    bag: Path, out_dir: Path, config: ExtractConfig, progress: Progress | None = None
+) -> dict[str, Any]:
+    """Pair the bag's sweeps with images and write the extract artifacts; returns counts and stats."""
+    with open_bag(bag) as reader:
+        topics = find_topics(reader, bag, config.image_topic, config.cloud_topic)
+        cloud_stamps: list[int] = []
+        image_stamps: list[int] = []
+        camera_info: dict[str, Any] | None = None
+        wanted = [topics.image, topics.cloud] + ([topics.camera_info] if topics.camera_info else [])
+        for topic, message in iter_messages(reader, bag, wanted):
+            if topic == topics.cloud:
+                cloud_stamps.append(stamp_ns(message))
+            elif topic == topics.image:
+                image_stamps.append(stamp_ns(message))
+            elif camera_info is None:
+                camera_info = {
+                    "width": int(message.width),
+                    "height": int(message.height),
+                    "K": np.asarray(message.k if hasattr(message, "k") else message.K, float).reshape(3, 3),
+                    "D": np.asarray(message.d if hasattr(message, "d") else message.D, float),
+                    "distortion_model": str(message.distortion_model),
+                    "frame_id": str(message.header.frame_id),
+                }
+        if not cloud_stamps:
+            raise BagError(f"{bag}: topic {topics.cloud} has no messages; the bag holds no LiDAR sweeps")
+        if not image_stamps:
+            raise BagError(f"{bag}: topic {topics.image} has no messages; the bag holds no images")
+        clouds = np.asarray(cloud_stamps, np.int64)
+        images = np.asarray(image_stamps, np.int64)
+        nearest = pair_stamps(clouds, images, config.time_offset_s, config.max_dt_s)
+        paired = np.flatnonzero(nearest >= 0)
+        if config.max_frames is not None:
+            paired = paired[: config.max_frames]
+        if paired.size == 0:
+            gap = float(np.min(np.abs(images[:, None] + config.time_offset_s * 1e9 - clouds[None, :])) / 1e9)
+            raise BagError(
+                f"{bag}: no sweep has an image within --max-dt {config.max_dt_s} s (nearest gap {gap:.3f} s); "
+                "raise --max-dt or correct the clock with --time-offset"
+            )
+        dt_all = (images[nearest[paired]] + round(config.time_offset_s * 1e9) - clouds[paired]) / 1e9
+        wanted_images = {int(nearest[index]): [] for index in paired}
+        for frame, cloud_index in enumerate(paired):
+            wanted_images[int(nearest[cloud_index])].append(frame)
+        frame_of_cloud = {int(cloud_index): frame for frame, cloud_index in enumerate(paired)}
+        count = int(paired.size)
+        image_slot: dict[int, tuple[int, int, str, int, int]] = {}
+        cloud_slot: dict[int, tuple[int, int, int]] = {}
+        cloud_index = -1
+        image_index = -1
+        image_position = 0
+        cloud_position = 0
+        done = 0
+        with (
+            atomic_open(out_dir / "images.bin") as image_stream,
+            atomic_open(out_dir / "clouds.bin") as cloud_stream,
+        ):
+            for topic, message in iter_messages(reader, bag, [topics.image, topics.cloud]):
+                if topic == topics.cloud:
+                    cloud_index += 1
+                    frame = frame_of_cloud.get(cloud_index)
+                    if frame is None:
+                        continue
+                    points, dropped = cloud_to_array(message)
+                    cloud_stream.write(points.astype(np.float32).tobytes())
+                    cloud_slot[frame] = (cloud_position, points.shape[0], dropped)
+                    cloud_position += points.shape[0]
+                    done += 1
+                    if progress:
+                        progress(done, count)
+                else:
+                    image_index += 1
+                    frames = wanted_images.get(image_index)
+                    if not frames:
+                        continue
+                    payload, encoding, width, height = _image_record(message, topics.image_type, topics.image)
+                    if width == 0:
+                        decoded = decode_image(payload, encoding)
+                        height, width = decoded.shape[:2]
+                    image_stream.write(payload)
+                    for frame in frames:
+                        image_slot[frame] = (image_position, len(payload), encoding, width, height)
+                    image_position += len(payload)
+    missing = [frame for frame in range(count) if frame not in image_slot or frame not in cloud_slot]
+    if missing:
+        raise BagError(f"{bag}: {len(missing)} paired messages could not be read back; the bag may be corrupt")
+    columns = {
+        "frame": np.arange(count, dtype=np.int64),
+        "cloud_stamp_ns": clouds[paired],
+        "image_stamp_ns": images[nearest[paired]],
+        "dt_s": dt_all.astype(np.float64),
+        "image_offset": np.array([image_slot[f][0] for f in range(count)], np.int64),
+        "image_size": np.array([image_slot[f][1] for f in range(count)], np.int64),
+        "image_encoding": np.array([image_slot[f][2] for f in range(count)]),
+        "image_width": np.array([image_slot[f][3] for f in range(count)], np.int64),
+        "image_height": np.array([image_slot[f][4] for f in range(count)], np.int64),
+        "cloud_offset": np.array([cloud_slot[f][0] for f in range(count)], np.int64),
+        "cloud_points": np.array([cloud_slot[f][1] for f in range(count)], np.int64),
+        "cloud_nonfinite_dropped": np.array([cloud_slot[f][2] for f in range(count)], np.int64),
+    }
+    write_table(out_dir / "frames.parquet", columns)
+    if camera_info is not None:
+        write_json(out_dir / "camera_info.json", camera_info)
+    elif (out_dir / "camera_info.json").exists():
+        (out_dir / "camera_info.json").unlink()
+    stats = PairingStats(
+        clouds=int(clouds.size),
+        images=int(images.size),
+        pairs=count,
+        dropped=int(clouds.size - np.count_nonzero(nearest >= 0)),
+        dt_abs_median_s=float(np.median(np.abs(dt_all))),
+        dt_abs_max_s=float(np.max(np.abs(dt_all))),
+    )
+    return {
+        "topics": {"image": topics.image, "cloud": topics.cloud, "camera_info": topics.camera_info},
+        "pairing": stats.__dict__,
+        "nonfinite_points_dropped": int(columns["cloud_nonfinite_dropped"].sum()),
+        "frames": count,
+    }
+
+
+class FrameStore:
+    """Random access to the extracted frames (memory-mapped blobs; nothing is loaded up front)."""
+
+    def __init__(self, extract_dir: Path) -> None:
+        self.directory = extract_dir
+        self.table = read_table(extract_dir / "frames.parquet")
+        self._images = _map(extract_dir / "images.bin")
+        self._clouds = _map(extract_dir / "clouds.bin")
+        info_path = extract_dir / "camera_info.json"
+        self.camera_info = read_json(info_path) if info_path.exists() else None
+
+    def __len__(self) -> int:
+        return int(self.table["frame"].shape[0])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the first frame, pixels."""
+        return int(self.table["image_width"][0]), int(self.table["image_height"][0])
+
+    def image_bytes(self, frame: int) -> bytes:
+        start = int(self.table["image_offset"][frame])
+        return bytes(self._images[start : start + int(self.table["image_size"][frame])])
+
+    def image(self, frame: int) -> np.ndarray:
+        """(H, W, 3) uint8 BGR."""
+        return decode_image(
+            self.image_bytes(frame),
+            str(self.table["image_encoding"][frame]),
+            int(self.table["image_width"][frame]),
+            int(self.table["image_height"][frame]),
+        )
+
+    def cloud(self, frame: int) -> np.ndarray:
+        """(N, 5) float32: x, y, z [m], intensity, ring."""
+        start = int(self.table["cloud_offset"][frame]) * 20
+        count = int(self.table["cloud_points"][frame])
+        if count == 0:
+            return np.zeros((0, 5), np.float32)
+        return np.frombuffer(self._clouds, np.float32, count * 5, start).reshape(count, 5)
+
+
+def _map(path: Path) -> Any:
+    if not path.exists():
+        raise InputError(f"{path}: missing; run `calib extract` first")
+    if path.stat().st_size == 0:
+        return b""
+    with open(path, "rb") as stream:
+        return mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)

@@ -1,0 +1,383 @@
+"""`calib simulate`: render an intersection into a real bag plus exact truth files.
+
+Outputs for `--out PATH`:
+    PATH                      the bag: a ROS2 bag folder (mcap, db3) or a ROS1 `.bag` file
+    <stem>.truth.json         K, distortion, T_camera_lidar, ground plane, H_gt, bump, rates
+    <stem>.objects.parquet    one row per (LiDAR sweep, object present)
+Objects are placed at each sweep's mid time (no rolling-shutter or spin skew); per-point `time` is
+the azimuth fraction of the sweep period.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.errors import InputError
+from calibrefine_cli.io.artifacts import write_table
+from calibrefine_cli.io.pointcloud import array_to_cloud_fields
+from calibrefine_cli.sim.render import Renderer
+from calibrefine_cli.sim.scene import (
+    CLASS_INDEX,
+    agent_boxes,
+    ground_texture,
+    make_agents,
+    static_boxes,
+    texture_brightness,
+)
+from calibrefine_cli.sim.sensors import CameraModel, LidarModel, cast_rays, look_at, rotation_zyx, transform
+
+Progress = Callable[[int, int], None]
+FORMATS = ("mcap", "db3", "bag")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    frames: int = 300  # LiDAR sweeps
+    objects: int = 14  # mean number of moving objects in the scene
+    width: int = 1920
+    height: int = 1080
+    channels: int = 32
+    azimuth_steps: int = 1800
+    lidar_rate_hz: float = 10.0
+    camera_rate_hz: float = 15.0
+    camera_phase_s: float = 0.013  # s: first image after the first sweep (capture, true time)
+    clock_offset_s: float = 0.0  # s added to every image header stamp (camera clock error)
+    camera_x: float = -12.4
+    camera_y: float = -11.8
+    camera_height: float = 6.6  # m above the road
+    camera_yaw_deg: float = 45.0  # heading, counter-clockwise from east
+    camera_pitch_deg: float = 16.0  # downward tilt
+    camera_roll_deg: float = 0.0
+    focal_px: float = 1150.0  # at 1920 px width
+    distortion_k1: float = 0.0
+    distortion_k2: float = 0.0
+    lidar_height: float = 6.0
+    lidar_yaw_deg: float = 33.0
+    lidar_pitch_deg: float = 1.3
+    lidar_roll_deg: float = -0.9
+    bump_frame: int | None = None  # LiDAR sweep from which the camera is turned
+    bump_deg: float = 0.0  # pan of the camera from bump_frame on, degrees
+    image_format: str = "jpeg"  # jpeg | png | bgr8 | rgb8
+    jpeg_quality: int = 90
+    bag_format: str = "mcap"
+    compress: bool = False  # zstd message compression (ROS2 bags)
+
+
+def truth_paths(bag: Path) -> tuple[Path, Path]:
+    """The truth JSON and object table that belong beside `bag`."""
+    stem = bag.name[: -len(bag.suffix)] if bag.suffix in (".bag", ".mcap", ".db3") else bag.name
+    return bag.parent / f"{stem}.truth.json", bag.parent / f"{stem}.objects.parquet"
+
+
+def find_truth(bag: Path) -> tuple[Path, Path] | None:
+    """Truth files beside a bag (or beside the folder holding a bag file), if the simulator wrote them."""
+    candidates = [bag]
+    if bag.parent.name and bag.suffix in (".mcap", ".db3"):
+        candidates.append(bag.parent)
+    for candidate in candidates:
+        truth, objects = truth_paths(candidate)
+        if truth.exists() and objects.exists():
+            return truth, objects
+    return None
+
+
+def ground_homography(K: np.ndarray, T_camera_lidar: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """H (3, 3) mapping LiDAR (x, y, 1) on the ground z = a x + b y + c to pixels (u, v, 1); H[2,2] = 1."""
+    a, b, c = plane
+    lift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [a, b, c]])
+    rotation, translation = T_camera_lidar[:3, :3], T_camera_lidar[:3, 3]
+    H = K @ (rotation @ lift + np.outer(translation, [0.0, 0.0, 1.0]))
+    return H / H[2, 2]
+
+
+def _poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    lidar_rotation = rotation_zyx(
+        np.radians(config.lidar_yaw_deg), np.radians(config.lidar_pitch_deg), np.radians(config.lidar_roll_deg)
+    )
+    T_world_lidar = transform(lidar_rotation, np.array([-12.0, -12.0, config.lidar_height]))
+    yaw, pitch = np.radians(config.camera_yaw_deg), np.radians(config.camera_pitch_deg)
+    position = np.array([config.camera_x, config.camera_y, config.camera_height])
+    forward = np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), -np.sin(pitch)])
+    rotation = look_at(position, position + forward)
+    roll = np.radians(config.camera_roll_deg)
+    roll_matrix = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0], [0, 0, 1]])
+    T_world_camera = transform(rotation @ roll_matrix, position)
+    return T_world_lidar, T_world_camera
+
+
+def _pan(T_world_camera: np.ndarray, degrees: float) -> np.ndarray:
+    """The camera turned by `degrees` about its own vertical (optical y) axis."""
+    angle = np.radians(degrees)
+    pan = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    out = T_world_camera.copy()
+    out[:3, :3] = T_world_camera[:3, :3] @ pan
+    return out
+
+
+class _BagSink:
+    """Writes PointCloud2, an image topic and CameraInfo with rosbags' writers (ROS1 or ROS2)."""
+
+    def __init__(self, path: Path, bag_format: str, image_format: str, compress: bool) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self.ros1 = bag_format == "bag"
+        self.typestore = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        if self.ros1:
+            from rosbags.rosbag1 import Writer as Ros1Writer
+
+            self.writer: Any = Ros1Writer(path)
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+            from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+            plugin = StoragePlugin.MCAP if bag_format == "mcap" else StoragePlugin.SQLITE3
+            self.writer = Writer(path, version=9, storage_plugin=plugin)
+            if compress:
+                self.writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+        self.writer.open()
+        self.image_format = image_format
+        compressed = image_format in ("jpeg", "png")
+        self.image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+        self.image_topic = "/camera/image/compressed" if compressed else "/camera/image_raw"
+        self.connections = {
+            "cloud": self._add("/lidar/points", "sensor_msgs/msg/PointCloud2"),
+            "image": self._add(self.image_topic, self.image_type),
+            "info": self._add("/camera/camera_info", "sensor_msgs/msg/CameraInfo"),
+        }
+        self.sequence = 0
+
+    def _add(self, topic: str, msgtype: str) -> Any:
+        if self.ros1:
+            return self.writer.add_connection(topic, msgtype, typestore=self.typestore)
+        return self.writer.add_connection(topic, msgtype, typestore=self.typestore)
+
+    def _header(self, stamp_ns: int, frame_id: str) -> Any:
+        types = self.typestore.types
+        stamp = types["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+        self.sequence += 1
+        if self.ros1:
+            return types["std_msgs/msg/Header"](seq=self.sequence, stamp=stamp, frame_id=frame_id)
+        return types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def _write(self, name: str, log_ns: int, message: Any, msgtype: str) -> None:
+        if self.ros1:
+            data = self.typestore.serialize_ros1(message, msgtype)
+        else:
+            data = self.typestore.serialize_cdr(message, msgtype)
+        self.writer.write(self.connections[name], log_ns, data)
+
+    def cloud(self, log_ns: int, stamp_ns: int, columns: dict[str, np.ndarray]) -> None:
+        types = self.typestore.types
+        fields, step, payload = array_to_cloud_fields(columns)
+        point_field = types["sensor_msgs/msg/PointField"]
+        count = len(columns["x"])
+        message = types["sensor_msgs/msg/PointCloud2"](
+            header=self._header(stamp_ns, "lidar"), height=1, width=count,
+            fields=[point_field(name=n, offset=o, datatype=d, count=1) for n, o, d in fields],
+            is_bigendian=False, point_step=step, row_step=step * count,
+            data=np.frombuffer(payload, np.uint8), is_dense=True,
+        )
+        self._write("cloud", log_ns, message, "sensor_msgs/msg/PointCloud2")
+
+    def image(self, log_ns: int, stamp_ns: int, image: np.ndarray, quality: int) -> None:
+        import cv2
+
+        types = self.typestore.types
+        header = self._header(stamp_ns, "camera")
+        if self.image_format in ("jpeg", "png"):
+            extension = ".jpg" if self.image_format == "jpeg" else ".png"
+            params = [cv2.IMWRITE_JPEG_QUALITY, quality] if self.image_format == "jpeg" else []
+            ok, encoded = cv2.imencode(extension, image, params)
+            if not ok:
+                raise InputError(f"cannot encode a {self.image_format} image")
+            message = types["sensor_msgs/msg/CompressedImage"](header=header, format=self.image_format, data=encoded.reshape(-1))
+            self._write("image", log_ns, message, self.image_type)
+            return
+        pixels = image if self.image_format == "bgr8" else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        height, width = pixels.shape[:2]
+        message = types["sensor_msgs/msg/Image"](
+            header=header, height=height, width=width, encoding=self.image_format, is_bigendian=0,
+            step=width * 3, data=np.ascontiguousarray(pixels).reshape(-1),
+        )
+        self._write("image", log_ns, message, self.image_type)
+
+    def camera_info(self, log_ns: int, stamp_ns: int, K: np.ndarray, D: np.ndarray, width: int, height: int) -> None:
+        types = self.typestore.types
+        projection = np.hstack([K, np.zeros((3, 1))])
+        fields = {"d": D.astype(np.float64), "k": K.reshape(-1), "r": np.eye(3).reshape(-1), "p": projection.reshape(-1)}
+        if self.ros1:
+            fields = {"D": fields["d"], "K": fields["k"], "R": fields["r"], "P": fields["p"]}
+        roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        message = types["sensor_msgs/msg/CameraInfo"](
+            header=self._header(stamp_ns, "camera"), height=height, width=width, distortion_model="plumb_bob",
+            binning_x=0, binning_y=0, roi=roi, **fields,
+        )
+        self._write("info", log_ns, message, "sensor_msgs/msg/CameraInfo")
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def simulate(config: SimConfig, out: Path, progress: Progress | None = None, force: bool = False) -> dict[str, Any]:
+    """Simulate `config.frames` sweeps and the camera frames between them into a bag at `out`."""
+    import shutil
+
+    if config.bag_format not in FORMATS:
+        raise InputError(f"unknown --format '{config.bag_format}'; choose one of {', '.join(FORMATS)}")
+    if config.bag_format == "bag" and out.suffix != ".bag":
+        raise InputError(f"{out}: a ROS1 bag path must end in .bag")
+    if config.image_format not in ("jpeg", "png", "bgr8", "rgb8"):
+        raise InputError(f"unknown --image-format '{config.image_format}'; choose jpeg, png, bgr8 or rgb8")
+    if config.frames < 1:
+        raise InputError("--frames must be at least 1")
+    truth_file, objects_file = truth_paths(out)
+    if out.exists():
+        if not force:
+            raise InputError(f"{out}: already exists; pass --force to overwrite it or choose another --out")
+        shutil.rmtree(out) if out.is_dir() else out.unlink()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(config.seed)
+    lidar = LidarModel(channels=config.channels, azimuth_steps=config.azimuth_steps, rate_hz=config.lidar_rate_hz)
+    camera = CameraModel(
+        width=config.width, height=config.height, focal_px=config.focal_px, rate_hz=config.camera_rate_hz,
+        distortion_k1=config.distortion_k1, distortion_k2=config.distortion_k2,
+    )
+    K = camera.intrinsics()
+    D = camera.distortion()
+    duration = config.frames / config.lidar_rate_hz
+    agents = make_agents(rng, duration, config.objects)
+    statics = static_boxes()
+    texture, texture_to_world = ground_texture()
+    renderer = Renderer(camera, texture, texture_to_world, config.seed)
+    T_world_lidar, T_world_camera = _poses(config)
+    T_lidar_world = np.linalg.inv(T_world_lidar)
+    directions_lidar, rings, fractions = lidar.directions()
+    directions_world = directions_lidar @ T_world_lidar[:3, :3].T
+    origin = T_world_lidar[:3, 3]
+    bump_time = None if config.bump_frame is None else config.bump_frame / config.lidar_rate_hz
+    T_world_camera_bumped = _pan(T_world_camera, config.bump_deg)
+
+    sweep_times = np.arange(config.frames) / config.lidar_rate_hz
+    image_count = int(np.floor((duration - config.camera_phase_s) * config.camera_rate_hz)) + 1
+    image_times = config.camera_phase_s + np.arange(max(image_count, 1)) / config.camera_rate_hz
+    events = sorted([(t, 0, i) for i, t in enumerate(sweep_times)] + [(t, 1, j) for j, t in enumerate(image_times)])
+    base_ns = 1_700_000_000_000_000_000
+    sink = _BagSink(out, config.bag_format, config.image_format, config.compress)
+    rendered: dict[int, Any] = {}
+    lidar_rows: list[dict[str, Any]] = []
+    nearest_image = np.abs(image_times[None, :] - sweep_times[:, None]).argmin(axis=1)
+    done = 0
+    try:
+        sink.camera_info(base_ns, base_ns, K, D, camera.width, camera.height)
+        for time, kind, index in events:
+            log_ns = base_ns + int(round(time * 1e9))
+            present = agent_boxes(agents, time)
+            boxes = statics + [box for _, box in present]
+            if kind == 0:
+                distance, which = cast_rays(origin, directions_world, boxes, lidar.max_range_m)
+                hit = np.isfinite(distance)
+                noisy = distance[hit] + rng.normal(0, lidar.range_noise_m, int(hit.sum()))
+                points = directions_lidar[hit] * noisy[:, None]
+                world = origin + directions_world[hit] * distance[hit][:, None]
+                owner = which[hit]
+                intensity = np.empty(len(owner), np.float32)
+                on_ground = owner == -1
+                brightness = texture_brightness(texture, texture_to_world, world[on_ground, 0], world[on_ground, 1])
+                intensity[on_ground] = 5.0 + 90.0 * brightness**2
+                reflect = np.array([box.reflectivity for box in boxes] + [0.0])
+                intensity[~on_ground] = 100.0 * reflect[owner[~on_ground]]
+                intensity += rng.normal(0, 2.0, len(intensity)).astype(np.float32)
+                columns = {
+                    "x": points[:, 0].astype(np.float32), "y": points[:, 1].astype(np.float32),
+                    "z": points[:, 2].astype(np.float32), "intensity": np.clip(intensity, 0, 255).astype(np.float32),
+                    "ring": rings[hit].astype(np.uint16),
+                    "time": (fractions[hit] / lidar.rate_hz).astype(np.float32),
+                }
+                sink.cloud(log_ns, log_ns, columns)
+                for slot, (agent, box) in enumerate(present):
+                    mask = owner == len(statics) + slot
+                    center_world = np.array([box.x, box.y, box.z0 + box.height / 2, 1.0])
+                    center = T_lidar_world @ center_world
+                    yaw_lidar = box.yaw - np.radians(config.lidar_yaw_deg)
+                    hits = int(mask.sum())
+                    lidar_rows.append({
+                        "frame": index, "cloud_stamp_ns": log_ns, "object_id": agent.identifier,
+                        "class": agent.kind, "class_index": CLASS_INDEX[agent.kind],
+                        "cx": center[0], "cy": center[1], "cz": center[2],
+                        "sx": box.length, "sy": box.width, "sz": box.height,
+                        "yaw": float(np.arctan2(np.sin(yaw_lidar), np.cos(yaw_lidar))), "hits": hits,
+                        "hit_cx": float(points[mask, 0].mean()) if hits else np.nan,
+                        "hit_cy": float(points[mask, 1].mean()) if hits else np.nan,
+                        "image": int(nearest_image[index]),
+                    })
+                done += 1
+                if progress:
+                    progress(done, config.frames)
+            else:
+                pose = T_world_camera_bumped if bump_time is not None and time >= bump_time - 1e-9 else T_world_camera
+                T_camera_world = np.linalg.inv(pose)
+                gain = 1.0 + 0.12 * np.sin(2 * np.pi * time / 17.0) + 0.02 * float(rng.normal())
+                frame = renderer.render(
+                    T_camera_world[:3, :3], T_camera_world[:3, 3], statics,
+                    [(agent.identifier, box) for agent, box in present], gain, index,
+                )
+                stamp = log_ns + int(round(config.clock_offset_s * 1e9))
+                sink.image(log_ns, stamp, frame.image, config.jpeg_quality)
+                if index in set(nearest_image.tolist()):
+                    rendered[index] = (stamp, frame.boxes, frame.visible_boxes, frame.visibility)
+    finally:
+        sink.close()
+    rows = []
+    for row in lidar_rows:
+        stamp, boxes_2d, visible_boxes, visibility = rendered[row["image"]]
+        amodal = boxes_2d.get(row["object_id"])
+        visible = visible_boxes.get(row["object_id"])
+        row = dict(row)
+        row["image_stamp_ns"] = stamp
+        row["in_image"] = amodal is not None
+        for prefix, box in (("", amodal), ("visible_", visible)):
+            for key, value in zip(("u0", "v0", "u1", "v1"), box if box is not None else (np.nan,) * 4, strict=True):
+                row[prefix + key] = float(value)
+        row["visibility"] = float(visibility.get(row["object_id"], 0.0))
+        rows.append(row)
+    columns = {key: np.array([row[key] for row in rows]) for key in (rows[0] if rows else {})}
+    if not rows:
+        columns = {"frame": np.zeros(0, np.int64), "object_id": np.zeros(0, np.int64)}
+    write_table(objects_file, columns)
+    T_camera_lidar = np.linalg.inv(T_world_camera) @ T_world_lidar
+    rotation = T_world_lidar[:3, :3]
+    translation = T_world_lidar[:3, 3]
+    plane = np.array([-rotation[2, 0] / rotation[2, 2], -rotation[2, 1] / rotation[2, 2], -translation[2] / rotation[2, 2]])
+    H_gt = ground_homography(K, T_camera_lidar, plane)
+    T_camera_lidar_bumped = np.linalg.inv(T_world_camera_bumped) @ T_world_lidar
+    truth = {
+        "description": "calibrefine simulator truth; see docs/simulator.md",
+        "config": asdict(config),
+        "image_width": camera.width,
+        "image_height": camera.height,
+        "K": K.tolist(),
+        "D": D.tolist(),
+        "T_camera_lidar": T_camera_lidar.tolist(),
+        "T_world_lidar": T_world_lidar.tolist(),
+        "T_world_camera": T_world_camera.tolist(),
+        "ground_plane_lidar": {"a": plane[0], "b": plane[1], "c": plane[2], "equation": "z = a*x + b*y + c (LiDAR frame, m)"},
+        "H_pixel_from_lidar_ground": H_gt.tolist(),
+        "bump": None if config.bump_frame is None else {
+            "frame": config.bump_frame, "deg": config.bump_deg,
+            "T_camera_lidar_after": T_camera_lidar_bumped.tolist(),
+            "H_pixel_from_lidar_ground_after": ground_homography(K, T_camera_lidar_bumped, plane).tolist(),
+        },
+        "topics": {"cloud": "/lidar/points", "image": sink.image_topic, "camera_info": "/camera/camera_info"},
+        "sweeps": config.frames,
+        "images": len(image_times),
+    }
+    with open(truth_file, "w") as stream:
+        json.dump(truth, stream, indent=2)
+    return {"bag": str(out), "truth": str(truth_file), "objects": str(objects_file), "sweeps": config.frames, "images": len(image_times), "agents": len(agents)}
