@@ -43,8 +43,9 @@ class LidarDetectConfig:
     ground_margin_m: float = 0.25  # m: points this close to the fitted ground plane are dropped
     min_range_m: float = 1.0  # m
     max_range_m: float = 80.0  # m
-    eps_m: float = 0.9  # m: DBSCAN neighbourhood radius
+    eps_m: float = 1.5  # m: DBSCAN neighbourhood radius (in x, y; z is compressed)
     min_points: int = 6  # DBSCAN core-point neighbours
+    z_scale: float = 0.1  # z is multiplied by this before DBSCAN (ring gaps are vertical)
     min_cluster_points: int = 8  # smallest cluster kept
     max_cluster_extent_m: float = 16.0  # m: clusters larger than this are structure, not objects
     sample_points: int = 128  # fixed-size point sample per cluster for the matcher

@@ -74,3 +74,40 @@ def bag_path_of(work: Path) -> Path | None:
     if manifest is None or "bag_path" not in manifest:
         return None
     return Path(manifest["bag_path"])
+
+
+def run_detect(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+    from calibrefine_cli.detect.run import detect_frames
+    from calibrefine_cli.io.extract import FrameStore
+
+    stage_dir = work / "detect"
+    params = {"camera": to_dict(config.camera), "lidar": to_dict(config.lidar)}
+    inputs = upstream(work, "extract")
+    for key in ("camera", "lidar"):
+        file_option = params[key]["detections_file"]
+        if file_option:
+            inputs[f"{key}_detections"] = file_fingerprint(Path(file_option))
+    if not force and stage_is_current(stage_dir, params, inputs):
+        return _finished(stage_dir, "detect", True)
+    run = begin_stage(stage_dir, "detect", params, inputs)
+    counts = detect_frames(FrameStore(work / "extract"), stage_dir, config.camera, config.lidar, progress("detect"))
+    run.finish(["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"], counts)
+    return _finished(stage_dir, "detect", False)
+
+
+def run_match(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+    from calibrefine_cli.match.run import match_stage
+
+    stage_dir = work / "match"
+    params = to_dict(config.match)
+    inputs = upstream(work, "detect")
+    for key in ("model", "labels"):
+        if params[key]:
+            inputs[key] = file_fingerprint(Path(params[key]))
+    if not force and stage_is_current(stage_dir, params, inputs):
+        return _finished(stage_dir, "match", True)
+    run = begin_stage(stage_dir, "match", params, inputs)
+    counts = match_stage(work, stage_dir, config.match, progress("match"))
+    outputs = ["pairs.parquet"] + [name for name in ("model.pt", "bootstrap.json") if (stage_dir / name).exists()]
+    run.finish(outputs, counts)
+    return _finished(stage_dir, "match", False)

@@ -130,6 +130,86 @@ def extract(
         emit_json(result.manifest)
 
 
+@app.command()
+def detect(
+    work: WorkOption = Path("work"),
+    camera_detector: Annotated[str, typer.Option(help="background | yolo | import.")] = "background",
+    weights: Annotated[Path | None, typer.Option(help="Ultralytics YOLO weights for --camera-detector yolo.")] = None,
+    camera_detections: Annotated[Path | None, typer.Option(help="CSV/Parquet boxes: stamp_ns, x0, y0, x1, y1[, label, score].")] = None,
+    lidar_detections: Annotated[Path | None, typer.Option(help="CSV/Parquet 3D boxes: stamp_ns, cx, cy, cz, sx, sy, sz, yaw[, label, score].")] = None,
+    eps: Annotated[float | None, typer.Option(help="DBSCAN radius, m.")] = None,
+    min_points: Annotated[int | None, typer.Option(help="DBSCAN core neighbours.")] = None,
+    ground_margin: Annotated[float | None, typer.Option(help="Drop points this close to the ground plane, m.")] = None,
+    max_range: Annotated[float | None, typer.Option(help="Largest horizontal range kept, m.")] = None,
+    min_box: Annotated[int | None, typer.Option(help="Smallest camera box side, pixels.")] = None,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Detect objects per frame: camera boxes and LiDAR clusters (with crops and point samples)."""
+    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.pipeline import run_detect
+
+    config = build_config(
+        work,
+        camera=camera_options(camera_detector, weights, camera_detections, min_box),
+        lidar=lidar_options(lidar_detections, eps, min_points, ground_margin, max_range),
+    )
+    with progress_bars(not quiet) as progress:
+        result = run_detect(work, config, force, progress)
+    stage_line(result)
+    counts = result.manifest["counts"]
+    console.print(f"{counts['camera_detections']} camera boxes, {counts['lidar_detections']} LiDAR clusters in {counts['frames']} frames")
+    unmatched = counts["imported_rows_without_frame"]
+    if unmatched["camera"] or unmatched["lidar"]:
+        console.print(f"[yellow]imported rows with no frame: camera {unmatched['camera']}, lidar {unmatched['lidar']}[/yellow]")
+    if json_output:
+        emit_json(result.manifest)
+
+
+def camera_options(detector: str, weights: Path | None, detections: Path | None, min_box: int | None) -> dict[str, object]:
+    if detections is not None and detector == "background":
+        detector = "import"
+    return {"detector": detector, "weights": str(weights) if weights else None,
+            "detections_file": str(detections) if detections else None, "min_box_px": min_box}
+
+
+def lidar_options(detections: Path | None, eps: float | None, min_points: int | None, ground_margin: float | None,
+                  max_range: float | None) -> dict[str, object]:
+    return {"detector": "import" if detections is not None else None,
+            "detections_file": str(detections) if detections else None, "eps_m": eps, "min_points": min_points,
+            "ground_margin_m": ground_margin, "max_range_m": max_range}
+
+
+@app.command("evaluate")
+def evaluate(
+    work: WorkOption = Path("work"),
+    truth: Annotated[Path | None, typer.Option(help="Simulator object table (default: beside the extracted bag).")] = None,
+    json_output: JsonOption = False,
+) -> None:
+    """Score the work directory's detections (and matches, when present) against simulator truth."""
+    from calibrefine_cli.evaluation import evaluate_work
+
+    report = evaluate_work(work, truth)
+    from rich.table import Table
+
+    table = Table(title="Detection vs simulator truth")
+    for column in ("detector", "recall", "precision", "required", "detections"):
+        table.add_column(column)
+    detection = report["detection"]
+    table.add_row("camera", f"{detection['camera_recall']:.3f}", f"{detection['camera_precision']:.3f}",
+                  str(detection["camera_required"]), str(detection["camera_detections"]))
+    table.add_row("lidar", f"{detection['lidar_recall']:.3f}", f"{detection['lidar_precision']:.3f}",
+                  str(detection["lidar_required"]), str(detection["lidar_detections"]))
+    console.print(table)
+    if "matching" in report:
+        matching = report["matching"]
+        console.print(f"matching: top-1 {matching['top1']:.3f} over {matching['true_pairs']} true pairs, "
+                      f"precision {matching['precision']:.3f} of {matching['matches']} matches")
+    if json_output:
+        emit_json(report)
+
+
 def main() -> None:
     """Console-script entry: one line and exit 2 for CalibError, exit 1 for a failed gate."""
     try:  # Typer >= 0.16 vendors click as typer._click; older ones use click itself

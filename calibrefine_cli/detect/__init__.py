@@ -1,0 +1,1 @@
+"""Per-frame object detection in the camera (boxes) and the LiDAR (clusters)."""

@@ -1,0 +1,174 @@
+"""LiDAR detection: a range-image background over the sweeps, foreground points, DBSCAN clusters.
+
+The background of each (ring, azimuth) cell is a high percentile of its range over sweeps sampled
+across the bag; a point nearer than its cell's background by a margin is foreground. The ground
+plane z = a x + b y + c is fitted by RANSAC to background points, and foreground points close to it
+are dropped before clustering.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrefine_cli.config import LidarDetectConfig
+from calibrefine_cli.errors import InputError
+
+
+@dataclass(frozen=True)
+class Clusters:
+    centers: np.ndarray  # (N, 3) float64 mean x, y, z of the cluster's points, m (LiDAR frame)
+    footprints: np.ndarray  # (N, 2) float64 center of the minimum-area rectangle of x, y, m
+    extents: np.ndarray  # (N, 3) float64 sizes along the rectangle's axes and z, m
+    counts: np.ndarray  # (N,) int64 points
+    intensity: np.ndarray  # (N, 2) float64 mean, std of intensity
+    samples: np.ndarray  # (N, P, 4) float32 x, y, z relative to center [m], intensity / 100
+    labels: np.ndarray  # (N,) str ('' when unknown)
+    scores: np.ndarray  # (N,) float64
+
+    @staticmethod
+    def empty(sample_points: int) -> Clusters:
+        return Clusters(
+            np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2)),
+            np.zeros((0, sample_points, 4), np.float32), np.zeros(0, dtype="<U16"), np.zeros(0),
+        )
+
+
+def ring_and_azimuth(points: np.ndarray, bins: int, rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """Range-image cell of each point: ring (from the field, or elevation bins) and azimuth bin."""
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    column = ((azimuth + np.pi) / (2 * np.pi) * bins).astype(np.int64) % bins
+    ring = points[:, 4].astype(np.int64)
+    if ring.size and ring.min() < 0:
+        elevation = np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1]))
+        ring = np.clip(((elevation + 0.6) / 1.2 * rings).astype(np.int64), 0, rings - 1)
+    return np.clip(ring, 0, rings - 1), column
+
+
+def fit_ground(points: np.ndarray, rng: np.random.Generator, threshold: float = 0.08, iterations: int = 300) -> np.ndarray:
+    """RANSAC plane z = a x + b y + c (m) through the lowest, mostly ground points; returns (a, b, c)."""
+    if len(points) < 50:
+        raise InputError("too few background points to fit the ground plane; is the cloud empty or all foreground?")
+    candidates = points[rng.choice(len(points), min(len(points), 20000), replace=False), :3]
+    best_inliers = np.zeros(len(candidates), bool)
+    design = np.column_stack([candidates[:, 0], candidates[:, 1], np.ones(len(candidates))])
+    for _ in range(iterations):
+        sample = candidates[rng.choice(len(candidates), 3, replace=False)]
+        matrix = np.column_stack([sample[:, 0], sample[:, 1], np.ones(3)])
+        if abs(np.linalg.det(matrix)) < 1e-6:
+            continue
+        plane = np.linalg.solve(matrix, sample[:, 2])
+        if np.hypot(plane[0], plane[1]) > 0.35:  # steeper than ~19 degrees is not the ground
+            continue
+        inliers = np.abs(design @ plane - candidates[:, 2]) < threshold
+        if inliers.sum() > best_inliers.sum():
+            best_inliers = inliers
+    if best_inliers.sum() < 30:
+        raise InputError("no ground plane found in the LiDAR background; check the cloud topic")
+    plane, *_ = np.linalg.lstsq(design[best_inliers], candidates[best_inliers, 2], rcond=None)
+    return np.asarray(plane, float)
+
+
+class RangeBackground:
+    """Per-cell background range from sampled sweeps, plus the ground plane."""
+
+    def __init__(self, sweeps: list[np.ndarray], config: LidarDetectConfig, seed: int = 0) -> None:
+        self.config = config
+        nonempty = [sweep for sweep in sweeps if len(sweep)]
+        if not nonempty:
+            raise InputError("every sampled LiDAR sweep is empty; check the cloud topic")
+        rings_present = [int(sweep[:, 4].max()) + 1 for sweep in nonempty if sweep[:, 4].max() >= 0]
+        self.rings = max(rings_present) if rings_present else 64
+        stack = np.full((len(nonempty), self.rings, config.azimuth_bins), np.nan, np.float32)
+        for index, sweep in enumerate(nonempty):
+            ring, column = ring_and_azimuth(sweep, config.azimuth_bins, self.rings)
+            stack[index, ring, column] = np.linalg.norm(sweep[:, :3], axis=1)
+        with np.errstate(all="ignore"):
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                background = np.nanpercentile(stack, 90, axis=0)
+        background = np.where(np.isfinite(background), background, np.inf).astype(np.float32)
+        # the nearest background over +-1 azimuth bins absorbs azimuth jitter at bin edges
+        self.background = np.minimum(background, np.minimum(np.roll(background, 1, axis=1), np.roll(background, -1, axis=1)))
+        sample = nonempty[len(nonempty) // 2]
+        static = sample[~self._foreground_mask(sample)]
+        self.ground = fit_ground(static, np.random.default_rng(seed))
+
+    def _foreground_mask(self, sweep: np.ndarray) -> np.ndarray:
+        ring, column = ring_and_azimuth(sweep, self.config.azimuth_bins, self.rings)
+        distance = np.linalg.norm(sweep[:, :3], axis=1)
+        return distance < self.background[ring, column] - self.config.foreground_margin_m
+
+    def height_above_ground(self, points: np.ndarray) -> np.ndarray:
+        a, b, c = self.ground
+        return (points[:, 2] - (a * points[:, 0] + b * points[:, 1] + c)) / np.sqrt(1 + a * a + b * b)
+
+    def foreground(self, sweep: np.ndarray) -> np.ndarray:
+        """(M, 5) foreground points of a sweep (range-limited, ground removed)."""
+        if len(sweep) == 0:
+            return sweep
+        distance = np.hypot(sweep[:, 0], sweep[:, 1])
+        keep = self._foreground_mask(sweep)
+        keep &= (distance >= self.config.min_range_m) & (distance <= self.config.max_range_m)
+        keep &= self.height_above_ground(sweep) > self.config.ground_margin_m
+        return sweep[keep]
+
+    def detect(self, sweep: np.ndarray, rng: np.random.Generator) -> Clusters:
+        return cluster_points(self.foreground(sweep), self.config, rng)
+
+
+def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random.Generator) -> Clusters:
+    """DBSCAN (scikit-learn) over foreground points, then per-cluster summaries."""
+    from sklearn.cluster import DBSCAN
+
+    if len(points) < config.min_cluster_points:
+        return Clusters.empty(config.sample_points)
+    # z is compressed so that the vertical gap between rings at long range does not split an object
+    scaled = points[:, :3] * np.array([1.0, 1.0, config.z_scale])
+    labels = DBSCAN(eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree").fit_predict(scaled)
+    groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
+    return summarize_clusters(points, groups, config, rng)
+
+
+def summarize_clusters(
+    points: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig, rng: np.random.Generator,
+    labels: list[str] | None = None, scores: list[float] | None = None,
+) -> Clusters:
+    import cv2
+
+    kept = []
+    for index, members in enumerate(groups):
+        if len(members) < config.min_cluster_points:
+            continue
+        cluster = points[members]
+        (fx, fy), (w, h), _ = cv2.minAreaRect(cluster[:, :2].astype(np.float32))
+        height = float(cluster[:, 2].max() - cluster[:, 2].min())
+        if max(w, h) > config.max_cluster_extent_m:
+            continue
+        center = cluster[:, :3].mean(axis=0)
+        choice = rng.choice(len(cluster), config.sample_points, replace=len(cluster) < config.sample_points)
+        sample = np.column_stack([cluster[choice, :3] - center, cluster[choice, 3] / 100.0]).astype(np.float32)
+        kept.append((center, (fx, fy), (max(w, h), min(w, h), height), len(cluster),
+                     (cluster[:, 3].mean(), cluster[:, 3].std()), sample,
+                     labels[index] if labels else "", scores[index] if scores else 1.0))
+    if not kept:
+        return Clusters.empty(config.sample_points)
+    return Clusters(
+        np.array([k[0] for k in kept], float), np.array([k[1] for k in kept], float),
+        np.array([k[2] for k in kept], float), np.array([k[3] for k in kept], np.int64),
+        np.array([k[4] for k in kept], float), np.stack([k[5] for k in kept]),
+        np.array([k[6] for k in kept], dtype="<U16"), np.array([k[7] for k in kept], float),
+    )
+
+
+def points_in_box(points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float) -> np.ndarray:
+    """Indices of points inside an oriented 3D box (center (3,), size (3,), yaw rad about z)."""
+    relative = points[:, :3] - center
+    c, s = np.cos(yaw), np.sin(yaw)
+    local_x = c * relative[:, 0] + s * relative[:, 1]
+    local_y = -s * relative[:, 0] + c * relative[:, 1]
+    inside = (np.abs(local_x) <= size[0] / 2) & (np.abs(local_y) <= size[1] / 2) & (np.abs(relative[:, 2]) <= size[2] / 2)
+    return np.flatnonzero(inside)

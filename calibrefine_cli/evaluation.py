@@ -1,0 +1,98 @@
+"""Truth-referenced evaluation of a work directory against the simulator's truth files."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.errors import InputError
+from calibrefine_cli.io.artifacts import read_json, read_table
+
+
+def locate_truth(work: Path, objects: Path | None = None) -> tuple[Path, Path]:
+    """(truth.json, objects.parquet) for the work directory's bag, or a clear error."""
+    from calibrefine_cli.pipeline import bag_path_of
+    from calibrefine_cli.sim.simulate import find_truth
+
+    if objects is not None:
+        truth = objects.with_name(objects.name.replace(".objects.parquet", ".truth.json"))
+        if not objects.exists() or not truth.exists():
+            raise InputError(f"{objects}: truth files not found (need <stem>.objects.parquet and <stem>.truth.json)")
+        return truth, objects
+    bag = bag_path_of(work)
+    found = find_truth(bag) if bag is not None else None
+    if found is None:
+        raise InputError(f"{work}: no simulator truth beside the extracted bag; pass --truth <stem>.objects.parquet")
+    return found
+
+
+def truth_frames(work: Path, objects_path: Path) -> list[Any]:
+    from calibrefine_cli.detect.evaluate import truth_by_frame
+
+    frames = read_table(work / "extract" / "frames.parquet")
+    return truth_by_frame(read_table(objects_path), frames["cloud_stamp_ns"])
+
+
+def detection_truth_ids(work: Path, objects_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """True object id of each camera and LiDAR detection row (-1: none)."""
+    from calibrefine_cli.detect.evaluate import associate_camera, associate_lidar
+
+    truth = truth_frames(work, objects_path)
+    camera = read_table(work / "detect" / "camera.parquet")
+    lidar = read_table(work / "detect" / "lidar.parquet")
+    camera_ids = np.full(len(camera["frame"]), -1, np.int64)
+    lidar_ids = np.full(len(lidar["frame"]), -1, np.int64)
+    for frame, frame_truth in enumerate(truth):
+        rows = np.flatnonzero(camera["frame"] == frame)
+        if len(rows):
+            boxes = np.column_stack([camera[k][rows] for k in ("u0", "v0", "u1", "v1")])
+            camera_ids[rows] = associate_camera(boxes, frame_truth)
+        rows = np.flatnonzero(lidar["frame"] == frame)
+        if len(rows):
+            centers = np.column_stack([lidar[k][rows] for k in ("x", "y", "z")])
+            lidar_ids[rows] = associate_lidar(centers, frame_truth)
+    return camera_ids, lidar_ids
+
+
+def evaluate_work(work: Path, objects: Path | None = None) -> dict[str, Any]:
+    from calibrefine_cli.detect.evaluate import score_detections
+
+    truth_path, objects_path = locate_truth(work, objects)
+    truth = truth_frames(work, objects_path)
+    camera = read_table(work / "detect" / "camera.parquet")
+    lidar = read_table(work / "detect" / "lidar.parquet")
+    report: dict[str, Any] = {"truth": str(truth_path), "detection": asdict(score_detections(camera, lidar, truth))}
+    pairs_path = work / "match" / "pairs.parquet"
+    if pairs_path.exists():
+        report["matching"] = score_matches(work, objects_path)
+    calibration = work / "refine" / "calibration.json"
+    if calibration.exists():
+        report["calibration"] = read_json(calibration).get("truth", {})
+    return report
+
+
+def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
+    """Top-1 (true pairs recovered) and precision of the match stage's pairs."""
+    camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
+    camera = read_table(work / "detect" / "camera.parquet")
+    lidar = read_table(work / "detect" / "lidar.parquet")
+    pairs = read_table(work / "match" / "pairs.parquet")
+    true_pairs = set()
+    for frame in np.unique(camera["frame"]) if len(camera["frame"]) else []:
+        cam_rows = np.flatnonzero(camera["frame"] == frame)
+        lid_rows = np.flatnonzero(lidar["frame"] == frame)
+        lidar_of_id = {int(lidar_ids[r]): int(r) for r in lid_rows if lidar_ids[r] >= 0}
+        for r in cam_rows:
+            if camera_ids[r] >= 0 and int(camera_ids[r]) in lidar_of_id:
+                true_pairs.add((int(r), lidar_of_id[int(camera_ids[r])]))
+    predicted = {(int(c), int(lidar_row)) for c, lidar_row in zip(pairs["camera_row"], pairs["lidar_row"], strict=True)}
+    correct = len(predicted & true_pairs)
+    return {
+        "true_pairs": len(true_pairs),
+        "matches": len(predicted),
+        "top1": correct / len(true_pairs) if true_pairs else float("nan"),
+        "precision": correct / len(predicted) if predicted else float("nan"),
+    }

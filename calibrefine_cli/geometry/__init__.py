@@ -1,0 +1,1 @@
+"""Planar geometry: homographies LiDAR ground (x, y) -> pixels (u, v), sampling and matching."""

@@ -1,0 +1,153 @@
+"""Homography estimation and the paper's error metrics.
+
+H (3, 3) maps LiDAR ground-plane points (x, y, 1) [m] to pixels (u, v, 1). Fitting is a normalized
+DLT (Hartley) for minimal and batch fits, OpenCV RANSAC for outlier rejection (cv2.RANSAC: the USAC
+variants fail on mirrored homographies, det(H) < 0, which this mapping usually is) with OpenCV's
+Levenberg-Marquardt refinement of the reprojection error on the inliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrefine_cli.errors import DegenerateError
+
+
+def project(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of LiDAR ground points (N, 2) [m]; rows mapped to infinity become NaN."""
+    homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    w = homogeneous[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = homogeneous[:, :2] / w
+    out[np.abs(w[:, 0]) < 1e-12] = np.nan
+    return out
+
+
+def projective_depth(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N,) third homogeneous coordinate h31 x + h32 y + h33 (its sign says which side of the horizon)."""
+    return xy @ H[2, :2] + H[2, 2]
+
+
+def normalized(H: np.ndarray) -> np.ndarray:
+    """H scaled so that ||H||_F = 1 and H[2, 2] >= 0 (a canonical representative)."""
+    scaled = H / np.linalg.norm(H)
+    return scaled if scaled[2, 2] >= 0 else -scaled
+
+
+def _hartley(points: np.ndarray) -> np.ndarray:
+    center = points.mean(axis=0)
+    spread = np.sqrt(((points - center) ** 2).sum(axis=1)).mean()
+    scale = np.sqrt(2) / max(spread, 1e-12)
+    return np.array([[scale, 0, -scale * center[0]], [0, scale, -scale * center[1]], [0, 0, 1]])
+
+
+def dlt(xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Normalized DLT homography from >= 4 pairs: LiDAR (N, 2) [m] -> pixels (N, 2)."""
+    if len(xy) < 4:
+        raise DegenerateError(f"a homography needs at least 4 pairs, got {len(xy)}")
+    source_t, target_t = _hartley(xy), _hartley(uv)
+    source = np.column_stack([xy, np.ones(len(xy))]) @ source_t.T
+    target = np.column_stack([uv, np.ones(len(uv))]) @ target_t.T
+    rows = np.zeros((2 * len(xy), 9))
+    rows[0::2, 0:3] = source
+    rows[0::2, 6:9] = -target[:, 0:1] * source
+    rows[1::2, 3:6] = source
+    rows[1::2, 6:9] = -target[:, 1:2] * source
+    _, _, vt = np.linalg.svd(rows)
+    H = np.linalg.inv(target_t) @ vt[-1].reshape(3, 3) @ source_t
+    return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
+
+
+def reprojection_errors(H: np.ndarray, xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N,) Euclidean distance between H-projected LiDAR points and their pixels; inf if unmappable."""
+    distance = np.linalg.norm(project(H, xy) - uv, axis=1)
+    return np.where(np.isfinite(distance), distance, np.inf)
+
+
+def aed(errors: np.ndarray) -> float:
+    """Average Euclidean distance (paper Eq. AED), pixels."""
+    return float(np.mean(errors)) if len(errors) else float("nan")
+
+
+def rmse(errors: np.ndarray) -> float:
+    """Root mean square Euclidean distance (paper Eq. RMSE), pixels."""
+    return float(np.sqrt(np.mean(errors**2))) if len(errors) else float("nan")
+
+
+def check_spread(xy: np.ndarray, uv: np.ndarray, min_spread_m: float = 1.0, min_spread_px: float = 20.0) -> None:
+    """Raise DegenerateError for fewer than 4 pairs, collinear or clustered points."""
+    if len(xy) < 4:
+        raise DegenerateError(f"only {len(xy)} point pairs; a homography needs at least 4 (record more frames with objects)")
+    for points, unit, minimum in ((xy, "m", min_spread_m), (uv, "px", min_spread_px)):
+        centered = points - points.mean(axis=0)
+        singular = np.linalg.svd(centered, compute_uv=False) / np.sqrt(len(points))
+        if singular[0] < minimum:
+            raise DegenerateError(
+                f"the {len(points)} pairs are clustered (spread {singular[0]:.2f} {unit}); they need to cover the view"
+            )
+        if singular[1] < max(1e-3 * singular[0], minimum * 0.05):
+            raise DegenerateError(
+                f"the {len(points)} pairs are collinear (spread across the line {singular[1]:.3f} {unit}); "
+                "objects moving along one lane cannot fix a homography"
+            )
+
+
+def check_mapping(H: np.ndarray, xy: np.ndarray) -> None:
+    """Raise DegenerateError when H sends part of the LiDAR area in view to (or beyond) infinity."""
+    if not np.all(np.isfinite(H)):
+        raise DegenerateError("the homography has non-finite entries")
+    depth = projective_depth(H, xy)
+    if np.any(depth <= 0) and np.any(depth >= 0):
+        raise DegenerateError("the homography maps part of the matched LiDAR area to infinity (horizon through the data)")
+    scale = np.abs(depth)
+    if scale.min() < 1e-6 * scale.max():
+        raise DegenerateError("the homography is near-singular over the matched LiDAR area")
+
+
+@dataclass(frozen=True)
+class HomographyFit:
+    H: np.ndarray  # (3, 3) LiDAR ground (x, y, 1) -> pixels (u, v, 1), H[2, 2] = 1
+    inliers: np.ndarray  # (N,) bool
+    errors: np.ndarray  # (N,) pixels, for every input pair
+
+    @property
+    def aed_px(self) -> float:
+        return aed(self.errors[self.inliers])
+
+    @property
+    def rmse_px(self) -> float:
+        return rmse(self.errors[self.inliers])
+
+
+def fit_homography(
+    xy: np.ndarray, uv: np.ndarray, threshold_px: float = 25.0, iterations: int = 5000, robust: bool = True, seed: int = 0
+) -> HomographyFit:
+    """Robust homography from pairs LiDAR (N, 2) [m] -> pixels (N, 2), with degeneracy checks.
+
+    Raises:
+        DegenerateError: too few pairs, collinear or clustered points, or a mapping through infinity.
+    """
+    import cv2
+
+    xy = np.asarray(xy, np.float64)
+    uv = np.asarray(uv, np.float64)
+    check_spread(xy, uv)
+    if robust:
+        cv2.setRNGSeed(seed)
+        H, mask = cv2.findHomography(xy, uv, cv2.RANSAC, threshold_px, maxIters=iterations, confidence=0.999)
+        if H is None:
+            raise DegenerateError(f"RANSAC found no homography consistent with {len(xy)} pairs")
+        inliers = mask.ravel().astype(bool)
+    else:
+        H, _ = cv2.findHomography(xy, uv, 0)
+        if H is None:
+            raise DegenerateError(f"no homography fits the {len(xy)} pairs")
+        inliers = np.ones(len(xy), bool)
+    if inliers.sum() < 4:
+        raise DegenerateError(f"only {int(inliers.sum())} of {len(xy)} pairs agree on a homography")
+    check_spread(xy[inliers], uv[inliers])
+    H = H / H[2, 2]
+    check_mapping(H, xy[inliers])
+    return HomographyFit(H, inliers, reprojection_errors(H, xy, uv))

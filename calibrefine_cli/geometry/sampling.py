@@ -1,0 +1,60 @@
+"""The paper's block-based sampling and greedy bipartite matching."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def block_sample(pixels: np.ndarray, image_size: tuple[int, int], block_px: int, stride: int = 1) -> np.ndarray:
+    """Indices of pairs kept by block-based sampling.
+
+    The image (width, height) is cut into block_px x block_px blocks; per block the pair whose camera
+    point (N, 2) is nearest the block center is kept; then only blocks at intervals of `stride` skipped
+    blocks in both directions are retained (stride 0 keeps every block, 1 skips one between kept blocks).
+    """
+    if len(pixels) == 0:
+        return np.zeros(0, np.int64)
+    width, height = image_size
+    columns = max(1, int(np.ceil(width / block_px)))
+    block_x = np.clip((pixels[:, 0] // block_px).astype(np.int64), 0, columns - 1)
+    block_y = np.clip((pixels[:, 1] // block_px).astype(np.int64), 0, int(np.ceil(height / block_px)) - 1)
+    centers = np.column_stack([(block_x + 0.5) * block_px, (block_y + 0.5) * block_px])
+    distance = np.linalg.norm(pixels - centers, axis=1)
+    block = block_y * columns + block_x
+    order = np.lexsort((distance, block))
+    first = np.ones(len(order), bool)
+    first[1:] = block[order][1:] != block[order][:-1]
+    kept = order[first]
+    step = stride + 1
+    on_grid = (block_x[kept] % step == 0) & (block_y[kept] % step == 0)
+    return np.sort(kept[on_grid])
+
+
+def greedy_match(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
+    """Greedy bipartite matching: lowest-cost pairs first, each row/column once, cost <= gate.
+
+    Unlike the Hungarian algorithm it never forces unmatchable objects into pairs.
+    """
+    if cost.size == 0:
+        return []
+    flat = np.flatnonzero(cost.ravel() <= gate)
+    order = flat[np.argsort(cost.ravel()[flat], kind="stable")]
+    used_rows = np.zeros(cost.shape[0], bool)
+    used_cols = np.zeros(cost.shape[1], bool)
+    pairs = []
+    for index in order:
+        row, col = divmod(int(index), cost.shape[1])
+        if used_rows[row] or used_cols[col]:
+            continue
+        used_rows[row] = used_cols[col] = True
+        pairs.append((row, col))
+    return pairs
+
+
+def match_points(projected: np.ndarray, camera: np.ndarray, gate_px: float) -> list[tuple[int, int]]:
+    """Greedy matches (lidar index, camera index) of projected LiDAR points to camera points by distance."""
+    if len(projected) == 0 or len(camera) == 0:
+        return []
+    cost = np.linalg.norm(projected[:, None, :] - camera[None, :, :], axis=2)
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    return greedy_match(cost, gate_px)

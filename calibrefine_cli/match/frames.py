@@ -1,0 +1,47 @@
+"""Per-frame views of the detection tables."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calibrefine_cli.io.artifacts import read_table
+
+
+@dataclass
+class DetectionSet:
+    """Detections of all frames with row indices into the detect tables."""
+
+    frames: int
+    camera_rows: list[np.ndarray]  # per frame: rows of camera.parquet
+    lidar_rows: list[np.ndarray]  # per frame: rows of lidar.parquet
+    camera_uv: np.ndarray  # (Nc, 2) box centers, px
+    camera_boxes: np.ndarray  # (Nc, 4)
+    lidar_xy: np.ndarray  # (Nl, 2) cluster centers x, y, m
+    lidar_xyz: np.ndarray  # (Nl, 3)
+    image_size: tuple[int, int]
+
+
+def load_detections(work: Path) -> DetectionSet:
+    camera = read_table(work / "detect" / "camera.parquet")
+    lidar = read_table(work / "detect" / "lidar.parquet")
+    frames = read_table(work / "extract" / "frames.parquet")
+    count = len(frames["frame"])
+    camera_frame = camera["frame"] if len(camera.get("frame", [])) else np.zeros(0, np.int64)
+    lidar_frame = lidar["frame"] if len(lidar.get("frame", [])) else np.zeros(0, np.int64)
+    camera_order = np.argsort(camera_frame, kind="stable")
+    lidar_order = np.argsort(lidar_frame, kind="stable")
+    camera_split = np.searchsorted(camera_frame[camera_order], np.arange(count + 1))
+    lidar_split = np.searchsorted(lidar_frame[lidar_order], np.arange(count + 1))
+    return DetectionSet(
+        frames=count,
+        camera_rows=[camera_order[camera_split[i] : camera_split[i + 1]] for i in range(count)],
+        lidar_rows=[lidar_order[lidar_split[i] : lidar_split[i + 1]] for i in range(count)],
+        camera_uv=np.column_stack([camera["u"], camera["v"]]).astype(float) if len(camera_frame) else np.zeros((0, 2)),
+        camera_boxes=np.column_stack([camera[k] for k in ("u0", "v0", "u1", "v1")]).astype(float) if len(camera_frame) else np.zeros((0, 4)),
+        lidar_xy=np.column_stack([lidar["x"], lidar["y"]]).astype(float) if len(lidar_frame) else np.zeros((0, 2)),
+        lidar_xyz=np.column_stack([lidar["x"], lidar["y"], lidar["z"]]).astype(float) if len(lidar_frame) else np.zeros((0, 3)),
+        image_size=(int(frames["image_width"][0]), int(frames["image_height"][0])),
+    )

@@ -1,0 +1,166 @@
+"""The Common Feature Discriminator (paper Fig. 2a), in plain torch.
+
+Image branch: a ResNet-style residual encoder over each crop -> 128-d embedding + class logits.
+LiDAR branch: a PointNet++-style encoder (two set-abstraction levels: farthest point sampling, ball
+query, shared MLP, max pool; then a global level) -> 128-d embedding + class logits.
+Pair head: [position features; z_L; z_C; softmax(c_L); softmax(c_C)] -> FFN -> sigmoid (same/differ).
+Position features are the paper's relative position delta_p = (u - x, v - y) computed on normalized
+centers (u / W, v / H, x / R, y / R, R = range scale), plus those normalized centers themselves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+NUM_CLASSES = 5
+POSITION_FEATURES = 6 + 4 * 2 * 3
+
+
+@dataclass(frozen=True)
+class CFDConfig:
+    crop_px: int = 48
+    sample_points: int = 128
+    embedding: int = 128
+    width: int = 32
+    range_scale_m: float = 60.0
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, inputs: int, outputs: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(inputs, outputs, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(outputs)
+        self.conv2 = nn.Conv2d(outputs, outputs, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(outputs)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or inputs != outputs:
+            self.shortcut = nn.Sequential(nn.Conv2d(inputs, outputs, 1, stride, bias=False), nn.BatchNorm2d(outputs))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = torch.relu(self.bn1(self.conv1(x)))
+        return torch.relu(self.bn2(self.conv2(out)) + self.shortcut(x))
+
+
+class ImageEncoder(nn.Module):
+    """(B, 3, S, S) float crops in [0, 1] -> (B, E) embedding, (B, C) class logits."""
+
+    def __init__(self, config: CFDConfig) -> None:
+        super().__init__()
+        w = config.width
+        self.stem = nn.Sequential(nn.Conv2d(3, w, 3, 2, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU())
+        self.blocks = nn.Sequential(ResidualBlock(w, w, 1), ResidualBlock(w, 2 * w, 2), ResidualBlock(2 * w, 4 * w, 2))
+        self.embed = nn.Linear(4 * w, config.embedding)
+        self.classify = nn.Linear(4 * w, NUM_CLASSES)
+
+    def forward(self, crops: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.blocks(self.stem(crops)).mean(dim=(2, 3))
+        return self.embed(features), self.classify(features)
+
+
+def farthest_point_sample(xyz: torch.Tensor, count: int) -> torch.Tensor:
+    """(B, N, 3) -> (B, count) indices of farthest point sampling (deterministic start at index 0)."""
+    batch, points, _ = xyz.shape
+    chosen = torch.zeros(batch, count, dtype=torch.long, device=xyz.device)
+    distance = torch.full((batch, points), float("inf"), device=xyz.device)
+    farthest = torch.zeros(batch, dtype=torch.long, device=xyz.device)
+    rows = torch.arange(batch, device=xyz.device)
+    for step in range(count):
+        chosen[:, step] = farthest
+        center = xyz[rows, farthest].unsqueeze(1)
+        distance = torch.minimum(distance, ((xyz - center) ** 2).sum(-1))
+        farthest = distance.argmax(-1)
+    return chosen
+
+
+def ball_query(xyz: torch.Tensor, centers: torch.Tensor, radius: float, neighbours: int) -> torch.Tensor:
+    """(B, N, 3), (B, M, 3) -> (B, M, K) indices of up to K points within `radius` (padded with the nearest)."""
+    distance = torch.cdist(centers, xyz)
+    order = distance.argsort(dim=-1)[:, :, :neighbours]
+    nearest = order[:, :, :1].expand_as(order)
+    within = torch.gather(distance, 2, order) <= radius
+    return torch.where(within, order, nearest)
+
+
+def gather(points: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """points (B, N, C), index (B, M, ...) -> (B, M, ..., C)."""
+    batch = points.shape[0]
+    flat = index.reshape(batch, -1)
+    out = torch.gather(points, 1, flat.unsqueeze(-1).expand(-1, -1, points.shape[-1]))
+    return out.reshape(*index.shape, points.shape[-1])
+
+
+class SetAbstraction(nn.Module):
+    def __init__(self, centers: int, radius: float, neighbours: int, inputs: int, outputs: int) -> None:
+        super().__init__()
+        self.centers, self.radius, self.neighbours = centers, radius, neighbours
+        self.mlp = nn.Sequential(nn.Linear(inputs + 3, outputs), nn.ReLU(), nn.Linear(outputs, outputs), nn.ReLU())
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        center_index = farthest_point_sample(xyz, self.centers)
+        center_xyz = gather(xyz, center_index)
+        group = ball_query(xyz, center_xyz, self.radius, self.neighbours)
+        local = gather(xyz, group) - center_xyz.unsqueeze(2)
+        grouped = torch.cat([local / self.radius, gather(features, group)], dim=-1)
+        return center_xyz, self.mlp(grouped).max(dim=2).values
+
+
+class PointEncoder(nn.Module):
+    """(B, P, 4) x, y, z [m] relative to the cluster center, intensity/100 -> (B, E), (B, C)."""
+
+    def __init__(self, config: CFDConfig) -> None:
+        super().__init__()
+        self.level1 = SetAbstraction(32, 0.8, 16, 1, 64)
+        self.level2 = SetAbstraction(8, 2.5, 8, 64, 128)
+        self.global_mlp = nn.Sequential(nn.Linear(128 + 3, 128), nn.ReLU())
+        self.embed = nn.Linear(128, config.embedding)
+        self.classify = nn.Linear(128, NUM_CLASSES)
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        xyz, features = points[..., :3], points[..., 3:4]
+        xyz, features = self.level1(xyz, features)
+        xyz, features = self.level2(xyz, features)
+        pooled = self.global_mlp(torch.cat([xyz / 5.0, features], dim=-1)).max(dim=1).values
+        return self.embed(pooled), self.classify(pooled)
+
+
+class CommonFeatureDiscriminator(nn.Module):
+    def __init__(self, config: CFDConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.image = ImageEncoder(config)
+        self.points = PointEncoder(config)
+        inputs = POSITION_FEATURES + 2 * config.embedding + 2 * NUM_CLASSES
+        self.head = nn.Sequential(nn.Linear(inputs, 128), nn.ReLU(), nn.Linear(128, 64), nn.ReLU(), nn.Linear(64, 1))
+
+    def encode_images(self, crops: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.image(crops)
+
+    def encode_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.points(points)
+
+    def pair_logits(
+        self, position: torch.Tensor, z_lidar: torch.Tensor, z_camera: torch.Tensor, c_lidar: torch.Tensor, c_camera: torch.Tensor
+    ) -> torch.Tensor:
+        """(P,) same/differ logits for P pairs given their features."""
+        features = torch.cat(
+            [position, nn.functional.normalize(z_lidar, dim=-1), nn.functional.normalize(z_camera, dim=-1),
+             c_lidar.softmax(-1), c_camera.softmax(-1)], dim=-1,
+        )
+        return self.head(features).squeeze(-1)
+
+
+def position_features(uv: torch.Tensor, xy: torch.Tensor, image_size: tuple[int, int], range_scale: float) -> torch.Tensor:
+    """(P, 30): normalized camera center, LiDAR center, their difference delta_p, and Fourier features
+    (sin, cos at 3 frequencies) of both centers, which let a small FFN learn the site's mapping."""
+    camera = torch.stack([uv[:, 0] / image_size[0], uv[:, 1] / image_size[1]], dim=-1) * 2 - 1
+    lidar = xy / range_scale
+    centers = torch.cat([camera, lidar], dim=-1)
+    waves = [torch.sin(centers * (np.pi * 2**k)) for k in range(3)] + [torch.cos(centers * (np.pi * 2**k)) for k in range(3)]
+    return torch.cat([camera, lidar, camera - lidar, *waves], dim=-1)

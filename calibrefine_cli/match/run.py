@@ -1,0 +1,135 @@
+"""The `match` stage: score all camera x LiDAR pairs of each frame and keep one-to-one matches.
+
+Sources of supervision, in order: a given checkpoint (`model`), a label table (`labels`), or none:
+the label-free bootstrap finds the site's homography, its consistent pairs become pseudo-labels,
+the CFD is trained on them and then matches every frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.config import MatchConfig
+from calibrefine_cli.errors import InputError
+from calibrefine_cli.geometry.homography import project, projective_depth
+from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
+from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.frames import DetectionSet, load_detections
+from calibrefine_cli.match.train import TrainingData, TrainSettings, load_model, score_frames, select_matches, train_cfd
+
+Progress = Callable[[int, int], None]
+
+
+def settings_of(config: MatchConfig) -> TrainSettings:
+    return TrainSettings(
+        epochs=config.epochs, batch_frames=config.batch_frames, learning_rate=config.learning_rate,
+        weight_decay=config.weight_decay, warmup_ratio=config.warmup_ratio, ema_decay=config.ema_decay,
+        seed=config.seed, device=config.device, time_budget_s=config.time_budget_s,
+    )
+
+
+def training_data(work: Path, det: DetectionSet | None = None) -> TrainingData:
+    det = det or load_detections(work)
+    crops = read_npz(work / "detect" / "crops.npz")["crops"]
+    points = read_npz(work / "detect" / "points.npz")["points"]
+    return TrainingData(det, crops, points, set(), np.full(len(crops), -1, np.int64), np.full(len(points), -1, np.int64))
+
+
+def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -> list[np.ndarray]:
+    """Per frame, the LiDAR rows that H projects in front of the camera and near the image."""
+    width, height = det.image_size
+    out = []
+    for rows in det.lidar_rows:
+        xy = det.lidar_xy[rows]
+        uv = project(H, xy) if len(rows) else np.zeros((0, 2))
+        inside = (projective_depth(H, xy) > 0) & (uv[:, 0] > -margin * width) & (uv[:, 0] < (1 + margin) * width)
+        inside &= (uv[:, 1] > -margin * height) & (uv[:, 1] < (1 + margin) * height)
+        out.append(rows[inside])
+    return out
+
+
+def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
+    """Label table (CSV/Parquet): frame, camera_det, lidar_det (detection indices within the frame)."""
+    from calibrefine_cli.detect.imports import read_detection_table
+
+    table = read_detection_table(path, ("frame", "camera_det", "lidar_det"))
+    positives = set()
+    for frame, camera_det, lidar_det in zip(table["frame"], table["camera_det"], table["lidar_det"], strict=True):
+        frame, camera_det, lidar_det = int(frame), int(camera_det), int(lidar_det)
+        if not (0 <= frame < det.frames and 0 <= camera_det < len(det.camera_rows[frame]) and 0 <= lidar_det < len(det.lidar_rows[frame])):
+            raise InputError(f"{path}: label (frame {frame}, camera_det {camera_det}, lidar_det {lidar_det}) names no detection")
+        positives.add((int(det.camera_rows[frame][camera_det]), int(det.lidar_rows[frame][lidar_det])))
+    if not positives:
+        raise InputError(f"{path}: the label table is empty")
+    return positives
+
+
+def truth_labels(work: Path, data: TrainingData, objects: Path | None = None) -> None:
+    """Fill positives and class labels from the simulator truth beside the bag."""
+    from calibrefine_cli.evaluation import detection_truth_ids, locate_truth
+
+    _, objects_path = locate_truth(work, objects)
+    camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
+    table = read_table(objects_path)
+    class_of = {int(i): int(c) for i, c in zip(table["object_id"], table["class_index"], strict=True)}
+    det = data.detections
+    for frame in range(det.frames):
+        lidar_of = {int(lidar_ids[r]): int(r) for r in det.lidar_rows[frame] if lidar_ids[r] >= 0}
+        for r in det.camera_rows[frame]:
+            if camera_ids[r] >= 0 and int(camera_ids[r]) in lidar_of:
+                data.positives.add((int(r), lidar_of[int(camera_ids[r])]))
+    data.camera_class[:] = [class_of.get(int(i), -1) if i >= 0 else -1 for i in camera_ids]
+    data.lidar_class[:] = [class_of.get(int(i), -1) if i >= 0 else -1 for i in lidar_ids]
+
+
+def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progress | None = None) -> dict[str, Any]:
+    import torch
+
+    det = load_detections(work)
+    if sum(len(r) for r in det.camera_rows) == 0 or sum(len(r) for r in det.lidar_rows) == 0:
+        raise InputError(f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)")
+    data = training_data(work, det)
+    counts: dict[str, Any] = {}
+    if config.model is not None:
+        model, _ = load_model(Path(config.model), config.device)
+        counts["source"] = f"model {config.model}"
+    else:
+        if config.labels is not None:
+            data.positives = read_labels(Path(config.labels), det)
+            counts["source"] = f"labels {config.labels}"
+        else:
+            result = bootstrap(det, gate_px=config.bootstrap_gate_px, hypotheses=config.bootstrap_hypotheses, seed=config.seed)
+            data.positives = {(c, lidar_row) for _, c, lidar_row in result.pairs}
+            data.lidar_candidates = in_view_candidates(det, result.H)
+            write_json(out_dir / "bootstrap.json", {
+                "H_pixel_from_lidar_ground": result.H, "support": result.support, "hypotheses": result.hypotheses,
+                "candidate_track_pairs": result.candidate_track_pairs, "pseudo_positive_pairs": len(result.pairs),
+            })
+            counts["source"] = "label-free bootstrap"
+            counts["pseudo_positive_pairs"] = len(result.pairs)
+        model, training = train_cfd(data, settings_of(config), out_dir / "model.pt", progress)
+        counts["training"] = {"validation": training["validation"], "seconds": training["seconds"],
+                              "epochs": len(training["history"])}
+    scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
+    rows: dict[str, list[Any]] = {k: [] for k in ("frame", "camera_row", "lidar_row", "camera_det", "lidar_det", "u", "v", "x", "y", "score")}
+    for frame, (probabilities, rows_c, rows_l) in scores.items():
+        for i, j in select_matches(probabilities, config.threshold):
+            c, lidar_row = int(rows_c[i]), int(rows_l[j])
+            rows["frame"].append(frame)
+            rows["camera_row"].append(c)
+            rows["lidar_row"].append(lidar_row)
+            rows["camera_det"].append(int(np.flatnonzero(det.camera_rows[frame] == c)[0]))
+            rows["lidar_det"].append(int(np.flatnonzero(det.lidar_rows[frame] == lidar_row)[0]))
+            rows["u"].append(float(det.camera_uv[c, 0]))
+            rows["v"].append(float(det.camera_uv[c, 1]))
+            rows["x"].append(float(det.lidar_xy[lidar_row, 0]))
+            rows["y"].append(float(det.lidar_xy[lidar_row, 1]))
+            rows["score"].append(float(probabilities[i, j]))
+    write_table(out_dir / "pairs.parquet", {k: np.array(v, dtype=float if k in ("u", "v", "x", "y", "score") else np.int64) for k, v in rows.items()})
+    counts["matches"] = len(rows["frame"])
+    counts["frames_with_matches"] = len(set(rows["frame"]))
+    return counts

@@ -1,0 +1,299 @@
+"""Training and inference of the Common Feature Discriminator.
+
+Loss: binary cross-entropy on same/differ (positives re-weighted), a contrastive term on the
+normalized embeddings (pull positives together, push negatives beyond a margin) and class
+cross-entropy where class labels are known. Adam (beta1 0.937, weight decay), cosine schedule with
+linear warm-up, and an exponential moving average of the weights that is what gets saved and used.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from calibrefine_cli.errors import ModelError
+from calibrefine_cli.geometry.sampling import greedy_match
+from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator, position_features
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class TrainingData:
+    detections: DetectionSet
+    crops: np.ndarray  # (Nc, S, S, 3) uint8 BGR
+    points: np.ndarray  # (Nl, P, 4) float32
+    positives: set[tuple[int, int]]  # (camera row, lidar row)
+    camera_class: np.ndarray  # (Nc,) class index or -1
+    lidar_class: np.ndarray  # (Nl,) class index or -1
+    lidar_candidates: list[np.ndarray] = field(default_factory=list)  # per frame lidar rows considered
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    epochs: int = 12
+    batch_frames: int = 8
+    learning_rate: float = 1e-3
+    weight_decay: float = 5e-4
+    warmup_ratio: float = 0.05
+    ema_decay: float = 0.995
+    seed: int = 0
+    device: str = "cpu"
+    time_budget_s: float = 240.0
+    validation_every: int = 10  # every k-th frame is validation
+
+
+def _device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ModelError("--device cuda was asked for but no CUDA device is available; use --device cpu")
+    return torch.device(name)
+
+
+def _crops_tensor(crops: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(crops[..., ::-1].copy()).to(device).permute(0, 3, 1, 2).float() / 255.0
+
+
+def frame_logits(
+    model: CommonFeatureDiscriminator, data: TrainingData, frame: int, device: torch.device,
+    image_size: tuple[int, int], cache: dict[str, Any] | None = None,
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
+    """Logits (C, L) of all camera x LiDAR pairs of one frame, with the rows and branch outputs."""
+    det = data.detections
+    camera_rows = det.camera_rows[frame]
+    lidar_rows = data.lidar_candidates[frame] if data.lidar_candidates else det.lidar_rows[frame]
+    if cache is not None:
+        z_c, c_c = cache["z_c"][camera_rows], cache["c_c"][camera_rows]
+        z_l, c_l = cache["z_l"][lidar_rows], cache["c_l"][lidar_rows]
+    else:
+        z_c, c_c = model.encode_images(_crops_tensor(data.crops[camera_rows], device))
+        z_l, c_l = model.encode_points(torch.from_numpy(data.points[lidar_rows]).to(device))
+    count_c, count_l = len(camera_rows), len(lidar_rows)
+    uv = torch.from_numpy(det.camera_uv[camera_rows]).float().to(device)
+    xy = torch.from_numpy(det.lidar_xy[lidar_rows]).float().to(device)
+    position = position_features(uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m)
+    logits = model.pair_logits(
+        position, z_l.repeat(count_c, 1), z_c.repeat_interleave(count_l, 0), c_l.repeat(count_c, 1), c_c.repeat_interleave(count_l, 0)
+    ).reshape(count_c, count_l)
+    return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
+
+
+def train_cfd(
+    data: TrainingData, settings: TrainSettings, checkpoint: Path | None = None, progress: Progress | None = None,
+    config: CFDConfig | None = None,
+) -> tuple[CommonFeatureDiscriminator, dict[str, Any]]:
+    """Train (or resume from `checkpoint`) and return the EMA model and its validation metrics."""
+    torch.manual_seed(settings.seed)
+    np.random.seed(settings.seed)
+    device = _device(settings.device)
+    det = data.detections
+    config = config or CFDConfig(crop_px=data.crops.shape[1] if len(data.crops) else 48, sample_points=data.points.shape[1] if len(data.points) else 128)
+    model = CommonFeatureDiscriminator(config).to(device)
+    ema = copy.deepcopy(model).eval()
+    optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, betas=(0.937, 0.999), weight_decay=settings.weight_decay)
+    usable = [f for f in range(det.frames) if len(det.camera_rows[f]) and len(_lidar_rows(data, f))]
+    validation = [f for f in usable if f % settings.validation_every == settings.validation_every // 2]
+    training = [f for f in usable if f not in set(validation)]
+    if not training:
+        raise ModelError("no frame has both camera and LiDAR detections to train on")
+    batches_per_epoch = math.ceil(len(training) / settings.batch_frames)
+    total_steps = max(1, batches_per_epoch * settings.epochs)
+    warmup = max(1, int(settings.warmup_ratio * total_steps))
+    start_epoch, history = 0, []
+    if checkpoint is not None and checkpoint.exists():
+        state = load_checkpoint(checkpoint)
+        if state.get("finished_epochs", 0) < settings.epochs and state.get("optimizer") is not None:
+            model.load_state_dict(state["model_state"])
+            ema.load_state_dict(state["ema_state"])
+            optimizer.load_state_dict(state["optimizer"])
+            start_epoch, history = int(state["finished_epochs"]), list(state.get("history", []))
+    positives = sum(1 for f in training for c in det.camera_rows[f] for lidar_row in _lidar_rows(data, f) if (int(c), int(lidar_row)) in data.positives)
+    pairs_total = sum(len(det.camera_rows[f]) * len(_lidar_rows(data, f)) for f in training)
+    pos_weight = torch.tensor(min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1))), device=device)
+    rng = np.random.default_rng(settings.seed)
+    started = time.perf_counter()
+    step = start_epoch * batches_per_epoch
+    metrics: dict[str, Any] = {}
+    for epoch in range(start_epoch, settings.epochs):
+        model.train()
+        order = rng.permutation(training)
+        epoch_loss = 0.0
+        for batch_start in range(0, len(order), settings.batch_frames):
+            frames = order[batch_start : batch_start + settings.batch_frames]
+            scale = min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
+            for group in optimizer.param_groups:
+                group["lr"] = settings.learning_rate * max(scale, 0.01)
+            loss = _batch_loss(model, data, frames, device, det.image_size, pos_weight)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            _ema_update(ema, model, settings.ema_decay, step)
+            epoch_loss += float(loss.detach()) * len(frames)
+            step += 1
+        metrics = evaluate_cfd(ema, data, validation, device)
+        history.append({"epoch": epoch + 1, "loss": epoch_loss / len(training), **metrics})
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, ema, config, det.image_size, history, model, optimizer, epoch + 1)
+        if progress:
+            progress(epoch + 1, settings.epochs)
+        if time.perf_counter() - started > settings.time_budget_s:
+            break
+    if checkpoint is not None:
+        save_checkpoint(checkpoint, ema, config, det.image_size, history, None, None, len(history), final=True)
+    return ema, {"history": history, "validation": metrics, "train_frames": len(training), "validation_frames": len(validation),
+                 "seconds": round(time.perf_counter() - started, 2)}
+
+
+def _lidar_rows(data: TrainingData, frame: int) -> np.ndarray:
+    return data.lidar_candidates[frame] if data.lidar_candidates else data.detections.lidar_rows[frame]
+
+
+def _batch_loss(
+    model: CommonFeatureDiscriminator, data: TrainingData, frames: np.ndarray, device: torch.device,
+    image_size: tuple[int, int], pos_weight: torch.Tensor,
+) -> torch.Tensor:
+    det = data.detections
+    camera_rows = np.concatenate([det.camera_rows[f] for f in frames])
+    lidar_rows = np.concatenate([_lidar_rows(data, f) for f in frames])
+    z_c, c_c = model.encode_images(_crops_tensor(data.crops[camera_rows], device))
+    z_l, c_l = model.encode_points(torch.from_numpy(data.points[lidar_rows]).to(device))
+    cache_c = {int(r): i for i, r in enumerate(camera_rows)}
+    cache_l = {int(r): i for i, r in enumerate(lidar_rows)}
+    losses = []
+    for frame in frames:
+        rows_c, rows_l = det.camera_rows[frame], _lidar_rows(data, frame)
+        index_c = torch.tensor([cache_c[int(r)] for r in rows_c], device=device)
+        index_l = torch.tensor([cache_l[int(r)] for r in rows_l], device=device)
+        uv = torch.from_numpy(det.camera_uv[rows_c]).float().to(device)
+        xy = torch.from_numpy(det.lidar_xy[rows_l]).float().to(device)
+        count_c, count_l = len(rows_c), len(rows_l)
+        position = position_features(uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m)
+        zc, zl = z_c[index_c], z_l[index_l]
+        logits = model.pair_logits(position, zl.repeat(count_c, 1), zc.repeat_interleave(count_l, 0),
+                                   c_l[index_l].repeat(count_c, 1), c_c[index_c].repeat_interleave(count_l, 0))
+        labels = torch.tensor([[1.0 if (int(c), int(lidar_row)) in data.positives else 0.0 for lidar_row in rows_l] for c in rows_c],
+                              device=device).reshape(-1)
+        losses.append(nn.functional.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight))
+        distance = torch.cdist(nn.functional.normalize(zc, dim=-1), nn.functional.normalize(zl, dim=-1)).reshape(-1)
+        contrastive = labels * distance**2 + (1 - labels) * torch.clamp(0.8 - distance, min=0) ** 2
+        losses.append(0.5 * contrastive.mean())
+    loss = torch.stack(losses).mean()
+    known_c = torch.from_numpy(data.camera_class[camera_rows]).to(device)
+    known_l = torch.from_numpy(data.lidar_class[lidar_rows]).to(device)
+    if (known_c >= 0).any():
+        loss = loss + 0.3 * nn.functional.cross_entropy(c_c[known_c >= 0], known_c[known_c >= 0])
+    if (known_l >= 0).any():
+        loss = loss + 0.3 * nn.functional.cross_entropy(c_l[known_l >= 0], known_l[known_l >= 0])
+    return loss
+
+
+@torch.no_grad()
+def _ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int) -> None:
+    effective = min(decay, (1 + step) / (10 + step))
+    for target, source in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
+        if target.dtype.is_floating_point:
+            target.mul_(effective).add_(source.detach(), alpha=1 - effective)
+        else:
+            target.copy_(source)
+
+
+@torch.no_grad()
+def score_frames(model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Same-probabilities (C, L) per frame with the camera and LiDAR rows, batched per frame."""
+    model.eval()
+    out = {}
+    for frame in frames:
+        if len(data.detections.camera_rows[frame]) == 0 or len(_lidar_rows(data, frame)) == 0:
+            continue
+        logits, rows_c, rows_l, _ = frame_logits(model, data, frame, device, data.detections.image_size)
+        out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
+    return out
+
+
+def select_matches(probabilities: np.ndarray, threshold: float) -> list[tuple[int, int]]:
+    """One-to-one matches (camera index, lidar index) greedily by probability above `threshold`."""
+    return greedy_match(1.0 - probabilities, 1.0 - threshold)
+
+
+@torch.no_grad()
+def evaluate_cfd(model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device) -> dict[str, float]:
+    """Binary accuracy, class accuracies and match top-1 on `frames` (labels from `data`)."""
+    scores = score_frames(model, data, frames, device)
+    correct = total = 0
+    found = wanted = 0
+    for probabilities, rows_c, rows_l in scores.values():
+        labels = np.array([[(int(c), int(lidar_row)) in data.positives for lidar_row in rows_l] for c in rows_c])
+        correct += int(((probabilities >= 0.5) == labels).sum())
+        total += labels.size
+        wanted += int(labels.sum())
+        for i, j in select_matches(probabilities, 0.5):
+            found += int(labels[i, j])
+    det = data.detections
+    camera_rows = np.concatenate([det.camera_rows[f] for f in frames]) if frames else np.zeros(0, np.int64)
+    lidar_rows = np.concatenate([_lidar_rows(data, f) for f in frames]) if frames else np.zeros(0, np.int64)
+    accuracy = {"binary_accuracy": correct / total if total else float("nan"), "match_top1": found / wanted if wanted else float("nan")}
+    for name, rows, classes, encode in (
+        ("image_class_accuracy", camera_rows, data.camera_class, lambda r: model.encode_images(_crops_tensor(data.crops[r], device))[1]),
+        ("lidar_class_accuracy", lidar_rows, data.lidar_class, lambda r: model.encode_points(torch.from_numpy(data.points[r]).to(device))[1]),
+    ):
+        known = rows[classes[rows] >= 0] if len(rows) else rows
+        if len(known) == 0:
+            accuracy[name] = float("nan")
+            continue
+        predicted = torch.cat([encode(known[i : i + 256]).argmax(-1) for i in range(0, len(known), 256)]).cpu().numpy()
+        accuracy[name] = float((predicted == classes[known]).mean())
+    return accuracy
+
+
+def save_checkpoint(
+    path: Path, ema: CommonFeatureDiscriminator, config: CFDConfig, image_size: tuple[int, int], history: list[dict[str, Any]],
+    model: nn.Module | None, optimizer: torch.optim.Optimizer | None, finished_epochs: int, final: bool = False,
+) -> None:
+    from calibrefine_cli.io.artifacts import atomic_path
+
+    payload = {
+        "format": "calibrefine-cfd-1",
+        "config": config.to_dict(),
+        "image_size": list(image_size),
+        "ema_state": ema.state_dict(),
+        "model_state": model.state_dict() if model is not None else None,
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "history": history,
+        "finished_epochs": finished_epochs,
+        "final": final,
+    }
+    with atomic_path(path) as temporary:
+        torch.save(payload, temporary)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ModelError(f"{path}: no such CFD checkpoint; train one with `calib match train`")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:
+        raise ModelError(f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it") from error
+    if not isinstance(state, dict) or state.get("format") != "calibrefine-cfd-1":
+        raise ModelError(f"{path}: not a calibrefine CFD checkpoint (format {state.get('format') if isinstance(state, dict) else '?'})")
+    return state
+
+
+def load_model(path: Path, device: str = "cpu") -> tuple[CommonFeatureDiscriminator, dict[str, Any]]:
+    """The EMA model of a checkpoint; a mismatch between weights and config is a ModelError."""
+    state = load_checkpoint(path)
+    try:
+        config = CFDConfig(**state["config"])
+        model = CommonFeatureDiscriminator(config)
+        model.load_state_dict(state["ema_state"])
+    except (TypeError, RuntimeError, KeyError) as error:
+        raise ModelError(f"{path}: checkpoint weights do not fit its configuration ({str(error).splitlines()[0][:160]}); retrain it") from error
+    return model.to(_device(device)).eval(), state
