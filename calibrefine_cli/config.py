@@ -1,5 +1,8 @@
 """The one typed configuration: every parameter, its default and its unit.
 
+Pixel parameters of the match, coarse and refine stages are stated for a 1920 px wide image and
+scale with the actual image width (see `scaled_pixels`).
+
 Each stage reads its own section; a stage's manifest stores the section it ran with, so a result says
 how it was made. `calib config dump` prints the whole object as YAML.
 """
@@ -28,8 +31,8 @@ class CameraDetectConfig:
     background_frames: int = 40  # frames sampled over the bag for the median background
     scale: float = 0.5  # processing scale of the foreground mask (1.0 = full resolution)
     diff_threshold: float = 28.0  # grey levels (0-255) of brightness-normalized difference
-    min_box_px: int = 12  # pixels: smallest box side kept (full resolution)
-    min_area_px: int = 250  # pixels^2: smallest blob area kept (full resolution)
+    min_box_px: int = 12  # pixels at 1920 px width (scaled with the image width): smallest box side
+    min_area_px: int = 250  # pixels^2 at 1920 px width (scaled): smallest blob area kept
     crop_px: int = 48  # side of the square crop handed to the matcher
 
 
@@ -85,9 +88,8 @@ class RefineConfig:
     block_px: int = 80
     block_stride: int = 0
     monitor_window: int = 20  # frames in the decalibration monitor's window
-    monitor_z: float = 5.0  # z-score of the residual shift that flags a decalibration
-    monitor_min_shift_px: float = 3.0  # pixels: smallest mean residual shift that can flag
-    recovery_gate_px: float = 120.0  # pixels: wider gate used to re-acquire pairs after a flag
+    monitor_z: float = 8.0  # z-score of the residual shift that flags a decalibration
+    monitor_min_shift_px: float = 7.5  # pixels: smallest mean residual shift that can flag
 
 
 @dataclass(frozen=True)
@@ -129,3 +131,21 @@ def with_updates(section: Any, **updates: Any) -> Any:
     """A copy of a frozen config section with the non-None updates applied."""
     kept = {key: value for key, value in updates.items() if value is not None}
     return dataclasses.replace(section, **kept)
+
+
+PIXEL_FIELDS = {
+    "MatchConfig": ("bootstrap_gate_px",),
+    "CoarseConfig": ("ransac_threshold_px", "block_px"),
+    "RefineConfig": ("gate_px", "score_cap_px", "block_px", "monitor_min_shift_px"),
+    "AttentionConfig": ("gate_px",),
+}
+
+
+def scaled_pixels(section: Any, image_width: int) -> Any:
+    """A copy of a config section with its pixel parameters scaled from 1920 px to `image_width`."""
+    factor = image_width / 1920.0
+    updates = {}
+    for name in PIXEL_FIELDS.get(type(section).__name__, ()):
+        value = getattr(section, name)
+        updates[name] = type(value)(round(value * factor)) if isinstance(value, int) else value * factor
+    return dataclasses.replace(section, **updates)

@@ -96,3 +96,57 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
         "top1": correct / len(true_pairs) if true_pairs else float("nan"),
         "precision": correct / len(predicted) if predicted else float("nan"),
     }
+
+
+def truth_pairs(work: Path, objects_path: Path, from_frame: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """True object-center pairs: LiDAR (cx, cy) of the true box <-> center of its visible image box.
+
+    Objects at least half visible with at least 20 LiDAR hits. Returns frames (N,), xy (N, 2), uv (N, 2).
+    """
+    from calibrefine_cli.detect.evaluate import CAMERA_MIN_VISIBILITY, LIDAR_MIN_HITS
+
+    table = read_table(objects_path)
+    frames = read_table(work / "extract" / "frames.parquet")
+    frame_of = {int(s): i for i, s in enumerate(frames["cloud_stamp_ns"])}
+    frame = np.array([frame_of.get(int(s), -1) for s in table["cloud_stamp_ns"]])
+    keep = (frame >= from_frame) & table["in_image"].astype(bool) & (table["visibility"] >= CAMERA_MIN_VISIBILITY)
+    keep &= (table["hits"] >= LIDAR_MIN_HITS) & np.isfinite(table["visible_u0"])
+    truth = read_json(objects_path.with_name(objects_path.name.replace(".objects.parquet", ".truth.json")))
+    width, height = float(truth["image_width"]), float(truth["image_height"])
+    with np.errstate(invalid="ignore"):
+        inside = (table["visible_u0"] > 2) & (table["visible_v0"] > 2) & (table["visible_u1"] < width - 3) & (table["visible_v1"] < height - 3)
+    keep &= inside  # a box cut by the image border has no meaningful center
+    xy = np.column_stack([table["cx"][keep], table["cy"][keep]]).astype(float)
+    uv = np.column_stack([(table["visible_u0"][keep] + table["visible_u1"][keep]) / 2,
+                          (table["visible_v0"][keep] + table["visible_v1"][keep]) / 2]).astype(float)
+    return frame[keep], xy, uv
+
+
+def truth_errors(work: Path, matrices: dict[str, np.ndarray]) -> dict[str, Any] | None:
+    """AED/RMSE of each stage's H on the true pairs, the floor (H fitted to them) and H_gt's own error.
+
+    With a decalibration bump the true pairs are taken from the bump frame on (the final state).
+    Returns None when the bag has no simulator truth.
+    """
+    import cv2
+
+    from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
+
+    try:
+        truth_path, objects_path = locate_truth(work)
+    except InputError:
+        return None
+    truth = read_json(truth_path)
+    bump = truth.get("bump")
+    start = int(bump["frame"]) if bump else 0
+    _, xy, uv = truth_pairs(work, objects_path, start)
+    if len(xy) < 8:
+        return None
+    floor_H, _ = cv2.findHomography(xy, uv, 0)
+    H_gt = np.array(bump["H_pixel_from_lidar_ground_after"] if bump else truth["H_pixel_from_lidar_ground"])
+    out: dict[str, Any] = {"pairs": int(len(xy)), "from_frame": start,
+                           "definition": "true box center (x, y) <-> visible image box center; visibility >= 0.5, hits >= 20, box not cut by the image border"}
+    for name, H in {**matrices, "floor": floor_H, "ground_plane_H_gt": H_gt}.items():
+        errors = reprojection_errors(np.asarray(H), xy, uv)
+        out[name] = {"aed_px": aed(errors), "rmse_px": rmse(errors)}
+    return out

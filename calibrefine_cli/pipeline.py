@@ -111,3 +111,124 @@ def run_match(work: Path, config: Config, force: bool = False, progress: Progres
     outputs = ["pairs.parquet"] + [name for name in ("model.pt", "bootstrap.json") if (stage_dir / name).exists()]
     run.finish(outputs, counts)
     return _finished(stage_dir, "match", False)
+
+
+def run_coarse(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+    import numpy as np
+
+    from calibrefine_cli.io.artifacts import read_table, write_table
+    from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.refine.coarse import coarse_calibration
+    from calibrefine_cli.refine.files import calibration_document, write_calibration
+
+    stage_dir = work / "coarse"
+    params = to_dict(config.coarse)
+    inputs = upstream(work, "match")
+    if not force and stage_is_current(stage_dir, params, inputs):
+        return _finished(stage_dir, "coarse", True)
+    run = begin_stage(stage_dir, "coarse", params, inputs)
+    pairs = read_table(work / "match" / "pairs.parquet")
+    det = load_detections(work)
+    xy = np.column_stack([pairs["x"], pairs["y"]]).astype(float) if len(pairs["frame"]) else np.zeros((0, 2))
+    uv = np.column_stack([pairs["u"], pairs["v"]]).astype(float) if len(pairs["frame"]) else np.zeros((0, 2))
+    from calibrefine_cli.config import scaled_pixels
+
+    result = coarse_calibration(xy, uv, det.image_size, scaled_pixels(config.coarse, det.image_size[0]))
+    metrics = result.metrics()
+    write_table(stage_dir / "residuals.parquet", {"frame": pairs["frame"].astype(np.int64), "error_px": result.errors,
+                                                  "inlier": result.inliers, "sampled": np.isin(np.arange(len(xy)), result.sampled)})
+    from calibrefine_cli.evaluation import truth_errors
+
+    truth = truth_errors(work, {"coarse": result.H})
+    write_calibration(stage_dir, calibration_document(result.H, "coarse", det.image_size, metrics, {"truth": truth} if truth else None))
+    run.finish(["calibration.json", "calibration.yaml", "residuals.parquet"], metrics)
+    return _finished(stage_dir, "coarse", False)
+
+
+def run_refine(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+    import numpy as np
+
+    from calibrefine_cli.evaluation import truth_errors
+    from calibrefine_cli.geometry.homography import aed, rmse
+    from calibrefine_cli.io.artifacts import read_json, write_table
+    from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.refine.files import calibration_document, write_calibration
+    from calibrefine_cli.refine.iterative import iterative_refinement
+
+    stage_dir = work / "refine"
+    params = to_dict(config.refine)
+    inputs = upstream(work, "coarse")
+    if not force and stage_is_current(stage_dir, params, inputs):
+        return _finished(stage_dir, "refine", True)
+    run = begin_stage(stage_dir, "refine", params, inputs)
+    coarse = read_json(work / "coarse" / "calibration.json")
+    H0 = np.array(coarse["H_pixel_from_lidar_ground"])
+    det = load_detections(work)
+    from calibrefine_cli.config import scaled_pixels
+
+    result = iterative_refinement(det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"))
+    metrics = {"aed_px": aed(result.final_errors), "rmse_px": rmse(result.final_errors), "pairs": len(result.pairs),
+               "recalibrations": len(result.evolution), "updates": sum(bool(r["updated"]) for r in result.evolution),
+               "decalibration_flags": result.flags}
+    evolution = result.evolution or [{"interval_start": 0, "interval_end": 0, "pairs": 0, "aed_new_px": np.nan, "aed_best_px": np.nan,
+                                      "score_new_px": np.nan, "score_best_px": np.nan, "updated": False}]
+    write_table(stage_dir / "evolution.parquet", {k: np.array([r[k] for r in evolution]) for k in evolution[0]})
+    write_table(stage_dir / "monitor.parquet", {k: np.array([r[k] for r in result.monitor]) for k in result.monitor[0]})
+    write_table(stage_dir / "pairs.parquet", {
+        "frame": np.array([p[0] for p in result.pairs], np.int64), "camera_row": np.array([p[1] for p in result.pairs], np.int64),
+        "lidar_row": np.array([p[2] for p in result.pairs], np.int64), "error_px": result.final_errors,
+    })
+    truth = truth_errors(work, {"coarse": H0, "iterative": result.H})
+    document = calibration_document(result.H, "iterative", det.image_size, metrics, {"coarse_metrics": coarse["metrics"], "truth": truth})
+    write_calibration(stage_dir, document)
+    run.finish(["calibration.json", "calibration.yaml", "evolution.parquet", "monitor.parquet", "pairs.parquet"],
+               {k: v for k, v in metrics.items() if k != "decalibration_flags"})
+    return _finished(stage_dir, "refine", False)
+
+
+def run_pipeline(
+    bag: Path | None, work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress,
+    on_stage: Callable[[StageResult], None] | None = None,
+) -> dict[str, Any]:
+    """Every stage the final calibration needs, each skipped when up to date; returns the summary."""
+    from calibrefine_cli.io.artifacts import read_json
+
+    results: list[StageResult] = []
+
+    def record(result: StageResult) -> None:
+        results.append(result)
+        if on_stage:
+            on_stage(result)
+
+    if bag is not None:
+        record(run_extract(bag, work, config, force, progress))
+        record(run_detect(work, config, False, progress))
+        record(run_match(work, config, False, progress))
+        record(run_coarse(work, config, False, progress))
+    record(run_refine(work, config, force if bag is None else False, progress))
+    final_dir = work / "refine"
+    if config.attention.enabled:
+        from calibrefine_cli.refine.attention_stage import run_attention
+
+        record(run_attention(work, config, False, progress))
+        final_dir = work / "attention"
+    document = read_json(final_dir / "calibration.json")
+    coarse = read_json(work / "coarse" / "calibration.json")
+    refine = read_json(work / "refine" / "calibration.json")
+    stages = {"coarse": coarse["metrics"], "iterative": refine["metrics"]}
+    if config.attention.enabled:
+        stages["attention"] = document["metrics"]
+    return {
+        "H": document["H_pixel_from_lidar_ground"],
+        "H_direction": document["direction"],
+        "stage": document["stage"],
+        "aed_px": document["metrics"]["aed_px"],
+        "rmse_px": document["metrics"]["rmse_px"],
+        "stages": stages,
+        "truth": document.get("truth"),
+        "calibration_file": str((final_dir / "calibration.json").resolve()),
+        "calibration_yaml": str((final_dir / "calibration.yaml").resolve()),
+        "work": str(work.resolve()),
+        "skipped": [r.stage for r in results if r.skipped],
+        "seconds": {r.stage: r.manifest.get("seconds") for r in results},
+    }

@@ -63,6 +63,8 @@ def simulate(
     channels: Annotated[int, typer.Option(help="LiDAR channels.")] = 32,
     azimuth_steps: Annotated[int, typer.Option(help="LiDAR azimuth steps per sweep.")] = 1800,
     lidar_rate: Annotated[float, typer.Option(help="LiDAR rate, Hz.")] = 10.0,
+    min_elevation: Annotated[float, typer.Option(help="Lowest LiDAR channel elevation, degrees.")] = -25.0,
+    max_elevation: Annotated[float, typer.Option(help="Highest LiDAR channel elevation, degrees.")] = 15.0,
     camera_rate: Annotated[float, typer.Option(help="Camera rate, Hz.")] = 15.0,
     clock_offset: Annotated[float, typer.Option(help="Seconds added to image header stamps (camera clock error).")] = 0.0,
     camera_height: Annotated[float, typer.Option(help="Camera height above the road, m.")] = 6.6,
@@ -74,6 +76,7 @@ def simulate(
     bump_frame: Annotated[int | None, typer.Option(help="Sweep from which the camera is turned (decalibration).")] = None,
     bump_deg: Annotated[float, typer.Option(help="Pan of the camera from --bump-frame on, degrees.")] = 0.5,
     image_format: Annotated[str, typer.Option(help="jpeg | png (CompressedImage) or bgr8 | rgb8 (Image).")] = "jpeg",
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
     bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",
     compress: Annotated[bool, typer.Option(help="zstd-compress messages (ROS2 bags).")] = False,
     force: ForceOption = False,
@@ -86,11 +89,12 @@ def simulate(
 
     config = SimConfig(
         seed=seed, frames=frames, objects=objects, width=width, height=height, channels=channels,
-        azimuth_steps=azimuth_steps, lidar_rate_hz=lidar_rate, camera_rate_hz=camera_rate,
+        azimuth_steps=azimuth_steps, lidar_rate_hz=lidar_rate, lidar_min_elevation_deg=min_elevation,
+        lidar_max_elevation_deg=max_elevation, camera_rate_hz=camera_rate,
         clock_offset_s=clock_offset, camera_height=camera_height, camera_yaw_deg=camera_yaw,
         camera_pitch_deg=camera_pitch, focal_px=focal, distortion_k1=k1, distortion_k2=k2,
         bump_frame=bump_frame, bump_deg=bump_deg if bump_frame is not None else 0.0,
-        image_format=image_format, bag_format=bag_format, compress=compress,
+        image_format=image_format, jpeg_quality=jpeg_quality, bag_format=bag_format, compress=compress,
     )
     with progress_bars(not quiet) as progress:
         result = run_simulation(config, out, progress("simulate"), force=force)
@@ -208,6 +212,148 @@ def evaluate(
                       f"precision {matching['precision']:.3f} of {matching['matches']} matches")
     if json_output:
         emit_json(report)
+
+
+match_app = typer.Typer(help="Match camera and LiDAR objects (CFD).", invoke_without_command=True)
+app.add_typer(match_app, name="match")
+
+
+@match_app.callback()
+def match(
+    context: typer.Context,
+    work: WorkOption = Path("work"),
+    model: Annotated[Path | None, typer.Option(help="CFD checkpoint (default: label-free bootstrap + training on this bag).")] = None,
+    labels: Annotated[Path | None, typer.Option(help="Label table (frame, camera_det, lidar_det) to train on instead.")] = None,
+    threshold: Annotated[float | None, typer.Option(help="Same-probability needed for a match.")] = None,
+    epochs: Annotated[int | None, typer.Option(help="CFD training epochs.")] = None,
+    device: Annotated[str | None, typer.Option(help="cpu or cuda.")] = None,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Score every camera x LiDAR pair per frame and keep one-to-one matches (pairs.parquet)."""
+    if context.invoked_subcommand is not None:
+        return
+    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.pipeline import run_match
+
+    config = build_config(work, match=match_options(model, labels, threshold, epochs, device))
+    with progress_bars(not quiet) as progress:
+        result = run_match(work, config, force, progress)
+    stage_line(result)
+    counts = result.manifest["counts"]
+    console.print(f"{counts['matches']} matches in {counts['frames_with_matches']} frames ({counts['source']})")
+    if json_output:
+        emit_json(result.manifest)
+
+
+def match_options(model: Path | None, labels: Path | None, threshold: float | None, epochs: int | None, device: str | None) -> dict[str, object]:
+    return {"model": str(model) if model else None, "labels": str(labels) if labels else None, "threshold": threshold,
+            "epochs": epochs, "device": device}
+
+
+@match_app.command("train")
+def match_train(
+    work: WorkOption = Path("work"),
+    labels: Annotated[str, typer.Option(help="'truth' (simulator truth beside the bag) or a label table file.")] = "truth",
+    out: Annotated[Path, typer.Option(help="Checkpoint to write (weights + config + metrics).")] = Path("cfd.pt"),
+    epochs: Annotated[int, typer.Option(help="Epochs.")] = 12,
+    time_budget: Annotated[float, typer.Option(help="Stop after this many seconds.")] = 600.0,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Train a CFD checkpoint from labelled pairs; an unfinished checkpoint at --out is resumed."""
+    from calibrefine_cli.errors import InputError
+    from calibrefine_cli.match.run import read_labels, training_data, truth_labels
+    from calibrefine_cli.match.train import TrainSettings, train_cfd
+
+    if out.exists() and force:
+        out.unlink()
+    data = training_data(work)
+    if labels == "truth":
+        truth_labels(work, data)
+    else:
+        data.positives = read_labels(Path(labels), data.detections)
+    if not data.positives:
+        raise InputError(f"{work}: no labelled pairs; the bag has too few objects seen by both sensors")
+    settings = TrainSettings(epochs=epochs, time_budget_s=time_budget, device=device, seed=seed)
+    with progress_bars(not quiet) as progress:
+        _, report = train_cfd(data, settings, out, progress("train"))
+    validation = report["validation"]
+    console.print(f"wrote {out}: " + ", ".join(f"{k} {v:.3f}" for k, v in validation.items()))
+    if json_output:
+        emit_json({"checkpoint": str(out), **report})
+
+
+@app.command()
+def coarse(
+    work: WorkOption = Path("work"),
+    threshold: Annotated[float | None, typer.Option(help="RANSAC inlier threshold, pixels.")] = None,
+    block: Annotated[int | None, typer.Option(help="Block size of block-based sampling, pixels.")] = None,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+) -> None:
+    """Coarse homography from the matched pairs (RANSAC + block-based sampling)."""
+    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.pipeline import run_coarse
+
+    config = build_config(work, coarse={"ransac_threshold_px": threshold, "block_px": block})
+    result = run_coarse(work, config, force)
+    stage_line(result)
+    counts = result.manifest["counts"]
+    console.print(f"coarse H: AED {counts['aed_px']:.2f} px, RMSE {counts['rmse_px']:.2f} px on {counts['inliers']} of {counts['pairs']} pairs")
+    if json_output:
+        emit_json(result.manifest)
+
+
+@app.command()
+def refine(
+    bag: Annotated[Path | None, typer.Argument(help="A bag: run every stage it needs (cached). Omit to refine --work.")] = None,
+    work: Annotated[Path | None, typer.Option("--work", "-w", help="Work directory (default with a bag: <bag>.calib beside it).")] = None,
+    interval: Annotated[int | None, typer.Option(help="Recalibrate every N frames.")] = None,
+    gate: Annotated[float | None, typer.Option(help="Greedy-match gate, pixels.")] = None,
+    time_offset: Annotated[float, typer.Option(help="Seconds added to image stamps (camera clock correction).")] = 0.0,
+    max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
+    model: Annotated[Path | None, typer.Option(help="CFD checkpoint for this site (skips label-free training).")] = None,
+    epochs: Annotated[int | None, typer.Option(help="CFD training epochs (label-free).")] = None,
+    attention: Annotated[bool, typer.Option("--attention/--no-attention", help="Run the attention refinement after Algorithm 1.")] = False,
+    device: Annotated[str, typer.Option(help="cpu or cuda for the learned stages.")] = "cpu",
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+    quiet: QuietOption = False,
+) -> None:
+    """Iterative refinement (Algorithm 1); given a bag, runs extract, detect, match, coarse, refine."""
+    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.errors import InputError
+    from calibrefine_cli.pipeline import run_pipeline
+
+    if bag is None and work is None:
+        raise InputError("give a bag (calib refine BAG) or a work directory (calib refine --work DIR)")
+    if work is None:
+        assert bag is not None
+        stem = bag.name[: -len(bag.suffix)] if bag.suffix in (".bag", ".mcap", ".db3") else bag.name
+        work = bag.parent / f"{stem}.calib"
+    config = build_config(
+        work,
+        extract={"time_offset_s": time_offset, "max_dt_s": max_dt},
+        match={"model": str(model) if model else None, "epochs": epochs, "device": device},
+        refine={"interval_frames": interval, "gate_px": gate},
+        attention={"enabled": attention, "device": device},
+    )
+    with progress_bars(not quiet) as progress:
+        summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line)
+    console.print(
+        f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px; saved {summary['calibration_file']}"
+    )
+    truth = summary.get("truth")
+    if truth:
+        parts = [f"{name} {values['aed_px']:.2f}" for name, values in truth.items() if isinstance(values, dict)]
+        console.print("truth-pair AED px: " + ", ".join(parts))
+    if json_output:
+        emit_json(summary)
 
 
 def main() -> None:

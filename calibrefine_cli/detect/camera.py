@@ -80,10 +80,12 @@ class BackgroundModel:
         count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         scale = self.config.scale
         boxes, scores = [], []
-        min_area = self.config.min_area_px * scale * scale
+        size_factor = self.full_size[0] / 1920.0  # size limits are stated for a 1920 px wide image
+        min_area = self.config.min_area_px * (scale * size_factor) ** 2
+        min_side = self.config.min_box_px * scale * size_factor
         for index in range(1, count):
             x, y, w, h, area = stats[index]
-            if area < min_area or w < self.config.min_box_px * scale or h < self.config.min_box_px * scale:
+            if area < min_area or w < min_side or h < min_side:
                 continue
             fill = area / float(w * h)
             boxes.append([x / scale, y / scale, (x + w) / scale, (y + h) / scale])

@@ -83,6 +83,22 @@ def support_score(H: np.ndarray, camera: np.ndarray, lidar: np.ndarray, gate: fl
     return float(np.clip(1.0 - nearest / gate, 0.0, 1.0).sum())
 
 
+def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float) -> float:
+    """Soft count of greedy one-to-one matches within `gate` over `frames`."""
+    total = 0.0
+    for frame in frames:
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        if len(camera_rows) == 0 or len(lidar_rows) == 0:
+            continue
+        xy = det.lidar_xy[lidar_rows]
+        projected = project(H, xy)
+        projected[projective_depth(H, xy) <= 0] = np.nan
+        uv = det.camera_uv[camera_rows]
+        for lidar_index, camera_index in match_points(projected, uv, gate):
+            total += 1.0 - float(np.linalg.norm(projected[lidar_index] - uv[camera_index])) / gate
+    return total
+
+
 def gated_matches(H: np.ndarray, det: DetectionSet, gate: float) -> list[tuple[int, int, int]]:
     """Greedy matches of every frame under H: (frame, camera row, lidar row)."""
     out = []
@@ -165,10 +181,13 @@ def bootstrap(
             f"no plausible homography among {tried} hypotheses; the objects seen by both sensors are too few or too still"
         )
     scored.sort(key=lambda item: -item[0])
+    # the quick score lets a collapsing H count one LiDAR point for many boxes: re-rank one-to-one
+    subset = [int(f) for f in score_frames]
+    reranked = sorted(scored[:60], key=lambda item: -one_to_one_support(item[1], det, subset, gate_px))
     best_H, best_support, best_pairs = None, -1.0, []
-    for _, H in scored[:8]:
+    for _, H in reranked[:8]:
         refined, pairs = _refine(H, det, gate_px)
-        support = support_score(refined, camera, lidar, gate_px)
+        support = one_to_one_support(refined, det, list(range(det.frames)), gate_px)
         if support > best_support:
             best_H, best_support, best_pairs = refined, support, pairs
     assert best_H is not None

@@ -102,7 +102,9 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
             data.positives = read_labels(Path(config.labels), det)
             counts["source"] = f"labels {config.labels}"
         else:
-            result = bootstrap(det, gate_px=config.bootstrap_gate_px, hypotheses=config.bootstrap_hypotheses, seed=config.seed)
+            factor = det.image_size[0] / 1920.0
+            result = bootstrap(det, gate_px=config.bootstrap_gate_px * factor, hypotheses=config.bootstrap_hypotheses,
+                               seed=config.seed, camera_track_gate_px=90.0 * factor)
             data.positives = {(c, lidar_row) for _, c, lidar_row in result.pairs}
             data.lidar_candidates = in_view_candidates(det, result.H)
             write_json(out_dir / "bootstrap.json", {

@@ -58,6 +58,8 @@ class SimConfig:
     focal_px: float = 1150.0  # at 1920 px width
     distortion_k1: float = 0.0
     distortion_k2: float = 0.0
+    lidar_min_elevation_deg: float = -25.0
+    lidar_max_elevation_deg: float = 15.0
     lidar_height: float = 6.0
     lidar_yaw_deg: float = 33.0
     lidar_pitch_deg: float = 1.3
@@ -244,7 +246,10 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
         shutil.rmtree(out) if out.is_dir() else out.unlink()
     out.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(config.seed)
-    lidar = LidarModel(channels=config.channels, azimuth_steps=config.azimuth_steps, rate_hz=config.lidar_rate_hz)
+    lidar = LidarModel(
+        channels=config.channels, azimuth_steps=config.azimuth_steps, rate_hz=config.lidar_rate_hz,
+        min_elevation_deg=config.lidar_min_elevation_deg, max_elevation_deg=config.lidar_max_elevation_deg,
+    )
     camera = CameraModel(
         width=config.width, height=config.height, focal_px=config.focal_px, rate_hz=config.camera_rate_hz,
         distortion_k1=config.distortion_k1, distortion_k2=config.distortion_k2,

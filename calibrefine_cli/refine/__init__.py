@@ -1,0 +1,1 @@
+"""Calibration stages: coarse homography, the paper's iterative refinement, attention refinement."""

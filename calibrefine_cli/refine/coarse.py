@@ -1,0 +1,43 @@
+"""Coarse calibration: RANSAC over the matched centers, block-based sampling, final fit."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrefine_cli.config import CoarseConfig
+from calibrefine_cli.geometry.homography import aed, fit_homography, reprojection_errors, rmse
+from calibrefine_cli.geometry.sampling import block_sample
+
+
+@dataclass(frozen=True)
+class CoarseResult:
+    H: np.ndarray
+    inliers: np.ndarray  # (N,) bool over the matched pairs
+    sampled: np.ndarray  # indices of the block-sampled inliers the final fit used
+    errors: np.ndarray  # (N,) px for every matched pair under H
+
+    def metrics(self) -> dict[str, float]:
+        return {
+            "aed_px": aed(self.errors[self.inliers]), "rmse_px": rmse(self.errors[self.inliers]),
+            "aed_all_pairs_px": aed(self.errors), "pairs": int(len(self.errors)),
+            "inliers": int(self.inliers.sum()), "sampled": int(len(self.sampled)),
+        }
+
+
+def coarse_calibration(xy: np.ndarray, uv: np.ndarray, image_size: tuple[int, int], config: CoarseConfig) -> CoarseResult:
+    """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit."""
+    first = fit_homography(xy, uv, config.ransac_threshold_px, config.ransac_iterations)
+    inlier_index = np.flatnonzero(first.inliers)
+    sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, config.block_stride)]
+    if len(sampled) >= 8:
+        try:
+            final = fit_homography(xy[sampled], uv[sampled], config.ransac_threshold_px, config.ransac_iterations)
+            H = final.H
+        except Exception:
+            H = first.H
+    else:
+        sampled, H = inlier_index, first.H
+    errors = reprojection_errors(H, xy, uv)
+    return CoarseResult(H, errors <= config.ransac_threshold_px, sampled, errors)

@@ -1,0 +1,50 @@
+"""The saved calibration: JSON and YAML whose keys state the direction of the mapping and the frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli import __version__
+from calibrefine_cli.io.artifacts import atomic_open, write_json
+
+DIRECTION = "H_pixel_from_lidar_ground maps LiDAR-frame ground-plane points (x, y, 1) [m] to image pixels (u, v, 1)"
+
+
+def calibration_document(H: np.ndarray, stage: str, image_size: tuple[int, int], metrics: dict[str, Any],
+                         extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    H = np.asarray(H, float) / float(H[2, 2])
+    document = {
+        "calibrefine_version": __version__,
+        "stage": stage,
+        "direction": DIRECTION,
+        "source_frame": "lidar (x, y on the ground plane, metres; z dropped)",
+        "target_frame": "camera image (u right, v down, pixels; raw, undistorted not required)",
+        "H_pixel_from_lidar_ground": H.tolist(),
+        "H_lidar_ground_from_pixel": (np.linalg.inv(H) / np.linalg.inv(H)[2, 2]).tolist(),
+        "image_width": int(image_size[0]),
+        "image_height": int(image_size[1]),
+        "metrics": metrics,
+    }
+    if extra:
+        document.update(extra)
+    return document
+
+
+def write_calibration(directory: Path, document: dict[str, Any]) -> tuple[Path, Path]:
+    """Write calibration.json and calibration.yaml atomically; returns both paths."""
+    import yaml
+
+    from calibrefine_cli.io.artifacts import _json_default
+    import json
+
+    json_path = directory / "calibration.json"
+    yaml_path = directory / "calibration.yaml"
+    write_json(json_path, document)
+    plain = json.loads(json.dumps(document, default=_json_default))
+    with atomic_open(yaml_path, "w") as stream:
+        stream.write(f"# {DIRECTION}\n")
+        yaml.safe_dump(plain, stream, sort_keys=False, default_flow_style=None)
+    return json_path, yaml_path

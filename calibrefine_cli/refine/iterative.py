@@ -1,0 +1,193 @@
+"""Iterative refinement (paper Algorithm 1) with a fair acceptance rule and a decalibration monitor.
+
+Per frame: project the LiDAR centers with H_best, greedy-match them to the camera centers within a
+gate, block-sample, accumulate. Every N frames: recalibrate from the accumulated pairs (RANSAC).
+
+Acceptance (fair): the paper's public code scores old and new on pairs matched with the old matrix,
+which favours the old. Here each matrix is scored on the accumulated frames' detections with its
+own greedy matches, as a truncated mean over all camera detections: min(distance, cap), an
+unmatched detection counting cap. The denominator is the same for both, so neither gains by
+matching fewer pairs. H_new replaces H_best only if its score is lower.
+
+Monitor: the mean residual vector of the last W frames' matches; a shift larger than
+`monitor_min_shift_px` and `monitor_z` standard errors flags a decalibration. The accumulator is then
+reset to frames from the flag on, pairs are re-acquired with a wider gate, and H is re-estimated from
+them as soon as enough post-flag pairs exist; re-convergence is the first frame whose window shift is
+back under the threshold with the new H.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibrefine_cli.config import RefineConfig
+from calibrefine_cli.errors import DegenerateError
+from calibrefine_cli.geometry.homography import aed, fit_homography, project, projective_depth, reprojection_errors
+from calibrefine_cli.geometry.sampling import block_sample, match_points
+from calibrefine_cli.match.frames import DetectionSet
+
+
+def frame_matches(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy matches of one frame under H: (K,) lidar indices and (K,) camera indices."""
+    if len(xy) == 0 or len(uv) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    projected = project(H, xy)
+    projected[projective_depth(H, xy) <= 0] = np.nan
+    pairs = match_points(projected, uv, gate)
+    if not pairs:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    array = np.array(pairs, np.int64)
+    return array[:, 0], array[:, 1]
+
+
+def fair_score(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float, cap: float) -> float:
+    """Truncated mean (cap px) over every camera detection of `frames` of its matched distance under H."""
+    total, count = 0.0, 0
+    for frame in frames:
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        count += len(camera_rows)
+        if len(camera_rows) == 0:
+            continue
+        uv = det.camera_uv[camera_rows]
+        xy = det.lidar_xy[lidar_rows]
+        lidar_index, camera_index = frame_matches(H, xy, uv, gate)
+        distances = np.full(len(camera_rows), cap)
+        if len(lidar_index):
+            distances[camera_index] = np.minimum(reprojection_errors(H, xy[lidar_index], uv[camera_index]), cap)
+        total += float(distances.sum())
+    return total / count if count else float("inf")
+
+
+@dataclass
+class RefineResult:
+    H: np.ndarray
+    evolution: list[dict[str, float | int | bool]] = field(default_factory=list)
+    monitor: list[dict[str, float | int | bool]] = field(default_factory=list)
+    flags: list[dict[str, int]] = field(default_factory=list)
+    pairs: list[tuple[int, int, int]] = field(default_factory=list)  # accumulated (frame, camera row, lidar row)
+    final_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def iterative_refinement(
+    det: DetectionSet, H0: np.ndarray, config: RefineConfig, progress: object = None
+) -> RefineResult:
+    """Algorithm 1 over the frames in order, from H0 = H_coarse (see module doc)."""
+    H_best = H0.copy()
+    accumulated: list[tuple[int, int, int]] = []
+    residual_log: list[tuple[int, np.ndarray]] = []  # (frame, residual vectors) under the H in force
+    result = RefineResult(H_best)
+    start_frame = 0  # first frame of the current accumulation (moves on a decalibration flag)
+    adopted_frame = 0  # frame from which the H in force has been used
+    recovering_since: int | None = None
+    for frame in range(det.frames):
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        uv = det.camera_uv[camera_rows]
+        xy = det.lidar_xy[lidar_rows]
+        lidar_index, camera_index = frame_matches(H_best, xy, uv, config.gate_px)
+        residuals = uv[camera_index] - project(H_best, xy[lidar_index]) if len(lidar_index) else np.zeros((0, 2))
+        if len(lidar_index):
+            kept = block_sample(uv[camera_index], det.image_size, config.block_px, config.block_stride)
+            accumulated.extend((frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept)
+        residual_log.append((frame, residuals))
+        shift, z_score, offset = _monitor(residual_log, frame, adopted_frame, config.monitor_window)
+        flagged = False
+        if recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z:
+            flagged = True
+            recovering_since = frame
+            start_frame = frame - config.monitor_window // 2
+            accumulated = [p for p in accumulated if p[0] >= start_frame]
+            result.flags.append({"flagged_frame": frame, "reconverged_frame": -1})
+            # first-order recovery: move the projection by the measured image shift, then re-acquire pairs
+            translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+            H_best = translation @ H_best
+            H_best /= H_best[2, 2]
+            adopted_frame = frame + 1
+            accumulated = []
+            start_frame = frame + 1
+        elif recovering_since is not None and frame - start_frame >= config.monitor_window:
+            try:
+                fit = fit_homography(det.lidar_xy[[p[2] for p in accumulated]], det.camera_uv[[p[1] for p in accumulated]], config.gate_px / 2)
+                H_best = fit.H
+                adopted_frame = frame + 1
+                recovering_since = None
+                result.flags[-1]["recalibrated_frame"] = frame
+            except DegenerateError:
+                pass
+        elif result.flags and result.flags[-1]["reconverged_frame"] < 0 and recovering_since is None:
+            if frame - adopted_frame >= config.monitor_window // 2 and _window_median_norm(residual_log, frame, config.monitor_window // 2) <= config.monitor_min_shift_px:
+                result.flags[-1]["reconverged_frame"] = frame
+        result.monitor.append({"frame": frame, "matches": int(len(lidar_index)), "shift_px": shift, "z": z_score,
+                               "flagged": flagged, "recovering": recovering_since is not None})
+        if (frame + 1) % config.interval_frames == 0 and recovering_since is None:
+            previous = H_best
+            H_best = _recalibrate(det, H_best, accumulated, start_frame, frame, config, result)
+            if H_best is not previous:
+                adopted_frame = frame + 1
+        if callable(progress):
+            progress(frame + 1, det.frames)
+    result.H = H_best
+    result.pairs = accumulated
+    if accumulated:
+        xy = det.lidar_xy[[p[2] for p in accumulated]]
+        uv = det.camera_uv[[p[1] for p in accumulated]]
+        result.final_errors = reprojection_errors(H_best, xy, uv)
+    return result
+
+
+def _monitor(log: list[tuple[int, np.ndarray]], frame: int, adopted_frame: int, window: int) -> tuple[float, float, np.ndarray]:
+    """Shift (px) of the last window's median residual from the baseline since H was adopted, its z, and the shift vector."""
+    recent = [r for f, r in log if f > frame - window and f >= adopted_frame]
+    baseline = [r for f, r in log if adopted_frame <= f <= frame - window]
+    if len(recent) < window or len(baseline) < window:
+        return 0.0, 0.0, np.zeros(2)
+    current = np.vstack(recent)
+    reference = np.vstack(baseline[-10 * window :])
+    if len(current) < 10 or len(reference) < 10:
+        return 0.0, 0.0, np.zeros(2)
+    offset = np.median(current, axis=0) - np.median(reference, axis=0)
+    spread = 1.4826 * np.median(np.abs(current - np.median(current, axis=0)), axis=0).mean() + 1e-6
+    return float(np.linalg.norm(offset)), float(np.linalg.norm(offset) / (spread / np.sqrt(len(current)))), offset
+
+
+def _window_median_norm(log: list[tuple[int, np.ndarray]], frame: int, window: int) -> float:
+    recent = [r for f, r in log if f > frame - window]
+    stacked = np.vstack(recent) if recent else np.zeros((0, 2))
+    return float(np.linalg.norm(np.median(stacked, axis=0))) if len(stacked) >= 5 else float("inf")
+
+
+def _recalibrate(
+    det: DetectionSet, H_best: np.ndarray, accumulated: list[tuple[int, int, int]], start_frame: int, frame: int,
+    config: RefineConfig, result: RefineResult,
+) -> np.ndarray:
+    xy = det.lidar_xy[[p[2] for p in accumulated]] if accumulated else np.zeros((0, 2))
+    uv = det.camera_uv[[p[1] for p in accumulated]] if accumulated else np.zeros((0, 2))
+    row: dict[str, float | int | bool] = {"interval_start": start_frame, "interval_end": frame, "pairs": len(accumulated)}
+    try:
+        H_new = fit_homography(xy, uv, config.gate_px / 2).H
+    except DegenerateError:
+        row.update({"aed_new_px": float("nan"), "aed_best_px": aed(reprojection_errors(H_best, xy, uv)) if len(xy) else float("nan"),
+                    "score_new_px": float("nan"), "score_best_px": float("nan"), "updated": False})
+        result.evolution.append(row)
+        return H_best
+    frames = list(range(start_frame, frame + 1))
+    score_new = fair_score(H_new, det, frames, config.gate_px, config.score_cap_px)
+    score_best = fair_score(H_best, det, frames, config.gate_px, config.score_cap_px)
+    updated = score_new < score_best
+    own_new = _own_pairs_aed(H_new, det, frames, config.gate_px)
+    own_best = _own_pairs_aed(H_best, det, frames, config.gate_px)
+    row.update({"aed_new_px": own_new, "aed_best_px": own_best, "score_new_px": score_new, "score_best_px": score_best, "updated": bool(updated)})
+    result.evolution.append(row)
+    return H_new if updated else H_best
+
+
+def _own_pairs_aed(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float) -> float:
+    errors = []
+    for frame in frames:
+        uv = det.camera_uv[det.camera_rows[frame]]
+        xy = det.lidar_xy[det.lidar_rows[frame]]
+        lidar_index, camera_index = frame_matches(H, xy, uv, gate)
+        if len(lidar_index):
+            errors.append(reprojection_errors(H, xy[lidar_index], uv[camera_index]))
+    return aed(np.concatenate(errors)) if errors else float("nan")

@@ -1,0 +1,54 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from calibrefine_cli.config import Config, LidarDetectConfig
+from calibrefine_cli.detect.evaluate import score_detections
+from calibrefine_cli.detect.lidar import cluster_points
+from calibrefine_cli.evaluation import truth_frames
+from calibrefine_cli.io.artifacts import read_table
+from calibrefine_cli.pipeline import run_detect, run_extract
+
+
+def test_background_detection_finds_moving_objects_not_structures(small_bag: Path, tmp_path: Path) -> None:
+    run_extract(small_bag, tmp_path, Config())
+    run_detect(tmp_path, Config())
+    camera = read_table(tmp_path / "detect" / "camera.parquet")
+    lidar = read_table(tmp_path / "detect" / "lidar.parquet")
+    truth = truth_frames(tmp_path, small_bag.parent / "small.objects.parquet")
+    score = score_detections(camera, lidar, truth)
+    # small 640x360 / 16-channel bag of 24 frames (2.4 s): slow objects stay in the median background,
+    # so the camera bounds are far below the 1080p / 300-frame figures reported in docs/results.md
+    assert score.lidar_recall > 0.8 and score.lidar_precision > 0.8
+    assert score.camera_recall > 0.2 and score.camera_precision > 0.4
+
+
+def test_empty_and_static_frames_give_empty_tables() -> None:
+    rng = np.random.default_rng(0)
+    empty = cluster_points(np.zeros((0, 5), np.float32), LidarDetectConfig(), rng)
+    assert len(empty.counts) == 0 and empty.samples.shape == (0, 128, 4)
+
+
+def test_imported_detections_land_on_their_frames(small_bag: Path, tmp_path: Path) -> None:
+    run_extract(small_bag, tmp_path, Config())
+    frames = read_table(tmp_path / "extract" / "frames.parquet")
+    stamps = frames["image_stamp_ns"]
+    csv = tmp_path / "boxes.csv"
+    csv.write_text("stamp_ns,x0,y0,x1,y1,label\n" + f"{stamps[3]},10,20,60,90,car\n{stamps[3]},100,100,150,160,bus\n{stamps[7]},5,5,40,40,car\n123,1,1,5,5,car\n")
+    result = subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", "detect", "--work", str(tmp_path), "--camera-detections", str(csv), "-q", "--json"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    camera = read_table(tmp_path / "detect" / "camera.parquet")
+    assert camera["frame"].tolist() == [3, 3, 7]
+    assert '"camera": 1' in result.stdout  # the row with no frame is reported
+
+
+def test_bad_import_file_exits_2(small_bag: Path, tmp_path: Path) -> None:
+    run_extract(small_bag, tmp_path, Config())
+    csv = tmp_path / "bad.csv"
+    csv.write_text("stamp_ns,x0,y0\n1,2,3\n")
+    result = subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", "detect", "--work", str(tmp_path), "--camera-detections", str(csv), "-q"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2 and "missing column" in result.stderr and "Traceback" not in result.stderr

@@ -1,0 +1,94 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibrefine_cli.config import Config, ExtractConfig
+from calibrefine_cli.io.artifacts import read_table
+from calibrefine_cli.io.extract import FrameStore, extract_bag, pair_stamps
+from calibrefine_cli.pipeline import run_extract
+from tests.conftest import make_bag
+
+
+def calib(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("bag_format, image_format", [("mcap", "jpeg"), ("db3", "bgr8"), ("bag", "rgb8"), ("mcap", "png")])
+def test_simulate_extract_round_trip(tmp_path: Path, bag_format: str, image_format: str) -> None:
+    name = "ros1.bag" if bag_format == "bag" else "bag"
+    bag = make_bag(tmp_path, name, bag_format=bag_format, image_format=image_format, frames=5)
+    counts = extract_bag(bag, tmp_path / "extract", ExtractConfig())
+    assert counts["frames"] == 5
+    store = FrameStore(tmp_path / "extract")
+    image = store.image(2)
+    assert image.shape == (360, 640, 3)
+    assert store.cloud(2).shape[1] == 5 and len(store.cloud(2)) > 1000
+    table = read_table(tmp_path / "extract" / "frames.parquet")
+    assert np.all(np.abs(table["dt_s"]) < 0.04)
+
+
+def test_clock_offset_is_corrected_by_time_offset(tmp_path: Path) -> None:
+    bag = make_bag(tmp_path, "offset", clock_offset_s=3.2, frames=8)
+    failing = calib("extract", str(bag), "--work", str(tmp_path / "w1"), "-q")
+    assert failing.returncode == 2 and "--time-offset" in failing.stderr
+    counts = extract_bag(bag, tmp_path / "w2", ExtractConfig(time_offset_s=-3.2))
+    assert counts["frames"] == 8 and counts["pairing"]["dt_abs_max_s"] < 0.04
+
+
+def test_pairing_nearest_within_max_dt() -> None:
+    clouds = np.array([0, 100, 200], np.int64) * 1_000_000
+    images = np.array([5, 140, 400], np.int64) * 1_000_000
+    assert pair_stamps(clouds, images, 0.0, 0.05).tolist() == [0, 1, -1]
+
+
+def test_caching_skips_current_and_reruns_changed(small_bag: Path, tmp_path: Path) -> None:
+    first = run_extract(small_bag, tmp_path, Config())
+    second = run_extract(small_bag, tmp_path, Config())
+    assert not first.skipped and second.skipped
+    changed = Config(extract=ExtractConfig(max_frames=5))
+    third = run_extract(small_bag, tmp_path, changed)
+    assert not third.skipped and third.manifest["counts"]["frames"] == 5
+
+
+def test_another_bag_in_the_work_dir_needs_force(small_bag: Path, tmp_path: Path) -> None:
+    run_extract(small_bag, tmp_path / "w", Config())
+    other = make_bag(tmp_path, "other", seed=9, frames=4)
+    result = calib("extract", str(other), "--work", str(tmp_path / "w"), "-q")
+    assert result.returncode == 2 and "--force" in result.stderr
+    assert calib("extract", str(other), "--work", str(tmp_path / "w"), "-q", "--force").returncode == 0
+
+
+@pytest.mark.parametrize("case", ["not_a_bag", "truncated", "empty", "missing_topic"])
+def test_bad_inputs_exit_2_with_one_line(small_bag: Path, tmp_path: Path, case: str) -> None:
+    if case == "not_a_bag":
+        path = tmp_path / "notes.txt"
+        path.write_text("hello")
+        args = [str(path)]
+    elif case == "truncated":
+        source = next(small_bag.glob("*.mcap"))
+        path = tmp_path / "cut.mcap"
+        path.write_bytes(source.read_bytes()[: source.stat().st_size // 3])
+        args = [str(path)]
+    elif case == "empty":
+        path = tmp_path / "empty.mcap"
+        path.write_bytes(b"")
+        args = [str(path)]
+    else:
+        args = [str(small_bag), "--image-topic", "/nope"]
+    result = calib("extract", *args, "--work", str(tmp_path / "w"), "-q")
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    assert result.stderr.strip().startswith("error:")
+    assert not (tmp_path / "w" / "extract" / "manifest.json").exists()
+    if case == "missing_topic":
+        assert "/camera/image/compressed" in result.stderr  # the listing of existing topics
+
+
+def test_unwritable_work_dir(small_bag: Path, tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = calib("extract", str(small_bag), "--work", str(blocker / "sub"), "-q")
+    assert result.returncode == 2 and "Traceback" not in result.stderr

@@ -1,0 +1,93 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from calibrefine_cli.errors import DegenerateError, ModelError
+from calibrefine_cli.geometry.homography import project, reprojection_errors
+from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.match.train import TrainingData, TrainSettings, load_model, score_frames, train_cfd
+
+H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
+
+
+def moving_scene(frames: int, seed: int, objects: int = 12, camera_only: int = 2) -> DetectionSet:
+    """Objects moving along straight lanes; half of the LiDAR objects lie outside the camera view."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform([-40, -40], [60, 40], (objects, 2))
+    velocity = rng.choice([-1, 1], (objects, 1)) * rng.uniform(0.5, 1.2, (objects, 1)) * rng.permutation(np.eye(2)[rng.integers(0, 2, objects)])
+    camera_rows, lidar_rows, uv_all, xy_all = [], [], [], []
+    for frame in range(frames):
+        xy = start + velocity * frame
+        uv = project(H_TRUE, xy)
+        depth = xy @ H_TRUE[2, :2] + H_TRUE[2, 2]
+        inside = (depth > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
+        seen = uv[inside] + rng.normal(0, 3.0, (inside.sum(), 2))
+        seen = np.vstack([seen, rng.uniform([0, 0], [1920, 1080], (camera_only, 2))])
+        lidar_rows.append(np.arange(len(xy)) + sum(len(x) for x in xy_all))
+        camera_rows.append(np.arange(len(seen)) + sum(len(u) for u in uv_all))
+        xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
+        uv_all.append(seen)
+    xy = np.vstack(xy_all)
+    return DetectionSet(frames, camera_rows, lidar_rows, np.vstack(uv_all), np.zeros((0, 4)), xy,
+                        np.column_stack([xy, np.zeros(len(xy))]), (1920, 1080))
+
+
+def test_label_free_bootstrap_recovers_the_true_homography() -> None:
+    det = moving_scene(60, seed=0)
+    result = bootstrap(det, gate_px=40.0, hypotheses=3000)
+    grid = np.stack(np.meshgrid(np.linspace(8, 45, 10), np.linspace(-20, 20, 10)), -1).reshape(-1, 2)
+    uv = project(H_TRUE, grid)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
+    assert reprojection_errors(result.H, grid[inside], uv[inside]).mean() < 5.0  # px, noise sigma 3 px
+
+
+def test_bootstrap_with_too_few_objects_is_a_clear_error() -> None:
+    det = moving_scene(3, seed=1, objects=1, camera_only=0)
+    with pytest.raises(DegenerateError, match="too few|track pairs"):
+        bootstrap(det)
+
+
+def tiny_data(seed: int) -> TrainingData:
+    det = moving_scene(24, seed=seed, objects=8)
+    rng = np.random.default_rng(seed)
+    crops = rng.integers(0, 255, (len(det.camera_uv), 24, 24, 3), dtype=np.uint8)
+    points = rng.normal(0, 0.5, (len(det.lidar_xy), 32, 4)).astype(np.float32)
+    positives = set()
+    for frame in range(det.frames):
+        projected = project(H_TRUE, det.lidar_xy[det.lidar_rows[frame]])
+        uv = det.camera_uv[det.camera_rows[frame]]
+        for i, c in enumerate(det.camera_rows[frame]):
+            distance = np.linalg.norm(projected - uv[i], axis=1)
+            if distance.min() < 15:
+                positives.add((int(c), int(det.lidar_rows[frame][distance.argmin()])))
+    return TrainingData(det, crops, points, positives, np.full(len(crops), -1), np.full(len(points), -1))
+
+
+def test_tiny_cfd_trains_and_its_checkpoint_round_trips(tmp_path: Path) -> None:
+    torch.set_num_threads(2)
+    data = tiny_data(0)
+    model, report = train_cfd(data, TrainSettings(epochs=6, batch_frames=6, learning_rate=3e-3), tmp_path / "cfd.pt")
+    losses = [row["loss"] for row in report["history"]]
+    assert losses[-1] < losses[0]
+    loaded, _ = load_model(tmp_path / "cfd.pt")
+    frames = list(range(data.detections.frames))
+    a = score_frames(model, data, frames, torch.device("cpu"))
+    b = score_frames(loaded, data, frames, torch.device("cpu"))
+    for frame in a:
+        np.testing.assert_allclose(a[frame][0], b[frame][0], atol=1e-6)
+
+
+def test_checkpoint_that_does_not_fit_its_config_is_a_model_error(tmp_path: Path) -> None:
+    data = tiny_data(1)
+    train_cfd(data, TrainSettings(epochs=1, batch_frames=12), tmp_path / "cfd.pt")
+    state = torch.load(tmp_path / "cfd.pt", weights_only=False)
+    state["config"]["width"] = 16
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(ModelError, match="do not fit"):
+        load_model(tmp_path / "bad.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelError):
+        load_model(tmp_path / "junk.pt")

@@ -1,0 +1,36 @@
+import json
+
+import numpy as np
+
+from calibrefine_cli.io.extract import FrameStore, extract_bag
+from calibrefine_cli.config import ExtractConfig
+
+
+def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag, tmp_path) -> None:
+    truth = json.loads((small_bag.parent / "small.truth.json").read_text())
+    H = np.array(truth["H_pixel_from_lidar_ground"])
+    K, T = np.array(truth["K"]), np.array(truth["T_camera_lidar"])
+    plane = truth["ground_plane_lidar"]
+    extract_bag(small_bag, tmp_path, ExtractConfig())
+    cloud = np.array(FrameStore(tmp_path).cloud(0))
+    ground_z = plane["a"] * cloud[:, 0] + plane["b"] * cloud[:, 1] + plane["c"]
+    ground = cloud[np.abs(cloud[:, 2] - ground_z) < 0.1]
+    assert len(ground) > 500
+    on_plane = np.column_stack([ground[:, 0], ground[:, 1], plane["a"] * ground[:, 0] + plane["b"] * ground[:, 1] + plane["c"]])
+    camera = on_plane @ T[:3, :3].T + T[:3, 3]
+    front = camera[:, 2] > 1.0
+    pixels = camera[front] @ K.T
+    pixels = pixels[:, :2] / pixels[:, 2:]
+    mapped = np.column_stack([ground[front, :2], np.ones(front.sum())]) @ H.T
+    mapped = mapped[:, :2] / mapped[:, 2:]
+    assert np.abs(mapped - pixels).max() < 0.1  # sub-pixel
+
+
+def test_simulator_is_deterministic_for_a_seed(tmp_path) -> None:
+    from tests.conftest import make_bag
+    from calibrefine_cli.io.artifacts import read_table
+
+    a = read_table(make_bag(tmp_path / "a", "bag").parent / "bag.objects.parquet")
+    b = read_table(make_bag(tmp_path / "b", "bag").parent / "bag.objects.parquet")
+    np.testing.assert_array_equal(a["cx"], b["cx"])
+    assert len(a["object_id"]) > 0
