@@ -144,7 +144,7 @@ def truth_errors(work: Path, matrices: dict[str, np.ndarray]) -> dict[str, Any] 
         return None
     floor_H, _ = cv2.findHomography(xy, uv, 0)
     H_gt = np.array(bump["H_pixel_from_lidar_ground_after"] if bump else truth["H_pixel_from_lidar_ground"])
-    out: dict[str, Any] = {"pairs": int(len(xy)), "from_frame": start,
+    out: dict[str, Any] = {"pairs": len(xy), "from_frame": start,
                            "definition": "true box center (x, y) <-> visible image box center; visibility >= 0.5, hits >= 20, box not cut by the image border"}
     for name, H in {**matrices, "floor": floor_H, "ground_plane_H_gt": H_gt}.items():
         errors = reprojection_errors(np.asarray(H), xy, uv)

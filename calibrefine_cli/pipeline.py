@@ -14,7 +14,13 @@ from typing import Any
 
 from calibrefine_cli.config import Config, to_dict
 from calibrefine_cli.errors import ArtifactError
-from calibrefine_cli.io.artifacts import begin_stage, file_fingerprint, load_manifest, stage_is_current, stage_run_id
+from calibrefine_cli.io.artifacts import (
+    begin_stage,
+    file_fingerprint,
+    load_manifest,
+    stage_is_current,
+    stage_run_id,
+)
 
 ProgressFactory = Callable[[str], Callable[[int, int], None] | None]
 

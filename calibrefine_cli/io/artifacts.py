@@ -121,9 +121,8 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
 
 
 def write_npz(target: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    with atomic_path(target) as temp_path:
-        with open(temp_path, "wb") as stream:
-            np.savez(stream, **{name: np.asarray(value) for name, value in arrays.items()})
+    with atomic_path(target) as temp_path, open(temp_path, "wb") as stream:
+        np.savez(stream, **{name: np.asarray(value) for name, value in arrays.items()})
 
 
 def read_npz(path: Path) -> dict[str, np.ndarray]:

@@ -17,7 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from calibrefine_cli.errors import DegenerateError
-from calibrefine_cli.geometry.homography import dlt, fit_homography, project, projective_depth, reprojection_errors
+from calibrefine_cli.geometry.homography import (
+    dlt,
+    fit_homography,
+    project,
+    projective_depth,
+    reprojection_errors,
+)
 from calibrefine_cli.geometry.sampling import match_points
 from calibrefine_cli.match.frames import DetectionSet
 

@@ -19,7 +19,14 @@ from calibrefine_cli.geometry.homography import project, projective_depth
 from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
 from calibrefine_cli.match.bootstrap import bootstrap
 from calibrefine_cli.match.frames import DetectionSet, load_detections
-from calibrefine_cli.match.train import TrainingData, TrainSettings, load_model, score_frames, select_matches, train_cfd
+from calibrefine_cli.match.train import (
+    TrainingData,
+    TrainSettings,
+    load_model,
+    score_frames,
+    select_matches,
+    train_cfd,
+)
 
 Progress = Callable[[int, int], None]
 

@@ -21,8 +21,8 @@ class CoarseResult:
     def metrics(self) -> dict[str, float]:
         return {
             "aed_px": aed(self.errors[self.inliers]), "rmse_px": rmse(self.errors[self.inliers]),
-            "aed_all_pairs_px": aed(self.errors), "pairs": int(len(self.errors)),
-            "inliers": int(self.inliers.sum()), "sampled": int(len(self.sampled)),
+            "aed_all_pairs_px": aed(self.errors), "pairs": len(self.errors),
+            "inliers": int(self.inliers.sum()), "sampled": len(self.sampled),
         }
 
 

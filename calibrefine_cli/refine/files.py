@@ -35,10 +35,11 @@ def calibration_document(H: np.ndarray, stage: str, image_size: tuple[int, int],
 
 def write_calibration(directory: Path, document: dict[str, Any]) -> tuple[Path, Path]:
     """Write calibration.json and calibration.yaml atomically; returns both paths."""
+    import json
+
     import yaml
 
     from calibrefine_cli.io.artifacts import _json_default
-    import json
 
     json_path = directory / "calibration.json"
     yaml_path = directory / "calibration.yaml"

@@ -24,7 +24,13 @@ import numpy as np
 
 from calibrefine_cli.config import RefineConfig
 from calibrefine_cli.errors import DegenerateError
-from calibrefine_cli.geometry.homography import aed, fit_homography, project, projective_depth, reprojection_errors
+from calibrefine_cli.geometry.homography import (
+    aed,
+    fit_homography,
+    project,
+    projective_depth,
+    reprojection_errors,
+)
 from calibrefine_cli.geometry.sampling import block_sample, match_points
 from calibrefine_cli.match.frames import DetectionSet
 
@@ -118,7 +124,7 @@ def iterative_refinement(
         elif result.flags and result.flags[-1]["reconverged_frame"] < 0 and recovering_since is None:
             if frame - adopted_frame >= config.monitor_window // 2 and _window_median_norm(residual_log, frame, config.monitor_window // 2) <= config.monitor_min_shift_px:
                 result.flags[-1]["reconverged_frame"] = frame
-        result.monitor.append({"frame": frame, "matches": int(len(lidar_index)), "shift_px": shift, "z": z_score,
+        result.monitor.append({"frame": frame, "matches": len(lidar_index), "shift_px": shift, "z": z_score,
                                "flagged": flagged, "recovering": recovering_since is not None})
         if (frame + 1) % config.interval_frames == 0 and recovering_since is None:
             previous = H_best

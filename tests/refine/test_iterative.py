@@ -41,7 +41,7 @@ def test_algorithm_1_improves_a_perturbed_coarse_matrix() -> None:
     before = truth_aed(perturbed)
     result = iterative_refinement(det, perturbed, RefineConfig(interval_frames=50))
     after = truth_aed(result.H)
-    assert 8.0 < before and after < 0.3 * before and after < 1.5
+    assert before > 8.0 and after < 0.3 * before and after < 1.5
     assert any(row["updated"] for row in result.evolution)
     assert not result.flags
 

@@ -2,8 +2,8 @@ import json
 
 import numpy as np
 
-from calibrefine_cli.io.extract import FrameStore, extract_bag
 from calibrefine_cli.config import ExtractConfig
+from calibrefine_cli.io.extract import FrameStore, extract_bag
 
 
 def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag, tmp_path) -> None:
@@ -27,8 +27,8 @@ def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag, 
 
 
 def test_simulator_is_deterministic_for_a_seed(tmp_path) -> None:
-    from tests.conftest import make_bag
     from calibrefine_cli.io.artifacts import read_table
+    from tests.conftest import make_bag
 
     a = read_table(make_bag(tmp_path / "a", "bag").parent / "bag.objects.parquet")
     b = read_table(make_bag(tmp_path / "b", "bag").parent / "bag.objects.parquet")
