@@ -68,7 +68,6 @@ def main() -> None:
                                    capture_output=True, text=True, check=True)
             print(f"{frames} frames: floor {bare:.1f} pairs/s, extract {rate:.1f} frames/s "
                   f"(ratio {rate / bare:.2f}), peak RSS growth {float(child.stdout.strip()):.0f} MiB")
-    del resource
 
 
 if __name__ == "__main__":
