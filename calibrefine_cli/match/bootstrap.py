@@ -89,6 +89,13 @@ def support_score(H: np.ndarray, camera: np.ndarray, lidar: np.ndarray, gate: fl
     return float(np.clip(1.0 - nearest / gate, 0.0, 1.0).sum())
 
 
+def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of LiDAR points (N, 2); points behind the camera (beyond the horizon) become NaN."""
+    projected = project(H, xy)
+    projected[projective_depth(H, xy) <= 0] = np.nan
+    return projected
+
+
 def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float) -> float:
     """Soft count of greedy one-to-one matches within `gate` over `frames`."""
     total = 0.0
@@ -96,9 +103,7 @@ def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         if len(camera_rows) == 0 or len(lidar_rows) == 0:
             continue
-        xy = det.lidar_xy[lidar_rows]
-        projected = project(H, xy)
-        projected[projective_depth(H, xy) <= 0] = np.nan
+        projected = project_in_front(H, det.lidar_xy[lidar_rows])
         uv = det.camera_uv[camera_rows]
         for lidar_index, camera_index in match_points(projected, uv, gate):
             total += 1.0 - float(np.linalg.norm(projected[lidar_index] - uv[camera_index])) / gate
@@ -112,9 +117,7 @@ def gated_matches(H: np.ndarray, det: DetectionSet, gate: float) -> list[tuple[i
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         if len(camera_rows) == 0 or len(lidar_rows) == 0:
             continue
-        xy = det.lidar_xy[lidar_rows]
-        projected = project(H, xy)
-        projected[projective_depth(H, xy) <= 0] = np.nan
+        projected = project_in_front(H, det.lidar_xy[lidar_rows])
         for lidar_index, camera_index in match_points(projected, det.camera_uv[camera_rows], gate):
             out.append((frame, int(camera_rows[camera_index]), int(lidar_rows[lidar_index])))
     return out

@@ -28,10 +28,10 @@ from calibrefine_cli.geometry.homography import (
     aed,
     fit_homography,
     project,
-    projective_depth,
     reprojection_errors,
 )
 from calibrefine_cli.geometry.sampling import block_sample, match_points
+from calibrefine_cli.match.bootstrap import project_in_front
 from calibrefine_cli.match.frames import DetectionSet
 
 
@@ -39,9 +39,7 @@ def frame_matches(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, gate: float) ->
     """Greedy matches of one frame under H: (K,) lidar indices and (K,) camera indices."""
     if len(xy) == 0 or len(uv) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    projected = project(H, xy)
-    projected[projective_depth(H, xy) <= 0] = np.nan
-    pairs = match_points(projected, uv, gate)
+    pairs = match_points(project_in_front(H, xy), uv, gate)
     if not pairs:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     array = np.array(pairs, np.int64)

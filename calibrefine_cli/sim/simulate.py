@@ -156,8 +156,6 @@ class _BagSink:
         self.sequence = 0
 
     def _add(self, topic: str, msgtype: str) -> Any:
-        if self.ros1:
-            return self.writer.add_connection(topic, msgtype, typestore=self.typestore)
         return self.writer.add_connection(topic, msgtype, typestore=self.typestore)
 
     def _header(self, stamp_ns: int, frame_id: str) -> Any:
