@@ -68,8 +68,9 @@ class MatchConfig:
     seed: int = 0
     device: str = "cpu"
     bootstrap_gate_px: float = 40.0  # pixels: a candidate pair is consistent with a hypothesis within this
-    bootstrap_hypotheses: int = 4000  # track-pair hypotheses tried by the label-free search
+    bootstrap_hypotheses: int = 300000  # most track-pair hypotheses tried (all pairs when fewer)
     time_budget_s: float = 240.0  # CPU seconds allowed for CFD training
+    prior_gate_px: float = 120.0  # pixels: label-free mode only matches pairs the bootstrap H puts this close
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,7 @@ class CoarseConfig:
     ransac_iterations: int = 5000
     block_px: int = 80  # pixels: side of a block in block-based sampling
     block_stride: int = 1  # keep every (stride+1)-th block in each direction (paper: skip one)
+    min_sampled: int = 32  # fewer block-sampled pairs than this: keep every block, then all inliers
 
 
 @dataclass(frozen=True)
@@ -134,7 +136,7 @@ def with_updates(section: Any, **updates: Any) -> Any:
 
 
 PIXEL_FIELDS = {
-    "MatchConfig": ("bootstrap_gate_px",),
+    "MatchConfig": ("bootstrap_gate_px", "prior_gate_px"),
     "CoarseConfig": ("ransac_threshold_px", "block_px"),
     "RefineConfig": ("gate_px", "score_cap_px", "block_px", "monitor_min_shift_px"),
     "AttentionConfig": ("gate_px",),

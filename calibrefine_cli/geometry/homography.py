@@ -60,6 +60,38 @@ def dlt(xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
 
 
+def batched_dlt(xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Many DLT homographies at once: xy (B, P, 2) [m], uv (B, P, 2) pixels, P >= 4 -> H (B, 3, 3).
+
+    One Hartley normalization over all B x P points (the batch shares a frame), then one batched SVD.
+    Rows that cannot be normalized (H[2, 2] ~ 0) are returned unscaled.
+    """
+    source_t, target_t = _hartley(xy.reshape(-1, 2)), _hartley(uv.reshape(-1, 2))
+    source = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2) @ source_t.T
+    target = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=2) @ target_t.T
+    batch, count = xy.shape[:2]
+    rows = np.zeros((batch, 2 * count, 9))
+    rows[:, 0::2, 0:3] = source
+    rows[:, 0::2, 6:9] = -target[:, :, 0:1] * source
+    rows[:, 1::2, 3:6] = source
+    rows[:, 1::2, 6:9] = -target[:, :, 1:2] * source
+    _, _, vt = np.linalg.svd(rows)
+    H = np.linalg.inv(target_t) @ vt[:, -1].reshape(batch, 3, 3) @ source_t
+    scale = H[:, 2, 2]
+    ok = np.abs(scale) > 1e-12
+    H[ok] /= scale[ok, None, None]
+    return H
+
+
+def batched_project(H: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project xy (B, P, 2) with H (B, 3, 3): pixels (B, P, 2) and projective depth (B, P)."""
+    homogeneous = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2) @ np.transpose(H, (0, 2, 1))
+    depth = homogeneous[:, :, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pixels = homogeneous[:, :, :2] / depth[:, :, None]
+    return pixels, depth
+
+
 def reprojection_errors(H: np.ndarray, xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """(N,) Euclidean distance between H-projected LiDAR points and their pixels; inf if unmappable."""
     distance = np.linalg.norm(project(H, xy) - uv, axis=1)

@@ -2,11 +2,13 @@
 
 1. Track objects over frames in each sensor (greedy nearest neighbour, gated).
 2. Candidate track pairs: a LiDAR track and a camera track that coexist for several frames.
-3. Hypotheses: two candidate track pairs of different objects that coexist; a normalized DLT over
-   their per-frame center pairs gives H, kept only if it fits them tightly, keeps the tracks on one
-   side of the horizon and is not degenerate.
-4. Score: over all frames, the camera detections that have a projected LiDAR center within the gate
-   (soft count). The best hypotheses are re-estimated from all their gated greedy matches (RANSAC).
+3. Hypotheses: every two candidate track pairs of different objects (a random subset when there are
+   more than `hypotheses`); a batched normalized DLT over points spread along both tracks gives H,
+   kept only if it fits them tightly and keeps them on one side of the horizon.
+4. Score: over all frames, the camera detections that have a projected LiDAR center within the gate,
+   counted per image block with a cap (block coverage). A raw count lets a wrong H win by pairing a
+   static false detection with a static cluster in every frame; the true H explains moving objects
+   all over the image. The best hypotheses are re-estimated from all their gated greedy matches (RANSAC).
 The final gated matches are pseudo-labels (same); the other pairs of those frames are negatives.
 """
 
@@ -18,12 +20,12 @@ import numpy as np
 
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import (
-    dlt,
+    batched_dlt,
+    batched_project,
     fit_homography,
     project,
     projective_depth,
-    reprojection_errors,
-)
+    )
 from calibrefine_cli.geometry.sampling import match_points
 from calibrefine_cli.match.frames import DetectionSet
 
@@ -56,7 +58,7 @@ def build_tracks(positions: list[np.ndarray], gate: float, min_length: int) -> l
 class BootstrapResult:
     H: np.ndarray  # (3, 3) LiDAR ground -> pixels
     pairs: list[tuple[int, int, int]]  # (frame, camera row, lidar row) pseudo-positive pairs
-    support: int  # camera detections explained by H over all frames
+    support: int  # block coverage of the matches H explains over all frames
     hypotheses: int  # hypotheses scored
     candidate_track_pairs: int
 
@@ -73,20 +75,18 @@ def _padded(det: DetectionSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     return camera, lidar, np.isfinite(camera[..., 0]), np.isfinite(lidar[..., 0])
 
 
-def support_score(H: np.ndarray, camera: np.ndarray, lidar: np.ndarray, gate: float) -> float:
-    """Soft count of camera detections with a projected LiDAR center within `gate` pixels."""
-    flat = lidar.reshape(-1, 2)
-    valid = np.isfinite(flat[:, 0])
-    projected = np.full(flat.shape, np.nan)
-    if valid.any():
-        depth = projective_depth(H, flat[valid])
-        points = project(H, flat[valid])
-        points[depth <= 0] = np.nan
-        projected[valid] = points
-    projected = projected.reshape(lidar.shape)
-    distance = np.linalg.norm(camera[:, :, None, :] - projected[:, None, :, :], axis=3)
-    nearest = np.nanmin(np.where(np.isfinite(distance), distance, np.inf), axis=2)
-    return float(np.clip(1.0 - nearest / gate, 0.0, 1.0).sum())
+def coverage(uv: np.ndarray, weights: np.ndarray, block_px: float, cap: float) -> float:
+    """Block coverage of weighted image points: sum over image blocks of min(cap, sum of weights in the block).
+
+    uv (N, 2) pixels, weights (N,) in [0, 1].
+    """
+    if len(uv) == 0:
+        return 0.0
+    blocks = np.floor(uv / block_px).astype(np.int64)
+    keys = blocks[:, 0] * 1_000_003 + blocks[:, 1]
+    _, inverse = np.unique(keys, return_inverse=True)
+    per_block = np.bincount(inverse, weights=weights)
+    return float(np.minimum(per_block, cap).sum())
 
 
 def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -96,9 +96,9 @@ def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return projected
 
 
-def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float) -> float:
-    """Soft count of greedy one-to-one matches within `gate` over `frames`."""
-    total = 0.0
+def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float, block_px: float, cap: float = 3.0) -> float:
+    """Block coverage of greedy one-to-one matches within `gate` over `frames` (soft weights 1 - d / gate)."""
+    points, weights = [], []
     for frame in frames:
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         if len(camera_rows) == 0 or len(lidar_rows) == 0:
@@ -106,8 +106,9 @@ def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate
         projected = project_in_front(H, det.lidar_xy[lidar_rows])
         uv = det.camera_uv[camera_rows]
         for lidar_index, camera_index in match_points(projected, uv, gate):
-            total += 1.0 - float(np.linalg.norm(projected[lidar_index] - uv[camera_index])) / gate
-    return total
+            points.append(uv[camera_index])
+            weights.append(1.0 - float(np.linalg.norm(projected[lidar_index] - uv[camera_index])) / gate)
+    return coverage(np.array(points).reshape(-1, 2), np.array(weights), block_px, cap)
 
 
 def gated_matches(H: np.ndarray, det: DetectionSet, gate: float) -> list[tuple[int, int, int]]:
@@ -123,21 +124,71 @@ def gated_matches(H: np.ndarray, det: DetectionSet, gate: float) -> list[tuple[i
     return out
 
 
-def _plausible(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, fit_px: float) -> bool:
-    if not np.all(np.isfinite(H)):
-        return False
-    depth = projective_depth(H, xy)
-    if not (np.all(depth > 0) or np.all(depth < 0)):
-        return False
-    errors = reprojection_errors(H, xy, uv)
-    return bool(np.median(errors) < fit_px and np.percentile(errors, 80) < 2 * fit_px)
+_CHUNK = 20000  # hypotheses fitted per batched SVD
+_SCORE_CHUNK = 400  # hypotheses scored per batched projection
+_SAMPLE = 8  # points taken along each track for the hypothesis fit
+
+
+def _spread_sample(points: np.ndarray) -> np.ndarray:
+    """(_SAMPLE, 2) points evenly spread along a track's (K, 2) points (repeats when K < _SAMPLE)."""
+    return points[np.linspace(0, len(points) - 1, _SAMPLE).round().astype(int)]
+
+
+def _batched_plausible(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, fit_px: float) -> np.ndarray:
+    """(B,) bool: H fits its own points tightly and keeps them all on one side of the horizon."""
+    pixels, depth = batched_project(H, xy)
+    errors = np.linalg.norm(pixels - uv, axis=2)
+    errors[~np.isfinite(errors)] = np.inf
+    one_side = np.all(depth > 0, axis=1) | np.all(depth < 0, axis=1)
+    finite = np.all(np.isfinite(H.reshape(len(H), -1)), axis=1)
+    return finite & one_side & (np.median(errors, axis=1) < fit_px) & (np.percentile(errors, 80, axis=1) < 2 * fit_px)
+
+
+class _QuickScorer:
+    """Batched quick score over a fixed frame subset: camera (F, C, 2), lidar (F, L, 2), NaN-padded."""
+
+    def __init__(self, camera: np.ndarray, lidar: np.ndarray, gate: float, block_px: float, cap: float = 3.0) -> None:
+        self.frames, self.camera_slots = camera.shape[:2]
+        self.lidar_slots = lidar.shape[1]
+        self.camera = camera
+        self.lidar = lidar.reshape(-1, 2)
+        self.lidar_valid = np.isfinite(self.lidar[:, 0])
+        self.lidar_filled = np.where(self.lidar_valid[:, None], self.lidar, 0.0)
+        self.gate, self.cap = gate, cap
+        flat = camera.reshape(-1, 2)
+        valid = np.isfinite(flat[:, 0])
+        blocks = np.floor(np.where(valid[:, None], flat, 0.0) / block_px).astype(np.int64)
+        keys = blocks[:, 0] * 1_000_003 + blocks[:, 1]
+        _, inverse = np.unique(keys, return_inverse=True)
+        self.block_of = np.where(valid, inverse, -1)
+        self.blocks = int(inverse.max()) + 1 if len(inverse) else 0
+
+    def __call__(self, H: np.ndarray) -> np.ndarray:
+        """(S,) block-coverage scores of S homographies (S, 3, 3)."""
+        count = len(H)
+        pixels, depth = batched_project(H, np.broadcast_to(self.lidar_filled, (count,) + self.lidar_filled.shape))
+        usable = self.lidar_valid[None, :] & (depth > 0)
+        pixels = np.where(usable[:, :, None], pixels, np.nan).reshape(count, self.frames, 1, self.lidar_slots, 2)
+        distance = np.linalg.norm(self.camera[None, :, :, None, :] - pixels, axis=4)
+        nearest = np.min(np.where(np.isfinite(distance), distance, np.inf), axis=3).reshape(count, -1)
+        weights = np.clip(1.0 - nearest / self.gate, 0.0, 1.0)
+        weights[:, self.block_of < 0] = 0.0
+        per_block = np.zeros((count, max(self.blocks, 1)))
+        columns = np.flatnonzero(self.block_of >= 0)
+        np.add.at(per_block, (slice(None), self.block_of[columns]), weights[:, columns])
+        return np.minimum(per_block, self.cap).sum(axis=1)
 
 
 def bootstrap(
-    det: DetectionSet, gate_px: float = 40.0, hypotheses: int = 4000, seed: int = 0,
+    det: DetectionSet, gate_px: float = 40.0, hypotheses: int = 300000, seed: int = 0,
     lidar_track_gate_m: float = 2.5, camera_track_gate_px: float = 90.0, min_track: int = 5,
+    block_px: float | None = None,
 ) -> BootstrapResult:
-    """Find the homography consistent with the most frames' candidate pairs (see module doc)."""
+    """Find the homography consistent with the most frames' candidate pairs (see module doc).
+
+    `block_px` is the side of the coverage blocks (default: 2 x the gate).
+    """
+    block = 2.0 * gate_px if block_px is None else block_px
     rng = np.random.default_rng(seed)
     camera_tracks = build_tracks([det.camera_uv[r] for r in det.camera_rows], camera_track_gate_px, min_track)
     lidar_tracks = build_tracks([det.lidar_xy[r] for r in det.lidar_rows], lidar_track_gate_m, min_track)
@@ -165,26 +216,30 @@ def bootstrap(
         )
     camera, lidar, _, _ = _padded(det)
     score_frames = np.linspace(0, det.frames - 1, min(det.frames, 80)).round().astype(int)
-    camera_subset, lidar_subset = camera[score_frames], lidar[score_frames]
+    scorer = _QuickScorer(camera[score_frames], lidar[score_frames], gate_px, block)
+    xy_samples = np.stack([_spread_sample(c[3]) for c in candidates])
+    uv_samples = np.stack([_spread_sample(c[4]) for c in candidates])
+    lidar_ids = np.array([c[0] for c in candidates])
+    camera_ids = np.array([c[1] for c in candidates])
+    first, second = np.triu_indices(len(candidates), k=1)
+    distinct = (lidar_ids[first] != lidar_ids[second]) & (camera_ids[first] != camera_ids[second])
+    first, second = first[distinct], second[distinct]
+    if len(first) > hypotheses:
+        chosen = np.sort(rng.choice(len(first), hypotheses, replace=False))
+        first, second = first[chosen], second[chosen]
+    tried = len(first)
     scored: list[tuple[float, np.ndarray]] = []
-    tried = 0
-    attempts = 0
-    while tried < hypotheses and attempts < hypotheses * 5:
-        attempts += 1
-        first, second = rng.choice(len(candidates), 2, replace=False)
-        a, b = candidates[first], candidates[second]
-        if a[0] == b[0] or a[1] == b[1]:
-            continue
-        xy = np.vstack([a[3], b[3]])
-        uv = np.vstack([a[4], b[4]])
-        try:
-            H = dlt(xy, uv)
-        except (DegenerateError, np.linalg.LinAlgError):
-            continue
-        tried += 1
-        if not _plausible(H, xy, uv, fit_px=gate_px / 2):
-            continue
-        scored.append((support_score(H, camera_subset, lidar_subset, gate_px), H))
+    for begin in range(0, tried, _CHUNK):
+        a, b = first[begin:begin + _CHUNK], second[begin:begin + _CHUNK]
+        xy = np.concatenate([xy_samples[a], xy_samples[b]], axis=1)
+        uv = np.concatenate([uv_samples[a], uv_samples[b]], axis=1)
+        with np.errstate(all="ignore"):
+            H = batched_dlt(xy, uv)
+            keep = _batched_plausible(H, xy, uv, fit_px=gate_px / 2)
+        for start_index in range(0, int(keep.sum()), _SCORE_CHUNK):
+            survivors = H[keep][start_index:start_index + _SCORE_CHUNK]
+            for value, matrix in zip(scorer(survivors), survivors):
+                scored.append((float(value), matrix))
     if not scored:
         raise DegenerateError(
             f"no plausible homography among {tried} hypotheses; the objects seen by both sensors are too few or too still"
@@ -192,11 +247,11 @@ def bootstrap(
     scored.sort(key=lambda item: -item[0])
     # the quick score lets a collapsing H count one LiDAR point for many boxes: re-rank one-to-one
     subset = [int(f) for f in score_frames]
-    reranked = sorted(scored[:60], key=lambda item: -one_to_one_support(item[1], det, subset, gate_px))
+    reranked = sorted(scored[:60], key=lambda item: -one_to_one_support(item[1], det, subset, gate_px, block))
     best_H, best_support, best_pairs = None, -1.0, []
     for _, H in reranked[:8]:
         refined, pairs = _refine(H, det, gate_px)
-        support = one_to_one_support(refined, det, list(range(det.frames)), gate_px)
+        support = one_to_one_support(refined, det, list(range(det.frames)), gate_px, block)
         if support > best_support:
             best_H, best_support, best_pairs = refined, support, pairs
     assert best_H is not None

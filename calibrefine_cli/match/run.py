@@ -2,7 +2,9 @@
 
 Sources of supervision, in order: a given checkpoint (`model`), a label table (`labels`), or none:
 the label-free bootstrap finds the site's homography, its consistent pairs become pseudo-labels,
-the CFD is trained on them and then matches every frame.
+the CFD is trained on them and then matches every frame. In that label-free mode the bootstrap H also
+acts as a geometric prior: a pair is matchable only when H projects the LiDAR center within
+`prior_gate_px` of the camera center (the CFD then decides between the geometrically plausible pairs).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrefine_cli.config import MatchConfig
+from calibrefine_cli.config import MatchConfig, scaled_pixels
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.geometry.homography import project, projective_depth
 from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
@@ -59,6 +61,14 @@ def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -
     return out
 
 
+def prior_mask(H: np.ndarray, uv: np.ndarray, xy: np.ndarray, gate_px: float) -> np.ndarray:
+    """(C, L) 1.0 where H projects LiDAR center xy (L, 2) within `gate_px` of camera center uv (C, 2), else 0.0."""
+    projected = project(H, xy)
+    projected[projective_depth(H, xy) <= 0] = np.nan
+    distance = np.linalg.norm(uv[:, None, :] - projected[None, :, :], axis=2)
+    return np.where(distance < gate_px, 1.0, 0.0)
+
+
 def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
     """Label table (CSV/Parquet): frame, camera_det, lidar_det (detection indices within the frame)."""
     from calibrefine_cli.detect.imports import read_detection_table
@@ -100,7 +110,10 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
     if sum(len(r) for r in det.camera_rows) == 0 or sum(len(r) for r in det.lidar_rows) == 0:
         raise InputError(f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)")
     data = training_data(work, det)
+    factor = det.image_size[0] / 1920.0
+    pixels = scaled_pixels(config, det.image_size[0])
     counts: dict[str, Any] = {}
+    prior_H: np.ndarray | None = None
     if config.model is not None:
         model, _ = load_model(Path(config.model), config.device)
         counts["source"] = f"model {config.model}"
@@ -109,11 +122,11 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
             data.positives = read_labels(Path(config.labels), det)
             counts["source"] = f"labels {config.labels}"
         else:
-            factor = det.image_size[0] / 1920.0
-            result = bootstrap(det, gate_px=config.bootstrap_gate_px * factor, hypotheses=config.bootstrap_hypotheses,
+            result = bootstrap(det, gate_px=pixels.bootstrap_gate_px, hypotheses=config.bootstrap_hypotheses,
                                seed=config.seed, camera_track_gate_px=90.0 * factor)
             data.positives = {(c, lidar_row) for _, c, lidar_row in result.pairs}
             data.lidar_candidates = in_view_candidates(det, result.H)
+            prior_H = result.H
             write_json(out_dir / "bootstrap.json", {
                 "H_pixel_from_lidar_ground": result.H, "support": result.support, "hypotheses": result.hypotheses,
                 "candidate_track_pairs": result.candidate_track_pairs, "pseudo_positive_pairs": len(result.pairs),
@@ -126,6 +139,8 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
     rows: dict[str, list[Any]] = {k: [] for k in ("frame", "camera_row", "lidar_row", "camera_det", "lidar_det", "u", "v", "x", "y", "score")}
     for frame, (probabilities, rows_c, rows_l) in scores.items():
+        if prior_H is not None:
+            probabilities = probabilities * prior_mask(prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], pixels.prior_gate_px)
         for i, j in select_matches(probabilities, config.threshold):
             c, lidar_row = int(rows_c[i]), int(rows_l[j])
             rows["frame"].append(frame)

@@ -27,10 +27,19 @@ class CoarseResult:
 
 
 def coarse_calibration(xy: np.ndarray, uv: np.ndarray, image_size: tuple[int, int], config: CoarseConfig) -> CoarseResult:
-    """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit."""
+    """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit.
+
+    Block sampling keeps one inlier per block on every (stride + 1)-th block; when that leaves fewer
+    than `min_sampled` pairs it keeps every block, and when even that is too few it uses all inliers.
+    """
     first = fit_homography(xy, uv, config.ransac_threshold_px, config.ransac_iterations)
     inlier_index = np.flatnonzero(first.inliers)
     sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, config.block_stride)]
+    if len(sampled) < config.min_sampled and config.block_stride > 0:
+        # too few pairs after skipping blocks: keep every block instead (spread still evened out)
+        sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, 0)]
+    if len(sampled) < config.min_sampled:
+        sampled = inlier_index
     if len(sampled) >= 8:
         try:
             final = fit_homography(xy[sampled], uv[sampled], config.ransac_threshold_px, config.ransac_iterations)

@@ -9,8 +9,9 @@ own greedy matches, as a truncated mean over all camera detections: min(distance
 unmatched detection counting cap. The denominator is the same for both, so neither gains by
 matching fewer pairs. H_new replaces H_best only if its score is lower.
 
-Monitor: the mean residual vector of the last W frames' matches; a shift larger than
-`monitor_min_shift_px` and `monitor_z` standard errors flags a decalibration. The accumulator is then
+Monitor: the median difference between the last W frames' residuals and the baseline residuals at
+the same image places (nearest baseline matches); a shift larger than `monitor_min_shift_px` and
+`monitor_z` standard errors (counting frames, not matches) flags a decalibration. The accumulator is then
 reset to frames from the flag on, pairs are re-acquired with a wider gate, and H is re-estimated from
 them as soon as enough post-flag pairs exist; re-convergence is the first frame whose window shift is
 back under the threshold with the new H.
@@ -80,7 +81,7 @@ def iterative_refinement(
     """Algorithm 1 over the frames in order, from H0 = H_coarse (see module doc)."""
     H_best = H0.copy()
     accumulated: list[tuple[int, int, int]] = []
-    residual_log: list[tuple[int, np.ndarray]] = []  # (frame, residual vectors) under the H in force
+    residual_log: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, camera points, residual vectors) under the H in force
     result = RefineResult(H_best)
     start_frame = 0  # first frame of the current accumulation (moves on a decalibration flag)
     adopted_frame = 0  # frame from which the H in force has been used
@@ -94,7 +95,7 @@ def iterative_refinement(
         if len(lidar_index):
             kept = block_sample(uv[camera_index], det.image_size, config.block_px, config.block_stride)
             accumulated.extend((frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept)
-        residual_log.append((frame, residuals))
+        residual_log.append((frame, uv[camera_index] if len(lidar_index) else np.zeros((0, 2)), residuals))
         shift, z_score, offset = _monitor(residual_log, frame, adopted_frame, config.monitor_window)
         flagged = False
         if recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z:
@@ -140,23 +141,38 @@ def iterative_refinement(
     return result
 
 
-def _monitor(log: list[tuple[int, np.ndarray]], frame: int, adopted_frame: int, window: int) -> tuple[float, float, np.ndarray]:
-    """Shift (px) of the last window's median residual from the baseline since H was adopted, its z, and the shift vector."""
-    recent = [r for f, r in log if f > frame - window and f >= adopted_frame]
-    baseline = [r for f, r in log if adopted_frame <= f <= frame - window]
+def _monitor(log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, adopted_frame: int, window: int) -> tuple[float, float, np.ndarray]:
+    """Shift (px) of the last window's residuals from the baseline residual field, its z, and the shift vector.
+
+    Residuals of a homography vary over the image (the model's bias differs by place), so each recent
+    residual is compared with the median residual of its nearest baseline matches in the image; a bump
+    moves all of them the same way, a stable camera leaves the differences centred on zero. Residuals of
+    consecutive frames come from the same objects, so the standard error counts frames, not matches.
+    """
+    recent = [(points, residuals) for f, points, residuals in log if f > frame - window and f >= adopted_frame]
+    baseline = [(points, residuals) for f, points, residuals in log if adopted_frame <= f <= frame - window]
     if len(recent) < window or len(baseline) < window:
         return 0.0, 0.0, np.zeros(2)
-    current = np.vstack(recent)
-    reference = np.vstack(baseline[-10 * window :])
+    current_points = np.vstack([p for p, _ in recent])
+    current = np.vstack([r for _, r in recent])
+    reference_points = np.vstack([p for p, _ in baseline[-10 * window :]])
+    reference = np.vstack([r for _, r in baseline[-10 * window :]])
     if len(current) < 10 or len(reference) < 10:
         return 0.0, 0.0, np.zeros(2)
-    offset = np.median(current, axis=0) - np.median(reference, axis=0)
-    spread = 1.4826 * np.median(np.abs(current - np.median(current, axis=0)), axis=0).mean() + 1e-6
-    return float(np.linalg.norm(offset)), float(np.linalg.norm(offset) / (spread / np.sqrt(len(current)))), offset
+    neighbours = min(7, len(reference))
+    distance = np.linalg.norm(current_points[:, None, :] - reference_points[None, :, :], axis=2)
+    nearest = np.argpartition(distance, neighbours - 1, axis=1)[:, :neighbours]
+    expected = np.median(reference[nearest], axis=1)
+    difference = current - expected
+    offset = np.median(difference, axis=0)
+    spread = 1.4826 * np.median(np.abs(difference - offset), axis=0).mean() + 1e-6
+    frames_seen = sum(1 for points, _ in recent if len(points))
+    effective = max(1.0, frames_seen / 2.0)
+    return float(np.linalg.norm(offset)), float(np.linalg.norm(offset) / (spread / np.sqrt(effective))), offset
 
 
-def _window_median_norm(log: list[tuple[int, np.ndarray]], frame: int, window: int) -> float:
-    recent = [r for f, r in log if f > frame - window]
+def _window_median_norm(log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, window: int) -> float:
+    recent = [r for f, _, r in log if f > frame - window]
     stacked = np.vstack(recent) if recent else np.zeros((0, 2))
     return float(np.linalg.norm(np.median(stacked, axis=0))) if len(stacked) >= 5 else float("inf")
 
