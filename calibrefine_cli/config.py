@@ -108,7 +108,8 @@ class AttentionConfig:
     learning_rate: float = 5e-4
     gate_px: float = 40.0  # pixels: pairs used by the self-supervised loss
     holdout_every: int = 5  # every k-th frame is held out to decide whether H* is kept
-    every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames
+    every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)
+    time_budget_s: float = 240.0  # CPU seconds allowed per training update
     seed: int = 0
     device: str = "cpu"
 

@@ -122,9 +122,10 @@ def truth_pairs(work: Path, objects_path: Path, from_frame: int = 0) -> tuple[np
     return frame[keep], xy, uv
 
 
-def truth_errors(work: Path, matrices: dict[str, np.ndarray]) -> dict[str, Any] | None:
+def truth_errors(work: Path, matrices: dict[str, np.ndarray], framewise: dict[str, np.ndarray] | None = None) -> dict[str, Any] | None:
     """AED/RMSE of each stage's H on the true pairs, the floor (H fitted to them) and H_gt's own error.
 
+    `framewise` maps a name to per-frame matrices (F, 3, 3): each true pair is scored under its frame's H.
     With a decalibration bump the true pairs are taken from the bump frame on (the final state).
     Returns None when the bag has no simulator truth.
     """
@@ -139,7 +140,7 @@ def truth_errors(work: Path, matrices: dict[str, np.ndarray]) -> dict[str, Any] 
     truth = read_json(truth_path)
     bump = truth.get("bump")
     start = int(bump["frame"]) if bump else 0
-    _, xy, uv = truth_pairs(work, objects_path, start)
+    frames, xy, uv = truth_pairs(work, objects_path, start)
     if len(xy) < 8:
         return None
     floor_H, _ = cv2.findHomography(xy, uv, 0)
@@ -148,5 +149,8 @@ def truth_errors(work: Path, matrices: dict[str, np.ndarray]) -> dict[str, Any] 
                            "definition": "true box center (x, y) <-> visible image box center; visibility >= 0.5, hits >= 20, box not cut by the image border"}
     for name, H in {**matrices, "floor": floor_H, "ground_plane_H_gt": H_gt}.items():
         errors = reprojection_errors(np.asarray(H), xy, uv)
+        out[name] = {"aed_px": aed(errors), "rmse_px": rmse(errors)}
+    for name, stack in (framewise or {}).items():
+        errors = np.concatenate([reprojection_errors(stack[f], xy[frames == f], uv[frames == f]) for f in np.unique(frames)])
         out[name] = {"aed_px": aed(errors), "rmse_px": rmse(errors)}
     return out

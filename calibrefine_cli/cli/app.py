@@ -320,12 +320,15 @@ def refine(
     model: Annotated[Path | None, typer.Option(help="CFD checkpoint for this site (skips label-free training).")] = None,
     epochs: Annotated[int | None, typer.Option(help="CFD training epochs (label-free).")] = None,
     attention: Annotated[bool, typer.Option("--attention/--no-attention", help="Run the attention refinement after Algorithm 1.")] = False,
+    attention_epochs: Annotated[int | None, typer.Option(help="Attention training epochs.")] = None,
+    attention_every: Annotated[int | None, typer.Option(help="Online schedule: retrain the attention model every K frames and at decalibration flags (0: once over the bag).")] = None,
+    tokens: Annotated[int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda for the learned stages.")] = "cpu",
     force: ForceOption = False,
     json_output: JsonOption = False,
     quiet: QuietOption = False,
 ) -> None:
-    """Iterative refinement (Algorithm 1); given a bag, runs extract, detect, match, coarse, refine."""
+    """Iterative refinement (Algorithm 1), then optionally attention; given a bag, runs every stage it needs."""
     from calibrefine_cli.cli.options import build_config
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.pipeline import run_pipeline
@@ -341,7 +344,8 @@ def refine(
         extract={"time_offset_s": time_offset, "max_dt_s": max_dt},
         match={"model": str(model) if model else None, "epochs": epochs, "device": device},
         refine={"interval_frames": interval, "gate_px": gate},
-        attention={"enabled": attention, "device": device},
+        attention={"enabled": attention, "device": device, "epochs": attention_epochs, "every_k_frames": attention_every,
+                   "tokens": tokens},
     )
     with progress_bars(not quiet) as progress:
         summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line)

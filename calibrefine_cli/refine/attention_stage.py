@@ -1,0 +1,221 @@
+"""The attention stage: build per-frame inputs, train self-supervised, keep H* only when held-out frames agree.
+
+Frames are split: every `holdout_every`-th frame is held out. The model trains on the others; the
+frame-wise H*_f (the paper's online use) and one global H* (H times the mean normalized correction)
+are each compared with the iterative H on the held-out frames' matched pairs. Each is kept only if it
+lowers the held-out AED; otherwise the iterative H stands (frame-wise: identity corrections).
+
+Scheduling (`every_k_frames` > 0, or decalibration flags from the refine stage): the model is
+(re)trained at each update frame t on the training frames before t, warm-started from the previous
+model, and predicts the frames from t to the next update; frames before the first update keep H.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.config import AttentionConfig, Config, scaled_pixels, to_dict
+from calibrefine_cli.errors import DegenerateError
+from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
+from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.refine.iterative import frame_matches
+
+
+def build_attention_data(work: Path, det: DetectionSet, H: np.ndarray, config: AttentionConfig, gate_px: float) -> Any:
+    """AttentionData for every frame: resized image, camera points, LiDAR points and pairs matched under H."""
+    import cv2
+
+    from calibrefine_cli.io.extract import FrameStore
+    from calibrefine_cli.refine.attention import AttentionData, lidar_normalization
+
+    store = FrameStore(work / "extract")
+    width, height = det.image_size
+    frames = det.frames
+    slots_camera = max(1, min(config.tokens, max(len(r) for r in det.camera_rows)))
+    slots_lidar = max(1, min(config.tokens, max(len(r) for r in det.lidar_rows)))
+    size = config.image_size
+    images = np.zeros((frames, 3, size, size), np.uint8)
+    queries = np.zeros((frames, slots_camera, 4), np.float32)
+    query_mask = np.zeros((frames, slots_camera), bool)
+    lidar_xy = np.zeros((frames, slots_lidar, 2))
+    lidar_z = np.zeros((frames, slots_lidar))
+    key_mask = np.zeros((frames, slots_lidar), bool)
+    pair_lidar = np.zeros((frames, slots_camera), np.int64)
+    pair_uv = np.zeros((frames, slots_camera, 2))
+    pair_mask = np.zeros((frames, slots_camera), bool)
+    for frame in range(frames):
+        resized = cv2.resize(store.image(frame), (size, size), interpolation=cv2.INTER_AREA)
+        images[frame] = resized[:, :, ::-1].transpose(2, 0, 1)
+        camera_rows = det.camera_rows[frame][:slots_camera]
+        lidar_rows = det.lidar_rows[frame][:slots_lidar]
+        uv = det.camera_uv[camera_rows]
+        boxes = det.camera_boxes[camera_rows] if len(det.camera_boxes) else np.zeros((len(camera_rows), 4))
+        queries[frame, : len(uv), 0] = uv[:, 0] / width * 2 - 1
+        queries[frame, : len(uv), 1] = uv[:, 1] / height * 2 - 1
+        queries[frame, : len(uv), 2] = (boxes[:, 2] - boxes[:, 0]) / width
+        queries[frame, : len(uv), 3] = (boxes[:, 3] - boxes[:, 1]) / width
+        query_mask[frame, : len(uv)] = True
+        lidar_xy[frame, : len(lidar_rows)] = det.lidar_xy[lidar_rows]
+        lidar_z[frame, : len(lidar_rows)] = det.lidar_xyz[lidar_rows, 2]
+        key_mask[frame, : len(lidar_rows)] = True
+        lidar_index, camera_index = frame_matches(H, det.lidar_xy[lidar_rows], uv, gate_px)
+        pair_lidar[frame, : len(lidar_index)] = lidar_index
+        pair_uv[frame, : len(lidar_index)] = uv[camera_index]
+        pair_mask[frame, : len(lidar_index)] = True
+    all_xy = det.lidar_xy if len(det.lidar_xy) else np.zeros((1, 2))
+    return AttentionData(np.arange(frames), images, queries, query_mask, lidar_xy, lidar_z, key_mask, pair_lidar, pair_uv,
+                         pair_mask, det.image_size, lidar_normalization(all_xy))
+
+
+def pair_errors(data: Any, rows: np.ndarray, H_by_row: np.ndarray) -> np.ndarray:
+    """Pixel errors of the matched pairs of `rows`, each frame under its own H (R, 3, 3)."""
+    errors = []
+    for row, H in zip(rows, H_by_row, strict=True):
+        mask = data.pair_mask[row]
+        if mask.any():
+            xy = data.lidar_xy[row][data.pair_lidar[row][mask]]
+            errors.append(reprojection_errors(H, xy, data.pair_uv[row][mask]))
+    return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def update_frames(frames: int, every_k: int, flags: list[int]) -> list[tuple[int, str]]:
+    """Frames at which the model is (re)trained, with the reason: 'end' (one update), 'every-k' or 'flag'.
+
+    every_k <= 0: one update over the whole bag (batch use). every_k > 0 (online use): an update every
+    K frames and at each decalibration flag.
+    """
+    if every_k <= 0:
+        return [(frames, "end")]
+    points = {t: "every-k" for t in range(every_k, frames, every_k)}
+    for flag in flags:
+        if 0 < flag < frames:
+            points[int(flag)] = "flag"
+    if not points:
+        return [(frames, "end")]
+    return sorted(points.items())
+
+
+def refine_with_attention(
+    data: Any, H: np.ndarray, config: AttentionConfig, gate_px: float, flags: list[int], progress: Any = None,
+) -> dict[str, Any]:
+    """Train on the bag itself and judge on held-out frames; returns matrices, decisions and the model."""
+    from calibrefine_cli.refine.attention import (
+        AttentionModelConfig,
+        AttentionSettings,
+        predict_homographies,
+        train_attention,
+    )
+
+    model_config = AttentionModelConfig(image_size=config.image_size, patch=config.patch, width=config.width, depth=config.depth,
+                                        heads=config.heads, tokens=config.tokens)
+    settings = AttentionSettings(epochs=config.epochs, batch_size=config.batch_size, learning_rate=config.learning_rate,
+                                 seed=config.seed, device=config.device, time_budget_s=config.time_budget_s)
+    frames = len(data)
+    usable = data.pair_mask.any(axis=1)
+    heldout = (np.arange(frames) % config.holdout_every == config.holdout_every // 2) & usable
+    training = usable & ~heldout
+    if int(data.pair_mask[heldout].sum()) < 5:
+        raise DegenerateError(
+            f"attention refinement needs matched points on held-out frames to judge H*; only {int(data.pair_mask[heldout].sum())} "
+            "found; record more frames"
+        )
+    schedule = update_frames(frames, config.every_k_frames, flags)
+    framewise = np.repeat(H[None], frames, axis=0)
+    model, history, updates = None, [], []
+    for index, (frame, reason) in enumerate(schedule):
+        rows = np.flatnonzero(training[:frame]) if reason != "end" else np.flatnonzero(training)
+        started = time.perf_counter()
+        try:
+            model, history = train_attention(data, H, model_config, settings, rows, progress, start=model, gate_px=gate_px)
+        except DegenerateError:
+            if reason == "end":
+                raise
+            continue  # too early in the bag for this update: the next one will have more frames
+        until = schedule[index + 1][0] if index + 1 < len(schedule) else frames
+        predicted_from = 0 if reason == "end" else frame
+        targets = np.arange(predicted_from, until)
+        framewise[targets] = predict_homographies(model, data, H, targets, config.device)
+        updates.append({"frame": int(frame), "reason": reason, "train_frames": len(rows), "seconds": round(time.perf_counter() - started, 2)})
+    if model is None:
+        raise DegenerateError("attention refinement: no update had enough matched points to train on")
+    inference_started = time.perf_counter()
+    all_rows = np.arange(frames)
+    predicted = predict_homographies(model, data, H, all_rows, config.device)
+    inference_ms = (time.perf_counter() - inference_started) * 1000 / max(frames, 1)
+    theta = np.linalg.inv(H) @ predicted  # H_delta per frame
+    mean_delta = theta[usable].mean(axis=0) if usable.any() else np.eye(3)
+    global_H = H @ mean_delta
+    global_H /= global_H[2, 2]
+    heldout_rows = np.flatnonzero(heldout)
+    base_errors = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
+    frame_errors = pair_errors(data, heldout_rows, framewise[heldout_rows])
+    global_errors = pair_errors(data, heldout_rows, np.repeat(global_H[None], len(heldout_rows), axis=0))
+    keep_framewise = aed(frame_errors) < aed(base_errors)
+    keep_global = aed(global_errors) < aed(base_errors)
+    if not keep_framewise:
+        framewise = np.repeat(H[None], frames, axis=0)
+    return {
+        "model": model, "history": history, "updates": updates, "framewise": framewise, "global_H": global_H if keep_global else H,
+        "kept_framewise": bool(keep_framewise), "kept_global": bool(keep_global),
+        "heldout": {"frames": len(heldout_rows), "pairs": len(base_errors), "aed_iterative_px": aed(base_errors),
+                    "aed_framewise_px": aed(frame_errors), "aed_global_px": aed(global_errors),
+                    "rmse_iterative_px": rmse(base_errors), "rmse_framewise_px": rmse(frame_errors), "rmse_global_px": rmse(global_errors)},
+        "inference_ms_per_frame": inference_ms,
+    }
+
+
+def run_attention(work: Path, config: Config, force: bool = False, progress: Any = None) -> Any:
+    """The cached attention stage over a work directory whose refine stage is done."""
+    from calibrefine_cli.evaluation import truth_errors
+    from calibrefine_cli.io.artifacts import begin_stage, read_json, read_table, stage_is_current, write_npz, write_table
+    from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.pipeline import _finished, _no_progress, upstream
+    from calibrefine_cli.refine.attention import save_attention
+    from calibrefine_cli.refine.files import calibration_document, write_calibration
+
+    progress = progress or _no_progress
+    stage_dir = work / "attention"
+    params = to_dict(config.attention)
+    inputs = upstream(work, "refine")
+    if not force and stage_is_current(stage_dir, params, inputs):
+        return _finished(stage_dir, "attention", True)
+    run = begin_stage(stage_dir, "attention", params, inputs)
+    refine = read_json(work / "refine" / "calibration.json")
+    H = np.array(refine["H_pixel_from_lidar_ground"], float)
+    det = load_detections(work)
+    attention = scaled_pixels(config.attention, det.image_size[0])
+    data = build_attention_data(work, det, H, attention, attention.gate_px)
+    monitor_path = work / "refine" / "monitor.parquet"
+    flags = []
+    if monitor_path.exists():
+        monitor = read_table(monitor_path)
+        flags = [int(f) for f, flagged in zip(monitor["frame"], monitor["flagged"], strict=True) if flagged]
+    started = time.perf_counter()
+    outcome = refine_with_attention(data, H, attention, attention.gate_px, flags, progress("attention"))
+    seconds = time.perf_counter() - started
+    save_attention(stage_dir / "model.pt", outcome["model"], H, data.normalization, det.image_size, outcome["history"])
+    write_npz(stage_dir / "framewise.npz", {"frame": np.arange(len(data)), "H_pixel_from_lidar_ground": outcome["framewise"]})
+    all_rows = np.arange(len(data))
+    final_errors = pair_errors(data, all_rows, np.repeat(outcome["global_H"][None], len(data), axis=0))
+    framewise_errors = pair_errors(data, all_rows, outcome["framewise"])
+    history = outcome["history"] or [{"epoch": 0, "loss": float("nan"), "rms_px": float("nan")}]
+    write_table(stage_dir / "history.parquet", {k: np.array([h[k] for h in history]) for k in history[0]})
+    metrics = {"aed_px": aed(final_errors), "rmse_px": rmse(final_errors), "pairs": len(final_errors),
+               "framewise_aed_px": aed(framewise_errors), "framewise_rmse_px": rmse(framewise_errors),
+               "kept_global": outcome["kept_global"], "kept_framewise": outcome["kept_framewise"],
+               "heldout": outcome["heldout"], "updates": outcome["updates"], "train_seconds": round(seconds, 2),
+               "inference_ms_per_frame": outcome["inference_ms_per_frame"]}
+    truth = truth_errors(work, {"coarse": np.array(read_json(work / "coarse" / "calibration.json")["H_pixel_from_lidar_ground"]),
+                                "iterative": H, "attention": outcome["global_H"]},
+                         framewise={"attention_framewise": outcome["framewise"]})
+    document = calibration_document(outcome["global_H"], "attention", det.image_size, metrics,
+                                    {"iterative_metrics": refine["metrics"], "truth": truth,
+                                     "framewise_file": "framewise.npz (per-frame H* = H x H_delta, same direction)"})
+    write_calibration(stage_dir, document)
+    run.finish(["calibration.json", "calibration.yaml", "model.pt", "framewise.npz", "history.parquet"],
+               {k: v for k, v in metrics.items() if k not in ("heldout", "updates")})
+    return _finished(stage_dir, "attention", False)
