@@ -58,7 +58,7 @@ class LidarDetectConfig:
 class MatchConfig:
     model: str | None = None  # CFD checkpoint; None: label-free bootstrap + train on the bag
     labels: str | None = None  # label table of (frame, camera_id, lidar_id) pairs for training
-    threshold: float = 0.5  # same/differ probability above which a pair may be matched
+    threshold: float | None = None  # same-probability needed for a match; None: F1-best on validation frames (0.5 with --model)
     epochs: int = 12  # CFD training epochs
     batch_frames: int = 8  # frames per training batch
     learning_rate: float = 1e-3
@@ -92,6 +92,8 @@ class RefineConfig:
     monitor_window: int = 20  # frames in the decalibration monitor's window
     monitor_z: float = 8.0  # z-score of the residual shift that flags a decalibration
     monitor_min_shift_px: float = 7.5  # pixels: smallest mean residual shift that can flag
+    monitor_persist: int = 5  # frames with matches in a row that must show the shift before it flags
+    monitor_refit_pairs: int = 40  # pairs gathered after a flag before it is verified (or 3 windows)
 
 
 @dataclass(frozen=True)

@@ -175,7 +175,8 @@ def run_refine(work: Path, config: Config, force: bool = False, progress: Progre
     result = iterative_refinement(det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"))
     metrics = {"aed_px": aed(result.final_errors), "rmse_px": rmse(result.final_errors), "pairs": len(result.pairs),
                "recalibrations": len(result.evolution), "updates": sum(bool(r["updated"]) for r in result.evolution),
-               "decalibration_flags": result.flags}
+               "decalibration_flags": [f for f in result.flags if not f.get("dismissed")],
+               "dismissed_flags": [f for f in result.flags if f.get("dismissed")]}
     evolution = result.evolution or [{"interval_start": 0, "interval_end": 0, "pairs": 0, "aed_new_px": np.nan, "aed_best_px": np.nan,
                                       "score_new_px": np.nan, "score_best_px": np.nan, "updated": False}]
     write_table(stage_dir / "evolution.parquet", {k: np.array([r[k] for r in evolution]) for k in evolution[0]})
@@ -188,7 +189,7 @@ def run_refine(work: Path, config: Config, force: bool = False, progress: Progre
     document = calibration_document(result.H, "iterative", det.image_size, metrics, {"coarse_metrics": coarse["metrics"], "truth": truth})
     write_calibration(stage_dir, document)
     run.finish(["calibration.json", "calibration.yaml", "evolution.parquet", "monitor.parquet", "pairs.parquet"],
-               {k: v for k, v in metrics.items() if k != "decalibration_flags"})
+               {k: v for k, v in metrics.items() if k not in ("decalibration_flags", "dismissed_flags")})
     return _finished(stage_dir, "refine", False)
 
 

@@ -360,6 +360,65 @@ def refine(
         emit_json(summary)
 
 
+@app.command()
+def report(
+    works: Annotated[list[Path] | None, typer.Argument(help="With --compare: the work directories to compare.")] = None,
+    work: Annotated[Path | None, typer.Option("--work", "-w", help="Work directory of a finished run.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Report folder (default: <work>/report).")] = None,
+    compare: Annotated[bool, typer.Option("--compare", help="One table across the given work directories.")] = False,
+    camera_info: Annotated[Path | None, typer.Option(help="ROS camera_info YAML with K, for the 6-DoF extrinsic (default: the bag's CameraInfo).")] = None,
+    max_aed: Annotated[float | None, typer.Option(help="CI gate: exit 1 when the final AED exceeds this, px.")] = None,
+    max_rmse: Annotated[float | None, typer.Option(help="CI gate: exit 1 when the final RMSE exceeds this, px.")] = None,
+    junit: Annotated[Path | None, typer.Option(help="Write a JUnit XML file (one test case per metric, per run).")] = None,
+    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")] = True,
+    force: ForceOption = False,
+    json_output: JsonOption = False,
+) -> None:
+    """HTML report, metrics.json, Markdown summary, ROS exports and CI gates for finished runs."""
+    from rich.table import Table
+
+    from calibrefine_cli.errors import InputError
+    from calibrefine_cli.io.artifacts import atomic_open, write_json
+    from calibrefine_cli.report.build import build_report, check_out_dir
+    from calibrefine_cli.report.collect import collect
+    from calibrefine_cli.report.render import compare_rows, gate_failures, junit_xml, render_markdown
+
+    bounds = {"aed_px": max_aed, "rmse_px": max_rmse}
+    if compare:
+        targets = list(works or []) + ([work] if work else [])
+        if len(targets) < 2:
+            raise InputError("--compare needs at least two work directories: calib report --compare WORK1 WORK2 ...")
+        runs = [collect(target) for target in targets]
+        header, rows = compare_rows(runs)
+        table = Table(*header, title="calibration runs")
+        for row in rows:
+            table.add_row(*[f"{c:.2f}" if isinstance(c, float) else str(c) for c in row])
+        console.print(table)
+        if out is not None:
+            check_out_dir(out, force)
+            out.mkdir(parents=True, exist_ok=True)
+            write_json(out / "compare.json", {"runs": runs})
+            with atomic_open(out / "compare.md", "w") as stream:
+                stream.write("\n\n".join(render_markdown(run, {}) for run in runs))
+    else:
+        if works:
+            raise InputError("work directories as arguments need --compare; for one run use --work DIR")
+        if work is None:
+            raise InputError("give the run to report on: calib report --work DIR")
+        target_out = out or work / "report"
+        runs = [build_report(work, target_out, camera_info, force, figures)]
+        metrics = runs[0]
+        console.print(f"report: {target_out / 'report.html'} (final {metrics['stage']}: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px)")
+    if junit is not None:
+        with atomic_open(junit, "w") as stream:
+            stream.write(junit_xml(runs, bounds))
+    if json_output:
+        emit_json(runs[0] if len(runs) == 1 else {"runs": runs})
+    failures = [line for run in runs for line in gate_failures(run, bounds)]
+    if failures:
+        raise QualityGateError("; ".join(failures))
+
+
 def main() -> None:
     """Console-script entry: one line and exit 2 for CalibError, exit 1 for a failed gate."""
     try:  # Typer >= 0.16 vendors click as typer._click; older ones use click itself

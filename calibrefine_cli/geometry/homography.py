@@ -158,6 +158,11 @@ def fit_homography(
 ) -> HomographyFit:
     """Robust homography from pairs LiDAR (N, 2) [m] -> pixels (N, 2), with degeneracy checks.
 
+    RANSAC (OpenCV) gives a start and rejects gross outliers; the reprojection error of every pair is
+    then minimized with a robust soft-L1 loss (scipy least_squares, scale threshold_px / 2), so that
+    real data whose residuals are not a clean inlier/outlier split (lens distortion, biased centers)
+    are not fitted to one lucky consensus set. Inliers: pairs within threshold_px of the final H.
+
     Raises:
         DegenerateError: too few pairs, collinear or clustered points, or a mapping through infinity.
     """
@@ -182,4 +187,28 @@ def fit_homography(
     check_spread(xy[inliers], uv[inliers])
     H = H / H[2, 2]
     check_mapping(H, xy[inliers])
+    if robust:
+        refined = _robust_refinement(H, xy, uv, threshold_px / 2)
+        errors = reprojection_errors(refined, xy, uv)
+        kept = errors <= threshold_px
+        try:
+            check_spread(xy[kept], uv[kept])
+            check_mapping(refined, xy[kept])
+            H, inliers = refined, kept
+        except DegenerateError:
+            pass  # keep the RANSAC solution
     return HomographyFit(H, inliers, reprojection_errors(H, xy, uv))
+
+
+def _robust_refinement(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: float) -> np.ndarray:
+    """H minimizing the soft-L1 robust sum of reprojection errors over all pairs, from a start H (H[2, 2] = 1)."""
+    from scipy.optimize import least_squares
+
+    def residuals(parameters: np.ndarray) -> np.ndarray:
+        homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ np.append(parameters, 1.0).reshape(3, 3).T
+        w = homogeneous[:, 2:3]
+        w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+        return (homogeneous[:, :2] / w - uv).ravel()
+
+    solution = least_squares(residuals, H.ravel()[:8], loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200)
+    return np.append(solution.x, 1.0).reshape(3, 3)

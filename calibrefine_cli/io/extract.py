@@ -84,10 +84,12 @@ def extract_bag(
         cloud_stamps: list[int] = []
         image_stamps: list[int] = []
         camera_info: dict[str, Any] | None = None
+        cloud_frame_id = ""
         wanted = [topics.image, topics.cloud] + ([topics.camera_info] if topics.camera_info else [])
         for topic, message in iter_messages(reader, bag, wanted):
             if topic == topics.cloud:
                 cloud_stamps.append(stamp_ns(message))
+                cloud_frame_id = cloud_frame_id or str(message.header.frame_id)
             elif topic == topics.image:
                 image_stamps.append(stamp_ns(message))
             elif camera_info is None:
@@ -193,6 +195,7 @@ def extract_bag(
         "pairing": stats.__dict__,
         "nonfinite_points_dropped": int(columns["cloud_nonfinite_dropped"].sum()),
         "frames": count,
+        "cloud_frame_id": cloud_frame_id,
     }
 
 

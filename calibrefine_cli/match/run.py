@@ -28,6 +28,7 @@ from calibrefine_cli.match.train import (
     score_frames,
     select_matches,
     train_cfd,
+    tune_threshold,
 )
 
 Progress = Callable[[int, int], None]
@@ -137,11 +138,18 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
         counts["training"] = {"validation": training["validation"], "seconds": training["seconds"],
                               "epochs": len(training["history"])}
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
+    threshold = config.threshold if config.threshold is not None else 0.5
+    if config.threshold is None and config.model is None:
+        validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
+        if validation:
+            threshold, f1 = tune_threshold(validation, data.positives)
+            counts["threshold_f1_on_validation"] = f1
+    counts["threshold"] = threshold
     rows: dict[str, list[Any]] = {k: [] for k in ("frame", "camera_row", "lidar_row", "camera_det", "lidar_det", "u", "v", "x", "y", "score")}
     for frame, (probabilities, rows_c, rows_l) in scores.items():
         if prior_H is not None:
             probabilities = probabilities * prior_mask(prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], pixels.prior_gate_px)
-        for i, j in select_matches(probabilities, config.threshold):
+        for i, j in select_matches(probabilities, threshold):
             c, lidar_row = int(rows_c[i]), int(rows_l[j])
             rows["frame"].append(frame)
             rows["camera_row"].append(c)

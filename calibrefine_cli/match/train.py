@@ -150,6 +150,7 @@ def train_cfd(
     if checkpoint is not None:
         save_checkpoint(checkpoint, ema, config, det.image_size, history, None, None, len(history), final=True)
     return ema, {"history": history, "validation": metrics, "train_frames": len(training), "validation_frames": len(validation),
+                 "validation_frame_list": [int(f) for f in validation],
                  "seconds": round(time.perf_counter() - started, 2)}
 
 
@@ -222,6 +223,26 @@ def score_frames(model: CommonFeatureDiscriminator, data: TrainingData, frames: 
 def select_matches(probabilities: np.ndarray, threshold: float) -> list[tuple[int, int]]:
     """One-to-one matches (camera index, lidar index) greedily by probability above `threshold`."""
     return greedy_match(1.0 - probabilities, 1.0 - threshold)
+
+
+def tune_threshold(scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], positives: set[tuple[int, int]]) -> tuple[float, float]:
+    """The same-probability threshold whose one-to-one matches best agree with the labels (F1), and that F1.
+
+    scores: per frame (probabilities (C, L), camera rows, lidar rows), e.g. from `score_frames` on validation frames.
+    """
+    best = (0.5, -1.0)
+    for threshold in np.round(np.linspace(0.05, 0.95, 19), 2):
+        found = predicted = wanted = 0
+        for probabilities, rows_c, rows_l in scores.values():
+            labels = np.array([[(int(c), int(r)) in positives for r in rows_l] for c in rows_c])
+            wanted += int(labels.sum())
+            matches = select_matches(probabilities, float(threshold))
+            predicted += len(matches)
+            found += sum(int(labels[i, j]) for i, j in matches)
+        f1 = 2 * found / (predicted + wanted) if predicted + wanted else 0.0
+        if f1 > best[1]:
+            best = (float(threshold), f1)
+    return best
 
 
 @torch.no_grad()

@@ -171,7 +171,7 @@ def refine_with_attention(
 def run_attention(work: Path, config: Config, force: bool = False, progress: Any = None) -> Any:
     """The cached attention stage over a work directory whose refine stage is done."""
     from calibrefine_cli.evaluation import truth_errors
-    from calibrefine_cli.io.artifacts import begin_stage, read_json, read_table, stage_is_current, write_npz, write_table
+    from calibrefine_cli.io.artifacts import begin_stage, read_json, stage_is_current, write_npz, write_table
     from calibrefine_cli.match.frames import load_detections
     from calibrefine_cli.pipeline import _finished, _no_progress, upstream
     from calibrefine_cli.refine.attention import save_attention
@@ -189,11 +189,7 @@ def run_attention(work: Path, config: Config, force: bool = False, progress: Any
     det = load_detections(work)
     attention = scaled_pixels(config.attention, det.image_size[0])
     data = build_attention_data(work, det, H, attention, attention.gate_px)
-    monitor_path = work / "refine" / "monitor.parquet"
-    flags = []
-    if monitor_path.exists():
-        monitor = read_table(monitor_path)
-        flags = [int(f) for f, flagged in zip(monitor["frame"], monitor["flagged"], strict=True) if flagged]
+    flags = [int(f["flagged_frame"]) for f in refine["metrics"].get("decalibration_flags", [])]
     started = time.perf_counter()
     outcome = refine_with_attention(data, H, attention, attention.gate_px, flags, progress("attention"))
     seconds = time.perf_counter() - started

@@ -11,10 +11,12 @@ matching fewer pairs. H_new replaces H_best only if its score is lower.
 
 Monitor: the median difference between the last W frames' residuals and the baseline residuals at
 the same image places (nearest baseline matches); a shift larger than `monitor_min_shift_px` and
-`monitor_z` standard errors (counting frames, not matches) flags a decalibration. The accumulator is then
-reset to frames from the flag on, pairs are re-acquired with a wider gate, and H is re-estimated from
-them as soon as enough post-flag pairs exist; re-convergence is the first frame whose window shift is
-back under the threshold with the new H.
+`monitor_z` standard errors, held over `monitor_persist` frames with matches in a row, flags a decalibration. The projection is
+then shifted by the measured offset and pairs are re-acquired from the flag on. Once a window of
+frames (and `monitor_refit_pairs` pairs) has passed, the flag is verified: the matrix before the flag,
+the shifted one and a refit from the new pairs compete by the fair score on the frames since the flag.
+If the old matrix wins, the flag was a false alarm: it is marked dismissed and the old state restored.
+Re-convergence is the first frame whose window residual is back under the threshold with the new H.
 """
 
 from __future__ import annotations
@@ -86,6 +88,8 @@ def iterative_refinement(
     start_frame = 0  # first frame of the current accumulation (moves on a decalibration flag)
     adopted_frame = 0  # frame from which the H in force has been used
     recovering_since: int | None = None
+    prior_H, prior_accumulated, prior_start, prior_adopted = H_best, accumulated, 0, 0
+    persisted = 0
     for frame in range(det.frames):
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         uv = det.camera_uv[camera_rows]
@@ -96,31 +100,59 @@ def iterative_refinement(
             kept = block_sample(uv[camera_index], det.image_size, config.block_px, config.block_stride)
             accumulated.extend((frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept)
         residual_log.append((frame, uv[camera_index] if len(lidar_index) else np.zeros((0, 2)), residuals))
-        shift, z_score, offset = _monitor(residual_log, frame, adopted_frame, config.monitor_window)
+        shift, z_score, offset = _monitor(residual_log, frame, adopted_frame, config.monitor_window, config.block_px)
         flagged = False
-        if recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z:
+        exceeded = recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z
+        if not exceeded:
+            persisted = 0
+        elif len(lidar_index):
+            persisted += 1  # frames with new matches in a row that still show the shift
+        if exceeded and persisted >= config.monitor_persist:
             flagged = True
             recovering_since = frame
-            start_frame = frame - config.monitor_window // 2
-            accumulated = [p for p in accumulated if p[0] >= start_frame]
             result.flags.append({"flagged_frame": frame, "reconverged_frame": -1})
             # first-order recovery: move the projection by the measured image shift, then re-acquire pairs
+            prior_H, prior_accumulated, prior_start, prior_adopted = H_best, accumulated, start_frame, adopted_frame
             translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
             H_best = translation @ H_best
             H_best /= H_best[2, 2]
             adopted_frame = frame + 1
             accumulated = []
             start_frame = frame + 1
-        elif recovering_since is not None and frame - start_frame >= config.monitor_window:
+        elif recovering_since is not None and (frame == det.frames - 1 or frame - start_frame >= config.monitor_window and (
+            len(accumulated) >= config.monitor_refit_pairs or frame - start_frame >= 3 * config.monitor_window
+        )):
+            # verify the flag: the matrix before it, the shifted one and a refit compete on the frames since;
+            # the refit uses every other frame and all are scored on the others, so none is judged in-sample
+            candidates = {"before_flag": prior_H, "shifted": H_best}
+            fit_pairs = [p for p in accumulated if (p[0] - start_frame) % 2 == 0]
             try:
-                fit = fit_homography(det.lidar_xy[[p[2] for p in accumulated]], det.camera_uv[[p[1] for p in accumulated]], config.gate_px / 2)
-                H_best = fit.H
-                adopted_frame = frame + 1
-                recovering_since = None
-                result.flags[-1]["recalibrated_frame"] = frame
+                candidates["refit"] = fit_homography(det.lidar_xy[[p[2] for p in fit_pairs]], det.camera_uv[[p[1] for p in fit_pairs]],
+                                                     config.gate_px / 2).H
             except DegenerateError:
                 pass
-        elif result.flags and result.flags[-1]["reconverged_frame"] < 0 and recovering_since is None:
+            frames_since = list(range(start_frame + 1, frame + 1, 2))
+            scores = {name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px) for name, H in candidates.items()}
+            winner = min(scores, key=lambda name: scores[name])
+            recovering_since = None
+            result.flags[-1]["verified_frame"] = frame
+            if winner == "before_flag":
+                # a false alarm: the old matrix still explains the new frames best; restore its state
+                result.flags[-1]["dismissed"] = True
+                H_best, start_frame, adopted_frame = prior_H, prior_start, prior_adopted
+                accumulated = prior_accumulated + accumulated
+            else:
+                result.flags[-1]["dismissed"] = False
+                result.flags[-1]["recalibrated_frame"] = frame
+                if winner == "refit":  # final matrix from all the pairs since the flag
+                    try:
+                        candidates["refit"] = fit_homography(det.lidar_xy[[p[2] for p in accumulated]], det.camera_uv[[p[1] for p in accumulated]],
+                                                             config.gate_px / 2).H
+                    except DegenerateError:
+                        pass
+                H_best = candidates[winner]
+                adopted_frame = frame + 1
+        elif result.flags and not result.flags[-1].get("dismissed") and result.flags[-1]["reconverged_frame"] < 0 and recovering_since is None:
             if frame - adopted_frame >= config.monitor_window // 2 and _window_median_norm(residual_log, frame, config.monitor_window // 2) <= config.monitor_min_shift_px:
                 result.flags[-1]["reconverged_frame"] = frame
         result.monitor.append({"frame": frame, "matches": len(lidar_index), "shift_px": shift, "z": z_score,
@@ -141,13 +173,16 @@ def iterative_refinement(
     return result
 
 
-def _monitor(log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, adopted_frame: int, window: int) -> tuple[float, float, np.ndarray]:
+def _monitor(
+    log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, adopted_frame: int, window: int, cell_px: float,
+) -> tuple[float, float, np.ndarray]:
     """Shift (px) of the last window's residuals from the baseline residual field, its z, and the shift vector.
 
     Residuals of a homography vary over the image (the model's bias differs by place), so each recent
     residual is compared with the median residual of its nearest baseline matches in the image; a bump
     moves all of them the same way, a stable camera leaves the differences centred on zero. Residuals of
-    consecutive frames come from the same objects, so the standard error counts frames, not matches.
+    consecutive frames come from the same objects, so the standard error counts the distinct image cells
+    (cell_px squares) the recent matches fall in, not the matches; fewer than 5 cells decide nothing.
     """
     recent = [(points, residuals) for f, points, residuals in log if f > frame - window and f >= adopted_frame]
     baseline = [(points, residuals) for f, points, residuals in log if adopted_frame <= f <= frame - window]
@@ -166,8 +201,9 @@ def _monitor(log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, adopted_
     difference = current - expected
     offset = np.median(difference, axis=0)
     spread = 1.4826 * np.median(np.abs(difference - offset), axis=0).mean() + 1e-6
-    frames_seen = sum(1 for points, _ in recent if len(points))
-    effective = max(1.0, frames_seen / 2.0)
+    effective = len(np.unique(np.floor(current_points / cell_px).astype(np.int64), axis=0))
+    if effective < 5:
+        return 0.0, 0.0, np.zeros(2)
     return float(np.linalg.norm(offset)), float(np.linalg.norm(offset) / (spread / np.sqrt(effective))), offset
 
 

@@ -1,0 +1,100 @@
+"""Build a work directory's report folder: report.html, summary.md, metrics.json and the exports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.errors import ArtifactError
+from calibrefine_cli.io.artifacts import atomic_open, read_json, write_json
+from calibrefine_cli.report.collect import STAGE_NAMES, collect, stage_matrices, stage_pairs
+
+MARKER = ".calibrefine-report"
+
+
+def check_out_dir(out: Path, force: bool) -> None:
+    """A folder that holds anything but an earlier report is only written into with --force."""
+    if out.exists() and any(out.iterdir()) and not (out / MARKER).exists() and not force:
+        raise ArtifactError(f"{out}: exists and is not a calibrefine report folder; choose another --out or pass --force")
+
+
+def figures_for(work: Path, metrics: dict[str, Any]) -> dict[str, bytes]:
+    from calibrefine_cli.geometry.homography import reprojection_errors
+    from calibrefine_cli.report import plots
+
+    H = np.asarray(metrics["H_pixel_from_lidar_ground"], float)
+    figures: dict[str, bytes] = {}
+    for index, frame in enumerate(plots.overlay_frames(work)):
+        figures[f"overlay_{index}"] = plots.overlay(work, frame, H)
+    figures["trajectories"] = plots.trajectories(work, H)
+    matrices = stage_matrices(work)
+    _, xy, uv = stage_pairs(work)
+    figures["errors_common"] = plots.error_histograms(
+        {STAGE_NAMES[s]: reprojection_errors(M, xy, uv) for s, M in matrices.items()}, "error distribution on the common pairs (the iterative stage's matches)")
+    truth_pairs = _truth_pairs(work)
+    if truth_pairs is not None:
+        _, txy, tuv = truth_pairs
+        figures["errors_truth"] = plots.error_histograms(
+            {STAGE_NAMES[s]: reprojection_errors(M, txy, tuv) for s, M in matrices.items()}, "error distribution on the true object-center pairs")
+    evolution = plots.evolution(work)
+    if evolution is not None:
+        figures["evolution"] = evolution
+    refine_params = metrics.get("configuration", {}).get("refine") or {}
+    monitor = plots.monitor_timeline(work, metrics.get("decalibration_flags") or [],
+                                     float(refine_params.get("monitor_min_shift_px", 7.5)) * metrics["image_width"] / 1920.0)
+    if monitor is not None:
+        figures["monitor"] = monitor
+    if metrics.get("timings"):
+        figures["timing"] = plots.timing_bars(metrics["timings"])
+    return figures
+
+
+def _truth_pairs(work: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    from calibrefine_cli.errors import InputError
+    from calibrefine_cli.evaluation import locate_truth, truth_pairs
+
+    try:
+        truth_path, objects_path = locate_truth(work)
+    except InputError:
+        return None
+    bump = read_json(truth_path).get("bump")
+    frames, xy, uv = truth_pairs(work, objects_path, int(bump["frame"]) if bump else 0)
+    return (frames, xy, uv) if len(xy) else None
+
+
+def build_report(work: Path, out: Path, camera_info: Path | None = None, force: bool = False, figures: bool = True) -> dict[str, Any]:
+    """Write the report folder; returns the metrics document (also written as metrics.json)."""
+    from calibrefine_cli.report.exports import extrinsic_for_work, frames_of, write_extrinsic, write_homography
+    from calibrefine_cli.report.render import render_html, render_markdown
+
+    metrics = collect(work)
+    check_out_dir(out, force)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).touch()
+    final_dir = {"Attention": "attention", "Iterative": "refine", "Coarse": "coarse"}[metrics["stage"]]
+    document = read_json(work / final_dir / "calibration.json")
+    files = [p.name for p in write_homography(out, document)]
+    exports: dict[str, Any] = {}
+    H = np.asarray(metrics["H_pixel_from_lidar_ground"], float)
+    found = extrinsic_for_work(work, H, camera_info)
+    if found is not None:
+        extrinsic, source = found
+        camera_frame, lidar_frame = frames_of(work)
+        exports["extrinsic"] = write_extrinsic(out, extrinsic, source, camera_frame, lidar_frame)
+        metrics["extrinsic"] = {k: exports["extrinsic"][k] for k in ("T_camera_lidar", "translation_xyz_m", "quaternion_xyzw", "parent_frame", "child_frame")}
+        files += ["extrinsic.json", "extrinsic.yaml", "static_transform_publisher.sh", "urdf_joint.xml"]
+    files += ["metrics.json", "summary.md", "report.html"]
+    exports["files"] = files
+    rendered = figures_for(work, metrics) if figures else {}
+    if "overlay_0" in rendered:
+        with atomic_open(out / "overlay.png") as stream:
+            stream.write(rendered["overlay_0"])
+        exports["files"].append("overlay.png")
+    write_json(out / "metrics.json", metrics)
+    with atomic_open(out / "summary.md", "w") as stream:
+        stream.write(render_markdown(metrics, exports))
+    with atomic_open(out / "report.html", "w") as stream:
+        stream.write(render_html(metrics, rendered, exports))
+    return metrics

@@ -1,0 +1,133 @@
+"""Gather a finished work directory's results into one metrics document (the source of every report view)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli import __version__
+from calibrefine_cli.errors import InputError
+from calibrefine_cli.io.artifacts import load_manifest, read_json, read_table
+
+STAGES = ("coarse", "refine", "attention")
+STAGE_NAMES = {"coarse": "Coarse", "refine": "Iterative", "attention": "Attention"}
+TIMED = ("extract", "detect", "match", "coarse", "refine", "attention")
+
+
+def final_stage(work: Path) -> str:
+    """The last calibration stage with a finished manifest: attention, refine or coarse."""
+    for stage in reversed(STAGES):
+        if load_manifest(work / stage) is not None and (work / stage / "calibration.json").exists():
+            return stage
+    raise InputError(f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first")
+
+
+def stage_matrices(work: Path) -> dict[str, np.ndarray]:
+    """H of every finished calibration stage, keyed by stage directory name."""
+    out = {}
+    for stage in STAGES:
+        path = work / stage / "calibration.json"
+        if load_manifest(work / stage) is not None and path.exists():
+            out[stage] = np.array(read_json(path)["H_pixel_from_lidar_ground"], float)
+    return out
+
+
+def stage_pairs(work: Path, with_height: bool = False) -> Any:
+    """The pairs every stage is scored on in the report: the iterative stage's accumulated pairs.
+
+    Returns frames (N,), LiDAR centers xy (N, 2) [m], camera centers uv (N, 2) [px] and, with
+    `with_height`, the LiDAR centers' z (N,) [m]. Falls back to the match stage's pairs when the refine
+    stage has not run.
+    """
+    from calibrefine_cli.match.frames import load_detections
+
+    det = load_detections(work)
+    refine_pairs = work / "refine" / "pairs.parquet"
+    if refine_pairs.exists():
+        table = read_table(refine_pairs)
+        if len(table["frame"]):
+            rows_l, rows_c = table["lidar_row"], table["camera_row"]
+            out = (table["frame"].astype(np.int64), det.lidar_xy[rows_l], det.camera_uv[rows_c])
+            return (*out, det.lidar_xyz[rows_l, 2]) if with_height else out
+    table = read_table(work / "match" / "pairs.parquet")
+    rows_l, rows_c = table["lidar_row"], table["camera_row"]
+    out = (table["frame"].astype(np.int64), det.lidar_xy[rows_l], det.camera_uv[rows_c])
+    return (*out, det.lidar_xyz[rows_l, 2]) if with_height else out
+
+
+def collect(work: Path) -> dict[str, Any]:
+    """metrics.json content: final H and metrics, per-stage table, truth, matcher, timing, configuration."""
+    from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
+
+    if not work.is_dir():
+        raise InputError(f"{work}: no such work directory; run `calib refine BAG --work {work}` first")
+    final = final_stage(work)
+    document = read_json(work / final / "calibration.json")
+    matrices = stage_matrices(work)
+    frames, xy, uv = stage_pairs(work)
+    extract = load_manifest(work / "extract") or {}
+    frame_count = int(extract.get("counts", {}).get("frames", 0)) or int(frames.max() + 1 if len(frames) else 0)
+    table = []
+    for stage, H in matrices.items():
+        own = read_json(work / stage / "calibration.json")["metrics"]
+        errors = reprojection_errors(H, xy, uv)
+        table.append({
+            "stage": STAGE_NAMES[stage], "directory": stage,
+            "aed_px": float(own["aed_px"]), "rmse_px": float(own["rmse_px"]), "pairs": int(own.get("pairs", 0)),
+            "common_aed_px": aed(errors), "common_rmse_px": rmse(errors), "common_pairs": len(errors),
+            "frames": frame_count,
+        })
+    truth = document.get("truth")
+    timings = {}
+    for stage in TIMED:
+        manifest = load_manifest(work / stage)
+        if manifest is not None:
+            seconds = float(manifest.get("seconds") or 0.0)
+            timings[stage] = {"seconds": seconds, "ms_per_frame": 1000 * seconds / frame_count if frame_count else float("nan")}
+    matcher = _matcher_metrics(work)
+    configuration = {stage: (load_manifest(work / stage) or {}).get("params") for stage in TIMED if load_manifest(work / stage)}
+    refine_metrics = read_json(work / "refine" / "calibration.json")["metrics"] if "refine" in matrices else {}
+    return {
+        "work": str(work.resolve()),
+        "bag": extract.get("bag_path"),
+        "tool_version": __version__,
+        "stage": STAGE_NAMES[final],
+        "H_pixel_from_lidar_ground": np.asarray(document["H_pixel_from_lidar_ground"]).tolist(),
+        "direction": document["direction"],
+        "aed_px": float(document["metrics"]["aed_px"]),
+        "rmse_px": float(document["metrics"]["rmse_px"]),
+        "image_width": int(document["image_width"]),
+        "image_height": int(document["image_height"]),
+        "frames": frame_count,
+        "stages": table,
+        "common_pairs_definition": "every stage's H scored on the same pairs: the iterative stage's accumulated greedy matches",
+        "truth": truth,
+        "matcher": matcher,
+        "decalibration_flags": refine_metrics.get("decalibration_flags", []),
+        "dismissed_flags": refine_metrics.get("dismissed_flags", []),
+        "timings": timings,
+        "configuration": configuration,
+    }
+
+
+def _matcher_metrics(work: Path) -> dict[str, Any]:
+    manifest = load_manifest(work / "match")
+    if manifest is None:
+        return {}
+    counts = manifest.get("counts", {})
+    out: dict[str, Any] = {"source": counts.get("source"), "matches": counts.get("matches"),
+                           "frames_with_matches": counts.get("frames_with_matches")}
+    training = counts.get("training")
+    if training:
+        out["validation_on_training_labels"] = training.get("validation")
+        out["training_seconds"] = training.get("seconds")
+    try:
+        from calibrefine_cli.evaluation import locate_truth, score_matches
+
+        _, objects_path = locate_truth(work)
+        out["against_truth"] = score_matches(work, objects_path)
+    except InputError:
+        pass
+    return out

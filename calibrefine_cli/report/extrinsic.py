@@ -1,0 +1,108 @@
+"""6-DoF extrinsic T_camera_lidar from the ground-plane homography and the camera intrinsics K.
+
+H maps LiDAR (x, y, 1) on the ground z = a x + b y + c to pixels. A ground point is
+p = A (x, y, 1) with A = [[1, 0, 0], [0, 1, 0], [a, b, c]], and its pixel is K (R p + t), so
+
+    K^-1 H = lambda (R A + t e3^T):  R a1 = lambda m1,  R a2 = lambda m2,  R a3 + t = lambda m3,
+
+with a_i the columns of A and m_i those of K^-1 H. lambda follows from |R a_i| = |a_i|, its sign
+from the ground lying in front of the camera (positive depth), R from an orthogonal Procrustes fit of
+(a1, a2, a1 x a2) onto (lambda m1, lambda m2, lambda^2 m1 x m2), and t = lambda m3 - R a3.
+
+Conventions: T_camera_lidar maps LiDAR-frame points into the camera optical frame (REP 103 optical:
+x right, y down, z forward), p_camera = R p_lidar + t, metres. The LiDAR frame is the bag's cloud
+frame (REP 103 body: x forward, y left, z up, as the sensor reports it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calibrefine_cli.errors import InputError
+
+
+@dataclass(frozen=True)
+class Extrinsic:
+    T_camera_lidar: np.ndarray  # (4, 4)
+    residual: float  # relative misfit of R to the scaled columns (0 for an exact plane-induced H)
+
+    @property
+    def translation(self) -> np.ndarray:
+        return self.T_camera_lidar[:3, 3]
+
+    @property
+    def quaternion_xyzw(self) -> np.ndarray:
+        return rotation_to_quaternion(self.T_camera_lidar[:3, :3])
+
+    @property
+    def rpy(self) -> np.ndarray:
+        """Fixed-axis roll, pitch, yaw (URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll)), radians."""
+        R = self.T_camera_lidar[:3, :3]
+        pitch = np.arcsin(-np.clip(R[2, 0], -1.0, 1.0))
+        roll = np.arctan2(R[2, 1], R[2, 2])
+        yaw = np.arctan2(R[1, 0], R[0, 0])
+        return np.array([roll, pitch, yaw])
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) unit quaternion of a rotation matrix, w >= 0."""
+    trace = np.trace(R)
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = np.array([(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s])
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+        q = np.zeros(4)
+        q[i] = 0.25 * s
+        q[j] = (R[j, i] + R[i, j]) / s
+        q[k] = (R[k, i] + R[i, k]) / s
+        q[3] = (R[k, j] - R[j, k]) / s
+    q /= np.linalg.norm(q)
+    return q if q[3] >= 0 else -q
+
+
+def extrinsic_from_homography(H: np.ndarray, K: np.ndarray, plane: tuple[float, float, float], in_view_xy: np.ndarray) -> Extrinsic:
+    """T_camera_lidar from H (3, 3), K (3, 3) and the LiDAR-frame ground plane z = a x + b y + c (m).
+
+    in_view_xy (N, 2) [m]: LiDAR ground points the camera sees (e.g. matched object centers); they fix
+    the sign of lambda (they must lie in front of the camera).
+    """
+    K = np.asarray(K, float)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-9:
+        raise InputError("camera intrinsics K must be a finite, invertible 3x3 matrix (check the camera_info file)")
+    a, b, c = plane
+    if abs(c) < 1e-6:
+        raise InputError("the ground plane passes through the LiDAR origin (c = 0); the extrinsic is undetermined")
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [a, b, c]])
+    M = np.linalg.inv(K) @ np.asarray(H, float)
+    scale = 0.5 * (np.linalg.norm(A[:, 0]) / np.linalg.norm(M[:, 0]) + np.linalg.norm(A[:, 1]) / np.linalg.norm(M[:, 1]))
+    depth = np.column_stack([in_view_xy, np.ones(len(in_view_xy))]) @ np.asarray(H, float)[2]
+    if len(depth) == 0 or not np.isfinite(depth).all():
+        raise InputError("no in-view LiDAR points to orient the extrinsic; run the refine stage first")
+    lam = scale if np.median(depth) > 0 else -scale
+    source = np.column_stack([A[:, 0], A[:, 1], np.cross(A[:, 0], A[:, 1])])
+    target = np.column_stack([lam * M[:, 0], lam * M[:, 1], np.cross(lam * M[:, 0], lam * M[:, 1])])
+    U, _, Vt = np.linalg.svd(target @ source.T)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    t = lam * M[:, 2] - R @ A[:, 2]
+    residual = float(np.linalg.norm(R @ source - target) / np.linalg.norm(target))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return Extrinsic(T, residual)
+
+
+def camera_info_from_yaml(text: str) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """K (3, 3), D (k,), width, height from a ROS camera_info YAML (camera_calibration format)."""
+    import yaml
+
+    try:
+        document = yaml.safe_load(text)
+        K = np.array(document["camera_matrix"]["data"], float).reshape(3, 3)
+        D = np.array(document.get("distortion_coefficients", {}).get("data", []), float)
+        return K, D, int(document.get("image_width", 0)), int(document.get("image_height", 0))
+    except (yaml.YAMLError, KeyError, TypeError, ValueError) as error:
+        raise InputError(f"not a ROS camera_info YAML with camera_matrix.data (9 numbers): {error}") from error

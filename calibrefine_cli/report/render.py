@@ -1,0 +1,206 @@
+"""Report views of the metrics document: self-contained HTML, Markdown summary, JUnit XML, gates."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from typing import Any
+from xml.etree import ElementTree
+
+GATED = ("aed_px", "rmse_px")
+
+
+def _number(value: Any, digits: int = 2) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return "-" if math.isnan(value) else f"{value:.{digits}f}"
+    return str(value)
+
+
+def gate_failures(metrics: dict[str, Any], bounds: dict[str, float | None]) -> list[str]:
+    """One line per exceeded bound: metric, value, bound and the work dir."""
+    failures = []
+    for name, bound in bounds.items():
+        if bound is None:
+            continue
+        value = float(metrics[name])
+        if not value <= bound:  # NaN fails too
+            failures.append(f"{name} {value:.3f} > {bound:g} ({metrics['work']})")
+    return failures
+
+
+def junit_xml(runs: list[dict[str, Any]], bounds: dict[str, float | None]) -> str:
+    """JUnit XML: one testsuite per run, one testcase per gated metric (failure when over its bound)."""
+    root = ElementTree.Element("testsuites", name="calibrefine")
+    for metrics in runs:
+        failures = 0
+        suite = ElementTree.SubElement(root, "testsuite", name=metrics["work"], tests=str(len(GATED)))
+        for name in GATED:
+            value = float(metrics[name])
+            case = ElementTree.SubElement(suite, "testcase", classname="calibrefine.calibration", name=name)
+            bound = bounds.get(name)
+            ElementTree.SubElement(case, "system-out").text = f"{name} = {value:.6f} px (stage {metrics['stage']})"
+            if bound is not None and not value <= bound:
+                failures += 1
+                failure = ElementTree.SubElement(case, "failure", message=f"{name} {value:.3f} > {bound:g}")
+                failure.text = f"{metrics['work']}: {name} {value:.6f} exceeds the bound {bound:g}"
+        suite.set("failures", str(failures))
+    ElementTree.indent(root)
+    return '<?xml version="1.0" encoding="utf-8"?>\n' + ElementTree.tostring(root, encoding="unicode") + "\n"
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(_number(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _markdown_table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_number(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def stage_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
+    header = ["stage", "AED px (own pairs)", "RMSE px (own pairs)", "pairs", "AED px (common pairs)", "RMSE px (common pairs)", "frames"]
+    rows = [[s["stage"], s["aed_px"], s["rmse_px"], s["pairs"], s["common_aed_px"], s["common_rmse_px"], s["frames"]] for s in metrics["stages"]]
+    return header, rows
+
+
+def truth_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | None:
+    truth = metrics.get("truth")
+    if not truth:
+        return None
+    names = {"coarse": "Coarse", "iterative": "Iterative", "attention": "Attention (global H*)",
+             "attention_framewise": "Attention (frame-wise H*)", "floor": "Floor: H fitted to the true pairs",
+             "ground_plane_H_gt": "True ground-plane H"}
+    rows = [[names.get(k, k), v["aed_px"], v["rmse_px"]] for k, v in truth.items() if isinstance(v, dict)]
+    return ["H", "AED px on true pairs", "RMSE px on true pairs"], rows
+
+
+def compare_rows(runs: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
+    header = ["work", "stage", "AED px", "RMSE px", "frames", "truth AED px", "floor AED px"]
+    rows = []
+    for metrics in runs:
+        truth = metrics.get("truth") or {}
+        final_key = {"Attention": "attention", "Iterative": "iterative", "Coarse": "coarse"}[metrics["stage"]]
+        rows.append([metrics["work"], metrics["stage"], metrics["aed_px"], metrics["rmse_px"], metrics["frames"],
+                     (truth.get(final_key) or {}).get("aed_px"), (truth.get("floor") or {}).get("aed_px")])
+    return header, rows
+
+
+STYLE = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem auto;max-width:1100px;color:#222;line-height:1.45;padding:0 1rem}
+h1{font-size:1.6rem;margin-bottom:.2rem}h2{font-size:1.2rem;border-bottom:1px solid #ddd;padding-bottom:.2rem;margin-top:2rem}
+.sub{color:#666;margin-top:0}table{border-collapse:collapse;margin:.6rem 0;font-size:.92rem}
+th,td{border:1px solid #ddd;padding:.3rem .6rem;text-align:right}th{background:#f3f5f8}td:first-child,th:first-child{text-align:left}
+.cards{display:flex;gap:1rem;flex-wrap:wrap}.card{border:1px solid #ddd;border-radius:8px;padding:.7rem 1rem;min-width:10rem}
+.card b{display:block;font-size:1.5rem}img{max-width:100%;border:1px solid #eee;margin:.4rem 0}
+pre{background:#f6f8fa;padding:.7rem;overflow-x:auto;font-size:.82rem}.note{color:#555;font-size:.9rem}
+"""
+
+
+def _matrix(rows: list[list[float]]) -> str:
+    return "\n".join("[" + ", ".join(f"{v:14.6g}" for v in row) + "]" for row in rows)
+
+
+def _vector(values: list[float]) -> str:
+    return "(" + ", ".join(f"{v:.6f}" for v in values) + ")"
+
+
+def _image(png: bytes, alt: str) -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+
+
+def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dict[str, Any]) -> str:
+    """The self-contained report (every image embedded as a data URI)."""
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>calibrefine report</title><style>{STYLE}</style></head><body>"]
+    parts.append("<h1>LiDAR-camera calibration report</h1>")
+    parts.append(f"<p class='sub'>{html.escape(str(metrics.get('bag') or metrics['work']))} &middot; calibrefine {html.escape(metrics['tool_version'])}"
+                 f" &middot; {metrics['frames']} frames &middot; {metrics['image_width']}x{metrics['image_height']} px</p>")
+    truth = metrics.get("truth") or {}
+    cards = [("final stage", metrics["stage"]), ("AED", f"{metrics['aed_px']:.2f} px"), ("RMSE", f"{metrics['rmse_px']:.2f} px")]
+    final_key = {"Attention": "attention", "Iterative": "iterative", "Coarse": "coarse"}[metrics["stage"]]
+    if truth.get(final_key):
+        cards.append(("truth-pair AED", f"{truth[final_key]['aed_px']:.2f} px"))
+    parts.append("<div class='cards'>" + "".join(f"<div class='card'>{html.escape(k)}<b>{html.escape(v)}</b></div>" for k, v in cards) + "</div>")
+    parts.append("<h2>Stages</h2><p class='note'>AED and RMSE as the paper defines them (mean and root-mean-square Euclidean"
+                 " distance, pixels). <i>Own pairs</i>: the pairs each stage fitted; <i>common pairs</i>: every stage's H on the"
+                 " iterative stage's accumulated matches, so the rows compare.</p>")
+    parts.append(_table(*stage_rows(metrics)))
+    rows = truth_rows(metrics)
+    if rows:
+        parts.append("<h2>Against ground truth</h2><p class='note'>" + html.escape(str(truth.get("definition", ""))) +
+                     f" ({truth.get('pairs')} pairs).</p>" + _table(*rows))
+    parts.append("<h2>Overlays</h2><p class='note'>LiDAR points projected with the final H, colored by range; green circles:"
+                 " camera box centers; red crosses: LiDAR object centers projected with H.</p>")
+    parts += [_image(png, name) for name, png in figures.items() if name.startswith("overlay")]
+    if "trajectories" in figures:
+        parts.append("<h2>Trajectory image</h2>" + _image(figures["trajectories"], "trajectories"))
+    parts.append("<h2>Error distributions</h2>")
+    parts += [_image(figures[name], name) for name in ("errors_common", "errors_truth") if name in figures]
+    if "evolution" in figures:
+        parts.append("<h2>Iterative refinement evolution</h2>" + _image(figures["evolution"], "evolution"))
+    flags = metrics.get("decalibration_flags") or []
+    parts.append("<h2>Decalibration monitor</h2>")
+    if flags:
+        parts.append(_table(["flagged at frame", "re-calibrated at frame", "re-converged at frame"],
+                            [[f["flagged_frame"], f.get("recalibrated_frame", "-"), f["reconverged_frame"] if f["reconverged_frame"] >= 0 else "not yet"] for f in flags]))
+        if "monitor" in figures:
+            parts.append(_image(figures["monitor"], "monitor"))
+    else:
+        parts.append("<p>No decalibration was flagged.</p>")
+    dismissed = metrics.get("dismissed_flags") or []
+    if dismissed:
+        parts.append("<p class='note'>Dismissed as false alarms (the matrix before the flag still explained the later frames best): "
+                     + ", ".join(f"frame {f['flagged_frame']} (verified at {f.get('verified_frame')})" for f in dismissed) + ".</p>")
+    matcher = metrics.get("matcher") or {}
+    if matcher:
+        parts.append("<h2>Matcher (Common Feature Discriminator)</h2>")
+        rows_m = [["source", matcher.get("source")], ["matches", matcher.get("matches")], ["frames with matches", matcher.get("frames_with_matches")]]
+        for key, value in (matcher.get("validation_on_training_labels") or {}).items():
+            rows_m.append([f"validation {key} (on its training labels)", value])
+        for key, value in (matcher.get("against_truth") or {}).items():
+            rows_m.append([f"against truth: {key}", value])
+        parts.append(_table(["metric", "value"], rows_m))
+    if metrics.get("timings"):
+        parts.append("<h2>Timing profile</h2>")
+        parts.append(_table(["stage", "seconds", "ms per frame"], [[k, v["seconds"], v["ms_per_frame"]] for k, v in metrics["timings"].items()]))
+        if "timing" in figures:
+            parts.append(_image(figures["timing"], "timing"))
+    parts.append("<h2>Exports</h2>")
+    parts.append("<p>H maps LiDAR ground-plane points (x, y, 1) in metres to pixels (u, v, 1):</p><pre>" +
+                 html.escape(_matrix(metrics["H_pixel_from_lidar_ground"])) + "</pre>")
+    extrinsic = exports.get("extrinsic")
+    if extrinsic:
+        parts.append(f"<p>6-DoF extrinsic from H and K ({html.escape(extrinsic['intrinsics_from'])}). {html.escape(extrinsic['conventions'])}</p>")
+        parts.append("<pre>T_camera_lidar =\n" + html.escape(_matrix(extrinsic["T_camera_lidar"])) +
+                     f"\ntranslation xyz [m] = {_vector(extrinsic['translation_xyz_m'])}\nquaternion xyzw = {_vector(extrinsic['quaternion_xyzw'])}</pre>")
+        parts.append("<pre>" + html.escape(extrinsic["static_transform_publisher"]) + "</pre><pre>" + html.escape(extrinsic["urdf_joint"]) + "</pre>")
+    else:
+        parts.append("<p>No intrinsics (no CameraInfo topic in the bag, no --camera-info file): the 6-DoF extrinsic is not exported.</p>")
+    parts.append("<p>Files: " + ", ".join(html.escape(f) for f in exports.get("files", [])) + "</p>")
+    parts.append("<h2>Configuration</h2><pre>" + html.escape(json.dumps(metrics.get("configuration"), indent=1)) + "</pre>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
+    lines = [f"# Calibration report: {metrics.get('bag') or metrics['work']}", "",
+             f"Final stage **{metrics['stage']}**: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px "
+             f"({metrics['frames']} frames, calibrefine {metrics['tool_version']}).", "", _markdown_table(*stage_rows(metrics)), ""]
+    rows = truth_rows(metrics)
+    if rows:
+        lines += ["Against ground truth (" + str((metrics.get("truth") or {}).get("definition", "")) + "):", "", _markdown_table(*rows), ""]
+    for flag in metrics.get("decalibration_flags") or []:
+        lines.append(f"- decalibration flagged at frame {flag['flagged_frame']}, re-converged at {flag['reconverged_frame']}")
+    extrinsic = exports.get("extrinsic")
+    if extrinsic:
+        lines += ["", "```", extrinsic["static_transform_publisher"], "```"]
+    lines += ["", "Files: " + ", ".join(exports.get("files", [])), ""]
+    return "\n".join(lines)
