@@ -59,15 +59,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         for frames in args.frames:
             bag = Path(folder) / f"bag{frames}"
-            simulate(SimConfig(frames=frames, width=args.width, height=args.height, channels=args.channels), bag)
+            simulate(
+                SimConfig(frames=frames, width=args.width, height=args.height, channels=args.channels), bag
+            )
             bare = floor(bag)
             start = time.perf_counter()
             extract_bag(bag, Path(folder) / f"w{frames}", ExtractConfig())
             rate = frames / (time.perf_counter() - start)
-            child = subprocess.run([sys.executable, "-c", CHILD, str(bag), str(Path(folder) / f"m{frames}")],
-                                   capture_output=True, text=True, check=True)
-            print(f"{frames} frames: floor {bare:.1f} pairs/s, extract {rate:.1f} frames/s "
-                  f"(ratio {rate / bare:.2f}), peak RSS growth {float(child.stdout.strip()):.0f} MiB")
+            child = subprocess.run(
+                [sys.executable, "-c", CHILD, str(bag), str(Path(folder) / f"m{frames}")],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            print(
+                f"{frames} frames: floor {bare:.1f} pairs/s, extract {rate:.1f} frames/s "
+                f"(ratio {rate / bare:.2f}), peak RSS growth {float(child.stdout.strip()):.0f} MiB"
+            )
 
 
 if __name__ == "__main__":

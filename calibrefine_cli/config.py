@@ -58,7 +58,9 @@ class LidarDetectConfig:
 class MatchConfig:
     model: str | None = None  # CFD checkpoint; None: label-free bootstrap + train on the bag
     labels: str | None = None  # label table of (frame, camera_id, lidar_id) pairs for training
-    threshold: float | None = None  # same-probability needed for a match; None: F1-best on validation frames (0.5 with --model)
+    threshold: float | None = (
+        None  # same-probability needed for a match; None: F1-best on validation frames (0.5 with --model)
+    )
     epochs: int = 12  # CFD training epochs
     batch_frames: int = 8  # frames per training batch
     learning_rate: float = 1e-3

@@ -20,12 +20,16 @@ def locate_truth(work: Path, objects: Path | None = None) -> tuple[Path, Path]:
     if objects is not None:
         truth = objects.with_name(objects.name.replace(".objects.parquet", ".truth.json"))
         if not objects.exists() or not truth.exists():
-            raise InputError(f"{objects}: truth files not found (need <stem>.objects.parquet and <stem>.truth.json)")
+            raise InputError(
+                f"{objects}: truth files not found (need <stem>.objects.parquet and <stem>.truth.json)"
+            )
         return truth, objects
     bag = bag_path_of(work)
     found = find_truth(bag) if bag is not None else None
     if found is None:
-        raise InputError(f"{work}: no simulator truth beside the extracted bag; pass --truth <stem>.objects.parquet")
+        raise InputError(
+            f"{work}: no simulator truth beside the extracted bag; pass --truth <stem>.objects.parquet"
+        )
     return found
 
 
@@ -64,7 +68,10 @@ def evaluate_work(work: Path, objects: Path | None = None) -> dict[str, Any]:
     truth = truth_frames(work, objects_path)
     camera = read_table(work / "detect" / "camera.parquet")
     lidar = read_table(work / "detect" / "lidar.parquet")
-    report: dict[str, Any] = {"truth": str(truth_path), "detection": asdict(score_detections(camera, lidar, truth))}
+    report: dict[str, Any] = {
+        "truth": str(truth_path),
+        "detection": asdict(score_detections(camera, lidar, truth)),
+    }
     pairs_path = work / "match" / "pairs.parquet"
     if pairs_path.exists():
         report["matching"] = score_matches(work, objects_path)
@@ -88,7 +95,9 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
         for r in cam_rows:
             if camera_ids[r] >= 0 and int(camera_ids[r]) in lidar_of_id:
                 true_pairs.add((int(r), lidar_of_id[int(camera_ids[r])]))
-    predicted = {(int(c), int(lidar_row)) for c, lidar_row in zip(pairs["camera_row"], pairs["lidar_row"], strict=True)}
+    predicted = {
+        (int(c), int(lidar_row)) for c, lidar_row in zip(pairs["camera_row"], pairs["lidar_row"], strict=True)
+    }
     correct = len(predicted & true_pairs)
     return {
         "true_pairs": len(true_pairs),
@@ -98,7 +107,9 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
     }
 
 
-def truth_pairs(work: Path, objects_path: Path, from_frame: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def truth_pairs(
+    work: Path, objects_path: Path, from_frame: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """True object-center pairs: LiDAR (cx, cy) of the true box <-> center of its visible image box.
 
     Objects at least half visible with at least 20 LiDAR hits. Returns frames (N,), xy (N, 2), uv (N, 2).
@@ -109,20 +120,35 @@ def truth_pairs(work: Path, objects_path: Path, from_frame: int = 0) -> tuple[np
     frames = read_table(work / "extract" / "frames.parquet")
     frame_of = {int(s): i for i, s in enumerate(frames["cloud_stamp_ns"])}
     frame = np.array([frame_of.get(int(s), -1) for s in table["cloud_stamp_ns"]])
-    keep = (frame >= from_frame) & table["in_image"].astype(bool) & (table["visibility"] >= CAMERA_MIN_VISIBILITY)
+    keep = (
+        (frame >= from_frame)
+        & table["in_image"].astype(bool)
+        & (table["visibility"] >= CAMERA_MIN_VISIBILITY)
+    )
     keep &= (table["hits"] >= LIDAR_MIN_HITS) & np.isfinite(table["visible_u0"])
     truth = read_json(objects_path.with_name(objects_path.name.replace(".objects.parquet", ".truth.json")))
     width, height = float(truth["image_width"]), float(truth["image_height"])
     with np.errstate(invalid="ignore"):
-        inside = (table["visible_u0"] > 2) & (table["visible_v0"] > 2) & (table["visible_u1"] < width - 3) & (table["visible_v1"] < height - 3)
+        inside = (
+            (table["visible_u0"] > 2)
+            & (table["visible_v0"] > 2)
+            & (table["visible_u1"] < width - 3)
+            & (table["visible_v1"] < height - 3)
+        )
     keep &= inside  # a box cut by the image border has no meaningful center
     xy = np.column_stack([table["cx"][keep], table["cy"][keep]]).astype(float)
-    uv = np.column_stack([(table["visible_u0"][keep] + table["visible_u1"][keep]) / 2,
-                          (table["visible_v0"][keep] + table["visible_v1"][keep]) / 2]).astype(float)
+    uv = np.column_stack(
+        [
+            (table["visible_u0"][keep] + table["visible_u1"][keep]) / 2,
+            (table["visible_v0"][keep] + table["visible_v1"][keep]) / 2,
+        ]
+    ).astype(float)
     return frame[keep], xy, uv
 
 
-def truth_errors(work: Path, matrices: dict[str, np.ndarray], framewise: dict[str, np.ndarray] | None = None) -> dict[str, Any] | None:
+def truth_errors(
+    work: Path, matrices: dict[str, np.ndarray], framewise: dict[str, np.ndarray] | None = None
+) -> dict[str, Any] | None:
     """AED/RMSE of each stage's H on the true pairs, the floor (H fitted to them) and H_gt's own error.
 
     `framewise` maps a name to per-frame matrices (F, 3, 3): each true pair is scored under its frame's H.
@@ -145,12 +171,17 @@ def truth_errors(work: Path, matrices: dict[str, np.ndarray], framewise: dict[st
         return None
     floor_H, _ = cv2.findHomography(xy, uv, 0)
     H_gt = np.array(bump["H_pixel_from_lidar_ground_after"] if bump else truth["H_pixel_from_lidar_ground"])
-    out: dict[str, Any] = {"pairs": len(xy), "from_frame": start,
-                           "definition": "true box center (x, y) <-> visible image box center; visibility >= 0.5, hits >= 20, box not cut by the image border"}
+    out: dict[str, Any] = {
+        "pairs": len(xy),
+        "from_frame": start,
+        "definition": "true box center (x, y) <-> visible image box center; visibility >= 0.5, hits >= 20, box not cut by the image border",
+    }
     for name, H in {**matrices, "floor": floor_H, "ground_plane_H_gt": H_gt}.items():
         errors = reprojection_errors(np.asarray(H), xy, uv)
         out[name] = {"aed_px": aed(errors), "rmse_px": rmse(errors)}
     for name, stack in (framewise or {}).items():
-        errors = np.concatenate([reprojection_errors(stack[f], xy[frames == f], uv[frames == f]) for f in np.unique(frames)])
+        errors = np.concatenate(
+            [reprojection_errors(stack[f], xy[frames == f], uv[frames == f]) for f in np.unique(frames)]
+        )
         out[name] = {"aed_px": aed(errors), "rmse_px": rmse(errors)}
     return out

@@ -82,7 +82,9 @@ def bag_path_of(work: Path) -> Path | None:
     return Path(manifest["bag_path"])
 
 
-def run_detect(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+def run_detect(
+    work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
+) -> StageResult:
     from calibrefine_cli.detect.run import detect_frames
     from calibrefine_cli.io.extract import FrameStore
 
@@ -96,12 +98,16 @@ def run_detect(work: Path, config: Config, force: bool = False, progress: Progre
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "detect", True)
     run = begin_stage(stage_dir, "detect", params, inputs)
-    counts = detect_frames(FrameStore(work / "extract"), stage_dir, config.camera, config.lidar, progress("detect"))
+    counts = detect_frames(
+        FrameStore(work / "extract"), stage_dir, config.camera, config.lidar, progress("detect")
+    )
     run.finish(["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"], counts)
     return _finished(stage_dir, "detect", False)
 
 
-def run_match(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+def run_match(
+    work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
+) -> StageResult:
     from calibrefine_cli.match.run import match_stage
 
     stage_dir = work / "match"
@@ -114,12 +120,16 @@ def run_match(work: Path, config: Config, force: bool = False, progress: Progres
         return _finished(stage_dir, "match", True)
     run = begin_stage(stage_dir, "match", params, inputs)
     counts = match_stage(work, stage_dir, config.match, progress("match"))
-    outputs = ["pairs.parquet"] + [name for name in ("model.pt", "bootstrap.json") if (stage_dir / name).exists()]
+    outputs = ["pairs.parquet"] + [
+        name for name in ("model.pt", "bootstrap.json") if (stage_dir / name).exists()
+    ]
     run.finish(outputs, counts)
     return _finished(stage_dir, "match", False)
 
 
-def run_coarse(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+def run_coarse(
+    work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
+) -> StageResult:
     import numpy as np
 
     from calibrefine_cli.io.artifacts import read_table, write_table
@@ -141,17 +151,31 @@ def run_coarse(work: Path, config: Config, force: bool = False, progress: Progre
 
     result = coarse_calibration(xy, uv, det.image_size, scaled_pixels(config.coarse, det.image_size[0]))
     metrics = result.metrics()
-    write_table(stage_dir / "residuals.parquet", {"frame": pairs["frame"].astype(np.int64), "error_px": result.errors,
-                                                  "inlier": result.inliers, "sampled": np.isin(np.arange(len(xy)), result.sampled)})
+    write_table(
+        stage_dir / "residuals.parquet",
+        {
+            "frame": pairs["frame"].astype(np.int64),
+            "error_px": result.errors,
+            "inlier": result.inliers,
+            "sampled": np.isin(np.arange(len(xy)), result.sampled),
+        },
+    )
     from calibrefine_cli.evaluation import truth_errors
 
     truth = truth_errors(work, {"coarse": result.H})
-    write_calibration(stage_dir, calibration_document(result.H, "coarse", det.image_size, metrics, {"truth": truth} if truth else None))
+    write_calibration(
+        stage_dir,
+        calibration_document(
+            result.H, "coarse", det.image_size, metrics, {"truth": truth} if truth else None
+        ),
+    )
     run.finish(["calibration.json", "calibration.yaml", "residuals.parquet"], metrics)
     return _finished(stage_dir, "coarse", False)
 
 
-def run_refine(work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress) -> StageResult:
+def run_refine(
+    work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
+) -> StageResult:
     import numpy as np
 
     from calibrefine_cli.evaluation import truth_errors
@@ -172,29 +196,64 @@ def run_refine(work: Path, config: Config, force: bool = False, progress: Progre
     det = load_detections(work)
     from calibrefine_cli.config import scaled_pixels
 
-    result = iterative_refinement(det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"))
-    metrics = {"aed_px": aed(result.final_errors), "rmse_px": rmse(result.final_errors), "pairs": len(result.pairs),
-               "recalibrations": len(result.evolution), "updates": sum(bool(r["updated"]) for r in result.evolution),
-               "decalibration_flags": [f for f in result.flags if not f.get("dismissed")],
-               "dismissed_flags": [f for f in result.flags if f.get("dismissed")]}
-    evolution = result.evolution or [{"interval_start": 0, "interval_end": 0, "pairs": 0, "aed_new_px": np.nan, "aed_best_px": np.nan,
-                                      "score_new_px": np.nan, "score_best_px": np.nan, "updated": False}]
-    write_table(stage_dir / "evolution.parquet", {k: np.array([r[k] for r in evolution]) for k in evolution[0]})
-    write_table(stage_dir / "monitor.parquet", {k: np.array([r[k] for r in result.monitor]) for k in result.monitor[0]})
-    write_table(stage_dir / "pairs.parquet", {
-        "frame": np.array([p[0] for p in result.pairs], np.int64), "camera_row": np.array([p[1] for p in result.pairs], np.int64),
-        "lidar_row": np.array([p[2] for p in result.pairs], np.int64), "error_px": result.final_errors,
-    })
+    result = iterative_refinement(
+        det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine")
+    )
+    metrics = {
+        "aed_px": aed(result.final_errors),
+        "rmse_px": rmse(result.final_errors),
+        "pairs": len(result.pairs),
+        "recalibrations": len(result.evolution),
+        "updates": sum(bool(r["updated"]) for r in result.evolution),
+        "decalibration_flags": [f for f in result.flags if not f.get("dismissed")],
+        "dismissed_flags": [f for f in result.flags if f.get("dismissed")],
+    }
+    evolution = result.evolution or [
+        {
+            "interval_start": 0,
+            "interval_end": 0,
+            "pairs": 0,
+            "aed_new_px": np.nan,
+            "aed_best_px": np.nan,
+            "score_new_px": np.nan,
+            "score_best_px": np.nan,
+            "updated": False,
+        }
+    ]
+    write_table(
+        stage_dir / "evolution.parquet", {k: np.array([r[k] for r in evolution]) for k in evolution[0]}
+    )
+    write_table(
+        stage_dir / "monitor.parquet",
+        {k: np.array([r[k] for r in result.monitor]) for k in result.monitor[0]},
+    )
+    write_table(
+        stage_dir / "pairs.parquet",
+        {
+            "frame": np.array([p[0] for p in result.pairs], np.int64),
+            "camera_row": np.array([p[1] for p in result.pairs], np.int64),
+            "lidar_row": np.array([p[2] for p in result.pairs], np.int64),
+            "error_px": result.final_errors,
+        },
+    )
     truth = truth_errors(work, {"coarse": H0, "iterative": result.H})
-    document = calibration_document(result.H, "iterative", det.image_size, metrics, {"coarse_metrics": coarse["metrics"], "truth": truth})
+    document = calibration_document(
+        result.H, "iterative", det.image_size, metrics, {"coarse_metrics": coarse["metrics"], "truth": truth}
+    )
     write_calibration(stage_dir, document)
-    run.finish(["calibration.json", "calibration.yaml", "evolution.parquet", "monitor.parquet", "pairs.parquet"],
-               {k: v for k, v in metrics.items() if k not in ("decalibration_flags", "dismissed_flags")})
+    run.finish(
+        ["calibration.json", "calibration.yaml", "evolution.parquet", "monitor.parquet", "pairs.parquet"],
+        {k: v for k, v in metrics.items() if k not in ("decalibration_flags", "dismissed_flags")},
+    )
     return _finished(stage_dir, "refine", False)
 
 
 def run_pipeline(
-    bag: Path | None, work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress,
+    bag: Path | None,
+    work: Path,
+    config: Config,
+    force: bool = False,
+    progress: ProgressFactory = _no_progress,
     on_stage: Callable[[StageResult], None] | None = None,
 ) -> dict[str, Any]:
     """Every stage the final calibration needs, each skipped when up to date; returns the summary."""

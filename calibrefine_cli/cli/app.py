@@ -23,7 +23,9 @@ config_app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True
 app.add_typer(config_app, name="config")
 
 WorkOption = Annotated[Path, typer.Option("--work", "-w", help="Work directory holding the stage artifacts.")]
-ForceOption = Annotated[bool, typer.Option("--force", help="Rerun the stage even if it is up to date; overwrite outputs.")]
+ForceOption = Annotated[
+    bool, typer.Option("--force", help="Rerun the stage even if it is up to date; overwrite outputs.")
+]
 JsonOption = Annotated[bool, typer.Option("--json", help="Print a JSON object with the results to stdout.")]
 QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 
@@ -36,7 +38,9 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def root(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")] = False,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
+    ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
 ) -> None:
     """calibrefine: calibrate a LiDAR to a camera from recorded logs, fully automatically."""
@@ -54,7 +58,9 @@ def config_dump() -> None:
 
 @app.command()
 def simulate(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Bag to write: a ROS2 bag folder (mcap/db3) or a .bag file.")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Bag to write: a ROS2 bag folder (mcap/db3) or a .bag file.")
+    ],
     seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same bag.")] = 0,
     frames: Annotated[int, typer.Option(help="LiDAR sweeps to simulate.")] = 300,
     objects: Annotated[int, typer.Option(help="Mean number of moving objects in the scene.")] = 14,
@@ -66,16 +72,24 @@ def simulate(
     min_elevation: Annotated[float, typer.Option(help="Lowest LiDAR channel elevation, degrees.")] = -25.0,
     max_elevation: Annotated[float, typer.Option(help="Highest LiDAR channel elevation, degrees.")] = 15.0,
     camera_rate: Annotated[float, typer.Option(help="Camera rate, Hz.")] = 15.0,
-    clock_offset: Annotated[float, typer.Option(help="Seconds added to image header stamps (camera clock error).")] = 0.0,
+    clock_offset: Annotated[
+        float, typer.Option(help="Seconds added to image header stamps (camera clock error).")
+    ] = 0.0,
     camera_height: Annotated[float, typer.Option(help="Camera height above the road, m.")] = 6.6,
-    camera_yaw: Annotated[float, typer.Option(help="Camera heading, degrees counter-clockwise from east.")] = 45.0,
+    camera_yaw: Annotated[
+        float, typer.Option(help="Camera heading, degrees counter-clockwise from east.")
+    ] = 45.0,
     camera_pitch: Annotated[float, typer.Option(help="Camera downward tilt, degrees.")] = 16.0,
     focal: Annotated[float, typer.Option(help="Focal length in pixels at 1920 px width.")] = 1150.0,
     k1: Annotated[float, typer.Option(help="Radial distortion k1 (0: none).")] = 0.0,
     k2: Annotated[float, typer.Option(help="Radial distortion k2.")] = 0.0,
-    bump_frame: Annotated[int | None, typer.Option(help="Sweep from which the camera is turned (decalibration).")] = None,
+    bump_frame: Annotated[
+        int | None, typer.Option(help="Sweep from which the camera is turned (decalibration).")
+    ] = None,
     bump_deg: Annotated[float, typer.Option(help="Pan of the camera from --bump-frame on, degrees.")] = 0.5,
-    image_format: Annotated[str, typer.Option(help="jpeg | png (CompressedImage) or bgr8 | rgb8 (Image).")] = "jpeg",
+    image_format: Annotated[
+        str, typer.Option(help="jpeg | png (CompressedImage) or bgr8 | rgb8 (Image).")
+    ] = "jpeg",
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
     bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",
     compress: Annotated[bool, typer.Option(help="zstd-compress messages (ROS2 bags).")] = False,
@@ -88,17 +102,36 @@ def simulate(
     from calibrefine_cli.sim.simulate import simulate as run_simulation
 
     config = SimConfig(
-        seed=seed, frames=frames, objects=objects, width=width, height=height, channels=channels,
-        azimuth_steps=azimuth_steps, lidar_rate_hz=lidar_rate, lidar_min_elevation_deg=min_elevation,
-        lidar_max_elevation_deg=max_elevation, camera_rate_hz=camera_rate,
-        clock_offset_s=clock_offset, camera_height=camera_height, camera_yaw_deg=camera_yaw,
-        camera_pitch_deg=camera_pitch, focal_px=focal, distortion_k1=k1, distortion_k2=k2,
-        bump_frame=bump_frame, bump_deg=bump_deg if bump_frame is not None else 0.0,
-        image_format=image_format, jpeg_quality=jpeg_quality, bag_format=bag_format, compress=compress,
+        seed=seed,
+        frames=frames,
+        objects=objects,
+        width=width,
+        height=height,
+        channels=channels,
+        azimuth_steps=azimuth_steps,
+        lidar_rate_hz=lidar_rate,
+        lidar_min_elevation_deg=min_elevation,
+        lidar_max_elevation_deg=max_elevation,
+        camera_rate_hz=camera_rate,
+        clock_offset_s=clock_offset,
+        camera_height=camera_height,
+        camera_yaw_deg=camera_yaw,
+        camera_pitch_deg=camera_pitch,
+        focal_px=focal,
+        distortion_k1=k1,
+        distortion_k2=k2,
+        bump_frame=bump_frame,
+        bump_deg=bump_deg if bump_frame is not None else 0.0,
+        image_format=image_format,
+        jpeg_quality=jpeg_quality,
+        bag_format=bag_format,
+        compress=compress,
     )
     with progress_bars(not quiet) as progress:
         result = run_simulation(config, out, progress("simulate"), force=force)
-    console.print(f"wrote {result['bag']} ({result['sweeps']} sweeps, {result['images']} images) and truth {result['truth']}")
+    console.print(
+        f"wrote {result['bag']} ({result['sweeps']} sweeps, {result['images']} images) and truth {result['truth']}"
+    )
     if json_output:
         emit_json(result)
 
@@ -107,10 +140,16 @@ def simulate(
 def extract(
     bag: Annotated[Path, typer.Argument(help="A .bag, .db3 or .mcap log, or a ROS2 bag folder.")],
     work: WorkOption = Path("work"),
-    image_topic: Annotated[str | None, typer.Option(help="Image topic (default: the only Image/CompressedImage topic).")] = None,
-    cloud_topic: Annotated[str | None, typer.Option(help="PointCloud2 topic (default: the only one).")] = None,
+    image_topic: Annotated[
+        str | None, typer.Option(help="Image topic (default: the only Image/CompressedImage topic).")
+    ] = None,
+    cloud_topic: Annotated[
+        str | None, typer.Option(help="PointCloud2 topic (default: the only one).")
+    ] = None,
     max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
-    time_offset: Annotated[float, typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock.")] = 0.0,
+    time_offset: Annotated[
+        float, typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock.")
+    ] = 0.0,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many pairs.")] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
@@ -120,8 +159,16 @@ def extract(
     from calibrefine_cli.cli.options import build_config
     from calibrefine_cli.pipeline import run_extract
 
-    config = build_config(work, extract={"image_topic": image_topic, "cloud_topic": cloud_topic, "max_dt_s": max_dt,
-                                         "time_offset_s": time_offset, "max_frames": max_frames})
+    config = build_config(
+        work,
+        extract={
+            "image_topic": image_topic,
+            "cloud_topic": cloud_topic,
+            "max_dt_s": max_dt,
+            "time_offset_s": time_offset,
+            "max_frames": max_frames,
+        },
+    )
     with progress_bars(not quiet) as progress:
         result = run_extract(bag, work, config, force, progress)
     stage_line(result)
@@ -138,12 +185,21 @@ def extract(
 def detect(
     work: WorkOption = Path("work"),
     camera_detector: Annotated[str, typer.Option(help="background | yolo | import.")] = "background",
-    weights: Annotated[Path | None, typer.Option(help="Ultralytics YOLO weights for --camera-detector yolo.")] = None,
-    camera_detections: Annotated[Path | None, typer.Option(help="CSV/Parquet boxes: stamp_ns, x0, y0, x1, y1[, label, score].")] = None,
-    lidar_detections: Annotated[Path | None, typer.Option(help="CSV/Parquet 3D boxes: stamp_ns, cx, cy, cz, sx, sy, sz, yaw[, label, score].")] = None,
+    weights: Annotated[
+        Path | None, typer.Option(help="Ultralytics YOLO weights for --camera-detector yolo.")
+    ] = None,
+    camera_detections: Annotated[
+        Path | None, typer.Option(help="CSV/Parquet boxes: stamp_ns, x0, y0, x1, y1[, label, score].")
+    ] = None,
+    lidar_detections: Annotated[
+        Path | None,
+        typer.Option(help="CSV/Parquet 3D boxes: stamp_ns, cx, cy, cz, sx, sy, sz, yaw[, label, score]."),
+    ] = None,
     eps: Annotated[float | None, typer.Option(help="DBSCAN radius, m.")] = None,
     min_points: Annotated[int | None, typer.Option(help="DBSCAN core neighbours.")] = None,
-    ground_margin: Annotated[float | None, typer.Option(help="Drop points this close to the ground plane, m.")] = None,
+    ground_margin: Annotated[
+        float | None, typer.Option(help="Drop points this close to the ground plane, m.")
+    ] = None,
     max_range: Annotated[float | None, typer.Option(help="Largest horizontal range kept, m.")] = None,
     min_box: Annotated[int | None, typer.Option(help="Smallest camera box side, pixels.")] = None,
     force: ForceOption = False,
@@ -163,32 +219,54 @@ def detect(
         result = run_detect(work, config, force, progress)
     stage_line(result)
     counts = result.manifest["counts"]
-    console.print(f"{counts['camera_detections']} camera boxes, {counts['lidar_detections']} LiDAR clusters in {counts['frames']} frames")
+    console.print(
+        f"{counts['camera_detections']} camera boxes, {counts['lidar_detections']} LiDAR clusters in {counts['frames']} frames"
+    )
     unmatched = counts["imported_rows_without_frame"]
     if unmatched["camera"] or unmatched["lidar"]:
-        console.print(f"[yellow]imported rows with no frame: camera {unmatched['camera']}, lidar {unmatched['lidar']}[/yellow]")
+        console.print(
+            f"[yellow]imported rows with no frame: camera {unmatched['camera']}, lidar {unmatched['lidar']}[/yellow]"
+        )
     if json_output:
         emit_json(result.manifest)
 
 
-def camera_options(detector: str, weights: Path | None, detections: Path | None, min_box: int | None) -> dict[str, object]:
+def camera_options(
+    detector: str, weights: Path | None, detections: Path | None, min_box: int | None
+) -> dict[str, object]:
     if detections is not None and detector == "background":
         detector = "import"
-    return {"detector": detector, "weights": str(weights) if weights else None,
-            "detections_file": str(detections) if detections else None, "min_box_px": min_box}
+    return {
+        "detector": detector,
+        "weights": str(weights) if weights else None,
+        "detections_file": str(detections) if detections else None,
+        "min_box_px": min_box,
+    }
 
 
-def lidar_options(detections: Path | None, eps: float | None, min_points: int | None, ground_margin: float | None,
-                  max_range: float | None) -> dict[str, object]:
-    return {"detector": "import" if detections is not None else None,
-            "detections_file": str(detections) if detections else None, "eps_m": eps, "min_points": min_points,
-            "ground_margin_m": ground_margin, "max_range_m": max_range}
+def lidar_options(
+    detections: Path | None,
+    eps: float | None,
+    min_points: int | None,
+    ground_margin: float | None,
+    max_range: float | None,
+) -> dict[str, object]:
+    return {
+        "detector": "import" if detections is not None else None,
+        "detections_file": str(detections) if detections else None,
+        "eps_m": eps,
+        "min_points": min_points,
+        "ground_margin_m": ground_margin,
+        "max_range_m": max_range,
+    }
 
 
 @app.command("evaluate")
 def evaluate(
     work: WorkOption = Path("work"),
-    truth: Annotated[Path | None, typer.Option(help="Simulator object table (default: beside the extracted bag).")] = None,
+    truth: Annotated[
+        Path | None, typer.Option(help="Simulator object table (default: beside the extracted bag).")
+    ] = None,
     json_output: JsonOption = False,
 ) -> None:
     """Score the work directory's detections (and matches, when present) against simulator truth."""
@@ -201,15 +279,27 @@ def evaluate(
     for column in ("detector", "recall", "precision", "required", "detections"):
         table.add_column(column)
     detection = report["detection"]
-    table.add_row("camera", f"{detection['camera_recall']:.3f}", f"{detection['camera_precision']:.3f}",
-                  str(detection["camera_required"]), str(detection["camera_detections"]))
-    table.add_row("lidar", f"{detection['lidar_recall']:.3f}", f"{detection['lidar_precision']:.3f}",
-                  str(detection["lidar_required"]), str(detection["lidar_detections"]))
+    table.add_row(
+        "camera",
+        f"{detection['camera_recall']:.3f}",
+        f"{detection['camera_precision']:.3f}",
+        str(detection["camera_required"]),
+        str(detection["camera_detections"]),
+    )
+    table.add_row(
+        "lidar",
+        f"{detection['lidar_recall']:.3f}",
+        f"{detection['lidar_precision']:.3f}",
+        str(detection["lidar_required"]),
+        str(detection["lidar_detections"]),
+    )
     console.print(table)
     if "matching" in report:
         matching = report["matching"]
-        console.print(f"matching: top-1 {matching['top1']:.3f} over {matching['true_pairs']} true pairs, "
-                      f"precision {matching['precision']:.3f} of {matching['matches']} matches")
+        console.print(
+            f"matching: top-1 {matching['top1']:.3f} over {matching['true_pairs']} true pairs, "
+            f"precision {matching['precision']:.3f} of {matching['matches']} matches"
+        )
     if json_output:
         emit_json(report)
 
@@ -222,8 +312,13 @@ app.add_typer(match_app, name="match")
 def match(
     context: typer.Context,
     work: WorkOption = Path("work"),
-    model: Annotated[Path | None, typer.Option(help="CFD checkpoint (default: label-free bootstrap + training on this bag).")] = None,
-    labels: Annotated[Path | None, typer.Option(help="Label table (frame, camera_det, lidar_det) to train on instead.")] = None,
+    model: Annotated[
+        Path | None,
+        typer.Option(help="CFD checkpoint (default: label-free bootstrap + training on this bag)."),
+    ] = None,
+    labels: Annotated[
+        Path | None, typer.Option(help="Label table (frame, camera_det, lidar_det) to train on instead.")
+    ] = None,
     threshold: Annotated[float | None, typer.Option(help="Same-probability needed for a match.")] = None,
     epochs: Annotated[int | None, typer.Option(help="CFD training epochs.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu or cuda.")] = None,
@@ -242,21 +337,34 @@ def match(
         result = run_match(work, config, force, progress)
     stage_line(result)
     counts = result.manifest["counts"]
-    console.print(f"{counts['matches']} matches in {counts['frames_with_matches']} frames ({counts['source']})")
+    console.print(
+        f"{counts['matches']} matches in {counts['frames_with_matches']} frames ({counts['source']})"
+    )
     if json_output:
         emit_json(result.manifest)
 
 
-def match_options(model: Path | None, labels: Path | None, threshold: float | None, epochs: int | None, device: str | None) -> dict[str, object]:
-    return {"model": str(model) if model else None, "labels": str(labels) if labels else None, "threshold": threshold,
-            "epochs": epochs, "device": device}
+def match_options(
+    model: Path | None, labels: Path | None, threshold: float | None, epochs: int | None, device: str | None
+) -> dict[str, object]:
+    return {
+        "model": str(model) if model else None,
+        "labels": str(labels) if labels else None,
+        "threshold": threshold,
+        "epochs": epochs,
+        "device": device,
+    }
 
 
 @match_app.command("train")
 def match_train(
     work: WorkOption = Path("work"),
-    labels: Annotated[str, typer.Option(help="'truth' (simulator truth beside the bag) or a label table file.")] = "truth",
-    out: Annotated[Path, typer.Option(help="Checkpoint to write (weights + config + metrics).")] = Path("cfd.pt"),
+    labels: Annotated[
+        str, typer.Option(help="'truth' (simulator truth beside the bag) or a label table file.")
+    ] = "truth",
+    out: Annotated[Path, typer.Option(help="Checkpoint to write (weights + config + metrics).")] = Path(
+        "cfd.pt"
+    ),
     epochs: Annotated[int, typer.Option(help="Epochs.")] = 12,
     time_budget: Annotated[float, typer.Option(help="Stop after this many seconds.")] = 600.0,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
@@ -304,25 +412,46 @@ def coarse(
     result = run_coarse(work, config, force)
     stage_line(result)
     counts = result.manifest["counts"]
-    console.print(f"coarse H: AED {counts['aed_px']:.2f} px, RMSE {counts['rmse_px']:.2f} px on {counts['inliers']} of {counts['pairs']} pairs")
+    console.print(
+        f"coarse H: AED {counts['aed_px']:.2f} px, RMSE {counts['rmse_px']:.2f} px on {counts['inliers']} of {counts['pairs']} pairs"
+    )
     if json_output:
         emit_json(result.manifest)
 
 
 @app.command()
 def refine(
-    bag: Annotated[Path | None, typer.Argument(help="A bag: run every stage it needs (cached). Omit to refine --work.")] = None,
-    work: Annotated[Path | None, typer.Option("--work", "-w", help="Work directory (default with a bag: <bag>.calib beside it).")] = None,
+    bag: Annotated[
+        Path | None, typer.Argument(help="A bag: run every stage it needs (cached). Omit to refine --work.")
+    ] = None,
+    work: Annotated[
+        Path | None,
+        typer.Option("--work", "-w", help="Work directory (default with a bag: <bag>.calib beside it)."),
+    ] = None,
     interval: Annotated[int | None, typer.Option(help="Recalibrate every N frames.")] = None,
     gate: Annotated[float | None, typer.Option(help="Greedy-match gate, pixels.")] = None,
-    time_offset: Annotated[float, typer.Option(help="Seconds added to image stamps (camera clock correction).")] = 0.0,
+    time_offset: Annotated[
+        float, typer.Option(help="Seconds added to image stamps (camera clock correction).")
+    ] = 0.0,
     max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
-    model: Annotated[Path | None, typer.Option(help="CFD checkpoint for this site (skips label-free training).")] = None,
+    model: Annotated[
+        Path | None, typer.Option(help="CFD checkpoint for this site (skips label-free training).")
+    ] = None,
     epochs: Annotated[int | None, typer.Option(help="CFD training epochs (label-free).")] = None,
-    attention: Annotated[bool, typer.Option("--attention/--no-attention", help="Run the attention refinement after Algorithm 1.")] = False,
+    attention: Annotated[
+        bool,
+        typer.Option("--attention/--no-attention", help="Run the attention refinement after Algorithm 1."),
+    ] = False,
     attention_epochs: Annotated[int | None, typer.Option(help="Attention training epochs.")] = None,
-    attention_every: Annotated[int | None, typer.Option(help="Online schedule: retrain the attention model every K frames and at decalibration flags (0: once over the bag).")] = None,
-    tokens: Annotated[int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")] = None,
+    attention_every: Annotated[
+        int | None,
+        typer.Option(
+            help="Online schedule: retrain the attention model every K frames and at decalibration flags (0: once over the bag)."
+        ),
+    ] = None,
+    tokens: Annotated[
+        int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")
+    ] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda for the learned stages.")] = "cpu",
     force: ForceOption = False,
     json_output: JsonOption = False,
@@ -344,8 +473,13 @@ def refine(
         extract={"time_offset_s": time_offset, "max_dt_s": max_dt},
         match={"model": str(model) if model else None, "epochs": epochs, "device": device},
         refine={"interval_frames": interval, "gate_px": gate},
-        attention={"enabled": attention, "device": device, "epochs": attention_epochs, "every_k_frames": attention_every,
-                   "tokens": tokens},
+        attention={
+            "enabled": attention,
+            "device": device,
+            "epochs": attention_epochs,
+            "every_k_frames": attention_every,
+            "tokens": tokens,
+        },
     )
     with progress_bars(not quiet) as progress:
         summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line)
@@ -354,7 +488,9 @@ def refine(
     )
     truth = summary.get("truth")
     if truth:
-        parts = [f"{name} {values['aed_px']:.2f}" for name, values in truth.items() if isinstance(values, dict)]
+        parts = [
+            f"{name} {values['aed_px']:.2f}" for name, values in truth.items() if isinstance(values, dict)
+        ]
         console.print("truth-pair AED px: " + ", ".join(parts))
     if json_output:
         emit_json(summary)
@@ -362,15 +498,36 @@ def refine(
 
 @app.command()
 def report(
-    works: Annotated[list[Path] | None, typer.Argument(help="With --compare: the work directories to compare.")] = None,
-    work: Annotated[Path | None, typer.Option("--work", "-w", help="Work directory of a finished run.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Report folder (default: <work>/report).")] = None,
-    compare: Annotated[bool, typer.Option("--compare", help="One table across the given work directories.")] = False,
-    camera_info: Annotated[Path | None, typer.Option(help="ROS camera_info YAML with K, for the 6-DoF extrinsic (default: the bag's CameraInfo).")] = None,
-    max_aed: Annotated[float | None, typer.Option(help="CI gate: exit 1 when the final AED exceeds this, px.")] = None,
-    max_rmse: Annotated[float | None, typer.Option(help="CI gate: exit 1 when the final RMSE exceeds this, px.")] = None,
-    junit: Annotated[Path | None, typer.Option(help="Write a JUnit XML file (one test case per metric, per run).")] = None,
-    figures: Annotated[bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")] = True,
+    works: Annotated[
+        list[Path] | None, typer.Argument(help="With --compare: the work directories to compare.")
+    ] = None,
+    work: Annotated[
+        Path | None, typer.Option("--work", "-w", help="Work directory of a finished run.")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Report folder (default: <work>/report).")
+    ] = None,
+    compare: Annotated[
+        bool, typer.Option("--compare", help="One table across the given work directories.")
+    ] = False,
+    camera_info: Annotated[
+        Path | None,
+        typer.Option(
+            help="ROS camera_info YAML with K, for the 6-DoF extrinsic (default: the bag's CameraInfo)."
+        ),
+    ] = None,
+    max_aed: Annotated[
+        float | None, typer.Option(help="CI gate: exit 1 when the final AED exceeds this, px.")
+    ] = None,
+    max_rmse: Annotated[
+        float | None, typer.Option(help="CI gate: exit 1 when the final RMSE exceeds this, px.")
+    ] = None,
+    junit: Annotated[
+        Path | None, typer.Option(help="Write a JUnit XML file (one test case per metric, per run).")
+    ] = None,
+    figures: Annotated[
+        bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")
+    ] = True,
     force: ForceOption = False,
     json_output: JsonOption = False,
 ) -> None:
@@ -387,7 +544,9 @@ def report(
     if compare:
         targets = list(works or []) + ([work] if work else [])
         if len(targets) < 2:
-            raise InputError("--compare needs at least two work directories: calib report --compare WORK1 WORK2 ...")
+            raise InputError(
+                "--compare needs at least two work directories: calib report --compare WORK1 WORK2 ..."
+            )
         runs = [collect(target) for target in targets]
         header, rows = compare_rows(runs)
         table = Table(*header, title="calibration runs")
@@ -408,7 +567,9 @@ def report(
         target_out = out or work / "report"
         runs = [build_report(work, target_out, camera_info, force, figures)]
         metrics = runs[0]
-        console.print(f"report: {target_out / 'report.html'} (final {metrics['stage']}: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px)")
+        console.print(
+            f"report: {target_out / 'report.html'} (final {metrics['stage']}: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px)"
+        )
     if junit is not None:
         with atomic_open(junit, "w") as stream:
             stream.write(junit_xml(runs, bounds))
@@ -421,10 +582,13 @@ def report(
 
 def main() -> None:
     """Console-script entry: one line and exit 2 for CalibError, exit 1 for a failed gate."""
+    import importlib
+
     try:  # Typer >= 0.16 vendors click as typer._click; older ones use click itself
-        from typer._click.exceptions import ClickException
+        exceptions = importlib.import_module("typer._click.exceptions")
     except ImportError:  # pragma: no cover - depends on the installed Typer
-        from click.exceptions import ClickException
+        exceptions = importlib.import_module("click.exceptions")
+    ClickException = exceptions.ClickException
 
     debug = "--debug" in sys.argv[1:]
     try:
@@ -451,7 +615,9 @@ def main() -> None:
     except Exception as error:
         if debug:
             raise
-        console.print(f"[red]internal error:[/red] {type(error).__name__}: {error} (rerun with --debug for a traceback)")
+        console.print(
+            f"[red]internal error:[/red] {type(error).__name__}: {error} (rerun with --debug for a traceback)"
+        )
         sys.exit(3)
 
 

@@ -28,10 +28,16 @@ def progress_bars(enabled: bool = True) -> Iterator[Callable[[str], Callable[[in
         yield lambda _name: None
         return
     bars = Progress(
-        TextColumn("[bold]{task.description:<10}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        TimeRemainingColumn(), console=console, transient=False,
+        TextColumn("[bold]{task.description:<10}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
     )
     with bars:
+
         def factory(name: str) -> Callable[[int, int], None]:
             task = bars.add_task(name, total=None)
 

@@ -49,7 +49,10 @@ class BackgroundModel:
 
         if self.config.scale == 1.0:
             return frame
-        size = (int(round(frame.shape[1] * self.config.scale)), int(round(frame.shape[0] * self.config.scale)))
+        size = (
+            round(frame.shape[1] * self.config.scale),
+            round(frame.shape[0] * self.config.scale),
+        )
         return cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
@@ -65,7 +68,9 @@ class BackgroundModel:
         rows, cols = np.nonzero(moving)
         if len(rows):
             # shadow: darker by a similar factor in every channel (chroma kept) -> not foreground
-            ratio = (normalized[rows, cols].astype(np.float32) + 1.0) / (self.background[rows, cols].astype(np.float32) + 1.0)
+            ratio = (normalized[rows, cols].astype(np.float32) + 1.0) / (
+                self.background[rows, cols].astype(np.float32) + 1.0
+            )
             high, low = ratio.max(axis=1), ratio.min(axis=1)
             shadow = (high < 0.92) & (low > 0.45) & (high - low < 0.06)
             moving[rows[shadow], cols[shadow]] = False
@@ -125,7 +130,9 @@ class YoloDetector:
         if weights is None:
             raise InputError("--camera-detector yolo needs --weights FILE (an Ultralytics .pt file)")
         if not Path(weights).is_file():
-            raise InputError(f"{weights}: no such weights file; pass an existing Ultralytics .pt with --weights")
+            raise InputError(
+                f"{weights}: no such weights file; pass an existing Ultralytics .pt with --weights"
+            )
         try:
             from ultralytics import YOLO
         except ImportError as error:

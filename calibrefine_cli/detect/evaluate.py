@@ -34,7 +34,9 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
 
 
-def distance_to_footprint(points: np.ndarray, centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+def distance_to_footprint(
+    points: np.ndarray, centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray
+) -> np.ndarray:
     """(N, M) distance (m) from points (N, 2) to the oriented rectangles (M) of true objects (0 inside)."""
     if len(points) == 0 or len(centers) == 0:
         return np.zeros((len(points), len(centers)))
@@ -68,17 +70,26 @@ def truth_by_frame(objects: dict[str, np.ndarray], cloud_stamps: np.ndarray) -> 
     out = []
     for rows in rows_by_frame:
         index = np.array(rows, np.int64)
-        out.append(TruthFrame(
-            objects["object_id"][index].astype(np.int64),
-            objects["class_index"][index].astype(np.int64),
-            np.column_stack([objects[k][index] for k in ("visible_u0", "visible_v0", "visible_u1", "visible_v1")]).astype(float)
-            if len(index) else np.zeros((0, 4)),
-            objects["visibility"][index].astype(float),
-            np.column_stack([objects[k][index] for k in ("cx", "cy", "cz")]).astype(float) if len(index) else np.zeros((0, 3)),
-            np.column_stack([objects[k][index] for k in ("sx", "sy", "sz")]).astype(float) if len(index) else np.zeros((0, 3)),
-            objects["yaw"][index].astype(float),
-            objects["hits"][index].astype(np.int64),
-        ))
+        out.append(
+            TruthFrame(
+                objects["object_id"][index].astype(np.int64),
+                objects["class_index"][index].astype(np.int64),
+                np.column_stack(
+                    [objects[k][index] for k in ("visible_u0", "visible_v0", "visible_u1", "visible_v1")]
+                ).astype(float)
+                if len(index)
+                else np.zeros((0, 4)),
+                objects["visibility"][index].astype(float),
+                np.column_stack([objects[k][index] for k in ("cx", "cy", "cz")]).astype(float)
+                if len(index)
+                else np.zeros((0, 3)),
+                np.column_stack([objects[k][index] for k in ("sx", "sy", "sz")]).astype(float)
+                if len(index)
+                else np.zeros((0, 3)),
+                objects["yaw"][index].astype(float),
+                objects["hits"][index].astype(np.int64),
+            )
+        )
     return out
 
 
@@ -125,16 +136,24 @@ def score_detections(
     lidar_found = lidar_required = lidar_correct = lidar_total = 0
     for frame, frame_truth in enumerate(truth):
         rows = np.flatnonzero(camera["frame"] == frame) if len(camera["frame"]) else np.zeros(0, np.int64)
-        boxes = np.column_stack([camera[k][rows] for k in ("u0", "v0", "u1", "v1")]) if len(rows) else np.zeros((0, 4))
+        boxes = (
+            np.column_stack([camera[k][rows] for k in ("u0", "v0", "u1", "v1")])
+            if len(rows)
+            else np.zeros((0, 4))
+        )
         ids = associate_camera(boxes, frame_truth)
         heights = frame_truth.visible_boxes[:, 3] - frame_truth.visible_boxes[:, 1]
-        required = (frame_truth.visibility >= CAMERA_MIN_VISIBILITY) & (np.nan_to_num(heights) >= CAMERA_MIN_HEIGHT_PX)
+        required = (frame_truth.visibility >= CAMERA_MIN_VISIBILITY) & (
+            np.nan_to_num(heights) >= CAMERA_MIN_HEIGHT_PX
+        )
         camera_required += int(required.sum())
         camera_found += int(np.isin(frame_truth.object_id[required], ids[ids >= 0]).sum())
         camera_correct += int((ids >= 0).sum())
         camera_total += len(rows)
         rows = np.flatnonzero(lidar["frame"] == frame) if len(lidar["frame"]) else np.zeros(0, np.int64)
-        centers = np.column_stack([lidar[k][rows] for k in ("x", "y", "z")]) if len(rows) else np.zeros((0, 3))
+        centers = (
+            np.column_stack([lidar[k][rows] for k in ("x", "y", "z")]) if len(rows) else np.zeros((0, 3))
+        )
         ids = associate_lidar(centers, frame_truth)
         required = frame_truth.hits >= LIDAR_MIN_HITS
         lidar_required += int(required.sum())
@@ -146,7 +165,12 @@ def score_detections(
         return float(a / b) if b else float("nan")
 
     return DetectionScore(
-        ratio(camera_found, camera_required), ratio(camera_correct, camera_total),
-        ratio(lidar_found, lidar_required), ratio(lidar_correct, lidar_total),
-        camera_required, camera_total, lidar_required, lidar_total,
+        ratio(camera_found, camera_required),
+        ratio(camera_correct, camera_total),
+        ratio(lidar_found, lidar_required),
+        ratio(lidar_correct, lidar_total),
+        camera_required,
+        camera_total,
+        lidar_required,
+        lidar_total,
     )

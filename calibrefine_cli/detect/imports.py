@@ -54,6 +54,8 @@ def assign_frames(stamps_ns: np.ndarray, frame_stamps_ns: np.ndarray) -> np.ndar
     sorted_stamps = frame_stamps_ns[order]
     position = np.clip(np.searchsorted(sorted_stamps, stamps), 0, len(sorted_stamps) - 1)
     left = np.clip(position - 1, 0, len(sorted_stamps) - 1)
-    nearest = np.where(np.abs(sorted_stamps[left] - stamps) < np.abs(sorted_stamps[position] - stamps), left, position)
+    nearest = np.where(
+        np.abs(sorted_stamps[left] - stamps) < np.abs(sorted_stamps[position] - stamps), left, position
+    )
     close = np.abs(sorted_stamps[nearest] - stamps) <= STAMP_TOLERANCE_NS
     return np.where(close, order[nearest], -1)

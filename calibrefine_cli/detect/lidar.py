@@ -30,8 +30,14 @@ class Clusters:
     @staticmethod
     def empty(sample_points: int) -> Clusters:
         return Clusters(
-            np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros((0, 2)),
-            np.zeros((0, sample_points, 4), np.float32), np.zeros(0, dtype="<U16"), np.zeros(0),
+            np.zeros((0, 3)),
+            np.zeros((0, 2)),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+            np.zeros((0, sample_points, 4), np.float32),
+            np.zeros(0, dtype="<U16"),
+            np.zeros(0),
         )
 
 
@@ -46,10 +52,14 @@ def ring_and_azimuth(points: np.ndarray, bins: int, rings: int) -> tuple[np.ndar
     return np.clip(ring, 0, rings - 1), column
 
 
-def fit_ground(points: np.ndarray, rng: np.random.Generator, threshold: float = 0.08, iterations: int = 300) -> np.ndarray:
+def fit_ground(
+    points: np.ndarray, rng: np.random.Generator, threshold: float = 0.08, iterations: int = 300
+) -> np.ndarray:
     """RANSAC plane z = a x + b y + c (m) through the lowest, mostly ground points; returns (a, b, c)."""
     if len(points) < 50:
-        raise InputError("too few background points to fit the ground plane; is the cloud empty or all foreground?")
+        raise InputError(
+            "too few background points to fit the ground plane; is the cloud empty or all foreground?"
+        )
     candidates = points[rng.choice(len(points), min(len(points), 20000), replace=False), :3]
     best_inliers = np.zeros(len(candidates), bool)
     design = np.column_stack([candidates[:, 0], candidates[:, 1], np.ones(len(candidates))])
@@ -92,7 +102,9 @@ class RangeBackground:
                 background = np.nanpercentile(stack, 90, axis=0)
         background = np.where(np.isfinite(background), background, np.inf).astype(np.float32)
         # the nearest background over +-1 azimuth bins absorbs azimuth jitter at bin edges
-        self.background = np.minimum(background, np.minimum(np.roll(background, 1, axis=1), np.roll(background, -1, axis=1)))
+        self.background = np.minimum(
+            background, np.minimum(np.roll(background, 1, axis=1), np.roll(background, -1, axis=1))
+        )
         sample = nonempty[len(nonempty) // 2]
         static = sample[~self._foreground_mask(sample)]
         self.ground = fit_ground(static, np.random.default_rng(seed))
@@ -128,14 +140,20 @@ def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random
         return Clusters.empty(config.sample_points)
     # z is compressed so that the vertical gap between rings at long range does not split an object
     scaled = points[:, :3] * np.array([1.0, 1.0, config.z_scale])
-    labels = DBSCAN(eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree").fit_predict(scaled)
+    labels = DBSCAN(eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree").fit_predict(
+        scaled
+    )
     groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
     return summarize_clusters(points, groups, config, rng)
 
 
 def summarize_clusters(
-    points: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig, rng: np.random.Generator,
-    labels: list[str] | None = None, scores: list[float] | None = None,
+    points: np.ndarray,
+    groups: list[np.ndarray],
+    config: LidarDetectConfig,
+    rng: np.random.Generator,
+    labels: list[str] | None = None,
+    scores: list[float] | None = None,
 ) -> Clusters:
     import cv2
 
@@ -150,17 +168,32 @@ def summarize_clusters(
             continue
         center = cluster[:, :3].mean(axis=0)
         choice = rng.choice(len(cluster), config.sample_points, replace=len(cluster) < config.sample_points)
-        sample = np.column_stack([cluster[choice, :3] - center, cluster[choice, 3] / 100.0]).astype(np.float32)
-        kept.append((center, (fx, fy), (max(w, h), min(w, h), height), len(cluster),
-                     (cluster[:, 3].mean(), cluster[:, 3].std()), sample,
-                     labels[index] if labels else "", scores[index] if scores else 1.0))
+        sample = np.column_stack([cluster[choice, :3] - center, cluster[choice, 3] / 100.0]).astype(
+            np.float32
+        )
+        kept.append(
+            (
+                center,
+                (fx, fy),
+                (max(w, h), min(w, h), height),
+                len(cluster),
+                (cluster[:, 3].mean(), cluster[:, 3].std()),
+                sample,
+                labels[index] if labels else "",
+                scores[index] if scores else 1.0,
+            )
+        )
     if not kept:
         return Clusters.empty(config.sample_points)
     return Clusters(
-        np.array([k[0] for k in kept], float), np.array([k[1] for k in kept], float),
-        np.array([k[2] for k in kept], float), np.array([k[3] for k in kept], np.int64),
-        np.array([k[4] for k in kept], float), np.stack([k[5] for k in kept]),
-        np.array([k[6] for k in kept], dtype="<U16"), np.array([k[7] for k in kept], float),
+        np.array([k[0] for k in kept], float),
+        np.array([k[1] for k in kept], float),
+        np.array([k[2] for k in kept], float),
+        np.array([k[3] for k in kept], np.int64),
+        np.array([k[4] for k in kept], float),
+        np.stack([k[5] for k in kept]),
+        np.array([k[6] for k in kept], dtype="<U16"),
+        np.array([k[7] for k in kept], float),
     )
 
 
@@ -170,5 +203,9 @@ def points_in_box(points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw:
     c, s = np.cos(yaw), np.sin(yaw)
     local_x = c * relative[:, 0] + s * relative[:, 1]
     local_y = -s * relative[:, 0] + c * relative[:, 1]
-    inside = (np.abs(local_x) <= size[0] / 2) & (np.abs(local_y) <= size[1] / 2) & (np.abs(relative[:, 2]) <= size[2] / 2)
+    inside = (
+        (np.abs(local_x) <= size[0] / 2)
+        & (np.abs(local_y) <= size[1] / 2)
+        & (np.abs(relative[:, 2]) <= size[2] / 2)
+    )
     return np.flatnonzero(inside)

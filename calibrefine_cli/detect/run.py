@@ -24,7 +24,11 @@ def _sample_indices(count: int, wanted: int) -> list[int]:
 
 
 def detect_frames(
-    store: FrameStore, out_dir: Path, camera: CameraDetectConfig, lidar: LidarDetectConfig, progress: Progress | None = None
+    store: FrameStore,
+    out_dir: Path,
+    camera: CameraDetectConfig,
+    lidar: LidarDetectConfig,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Detect objects in every frame and write camera/lidar tables, crops, point samples, ground."""
     import time
@@ -43,10 +47,14 @@ def detect_frames(
     elif camera.detector == "yolo":
         camera_model = YoloDetector(camera.weights)
     elif camera.detector == "background":
-        camera_model = BackgroundModel([store.image(i) for i in _sample_indices(count, camera.background_frames)], camera)
+        camera_model = BackgroundModel(
+            [store.image(i) for i in _sample_indices(count, camera.background_frames)], camera
+        )
     else:
         raise InputError(f"unknown camera detector '{camera.detector}'; choose background, yolo or import")
-    background = RangeBackground([np.array(store.cloud(i)) for i in _sample_indices(count, lidar.background_frames)], lidar)
+    background = RangeBackground(
+        [np.array(store.cloud(i)) for i in _sample_indices(count, lidar.background_frames)], lidar
+    )
     imported_lidar: dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]] | None = None
     unmatched_lidar_rows = 0
     if lidar.detector == "import":
@@ -57,9 +65,29 @@ def detect_frames(
         raise InputError(f"unknown LiDAR detector '{lidar.detector}'; choose background or import")
     timings["background_s"] = time.perf_counter() - started
 
-    camera_rows: dict[str, list[Any]] = {k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")}
-    lidar_rows: dict[str, list[Any]] = {k: [] for k in ("frame", "det", "x", "y", "z", "fx", "fy", "sx", "sy", "sz",
-                                                       "points", "intensity_mean", "intensity_std", "label", "score")}
+    camera_rows: dict[str, list[Any]] = {
+        k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
+    }
+    lidar_rows: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "frame",
+            "det",
+            "x",
+            "y",
+            "z",
+            "fx",
+            "fy",
+            "sx",
+            "sy",
+            "sz",
+            "points",
+            "intensity_mean",
+            "intensity_std",
+            "label",
+            "score",
+        )
+    }
     crops: list[np.ndarray] = []
     samples: list[np.ndarray] = []
     for frame in range(count):
@@ -73,7 +101,9 @@ def detect_frames(
         else:
             detections = camera_model.detect(image)
         crops.append(crop_boxes(image, detections.boxes, camera.crop_px))
-        for index, (box, score, label) in enumerate(zip(detections.boxes, detections.scores, detections.labels, strict=True)):
+        for index, (box, score, label) in enumerate(
+            zip(detections.boxes, detections.scores, detections.labels, strict=True)
+        ):
             for key, value in zip(("u0", "v0", "u1", "v1"), box, strict=True):
                 camera_rows[key].append(float(value))
             camera_rows["frame"].append(frame)
@@ -87,7 +117,9 @@ def detect_frames(
         if imported_lidar is not None:
             boxes = imported_lidar.get(frame, [])
             groups = [points_in_box(cloud, center, size, yaw) for center, size, yaw, _, _ in boxes]
-            clusters = summarize_clusters(cloud, groups, lidar, rng, [b[3] for b in boxes], [b[4] for b in boxes])
+            clusters = summarize_clusters(
+                cloud, groups, lidar, rng, [b[3] for b in boxes], [b[4] for b in boxes]
+            )
         else:
             clusters = background.detect(cloud, rng)
         samples.append(clusters.samples)
@@ -98,11 +130,27 @@ def detect_frames(
     sample_shape = (0, lidar.sample_points, 4)
     write_table(out_dir / "camera.parquet", {k: np.array(v) for k, v in camera_rows.items()})
     write_table(out_dir / "lidar.parquet", {k: np.array(v) for k, v in lidar_rows.items()})
-    write_npz(out_dir / "crops.npz", {"crops": np.concatenate(crops) if crops else np.zeros((0, camera.crop_px, camera.crop_px, 3), np.uint8)})
-    write_npz(out_dir / "points.npz", {"points": np.concatenate(samples) if samples else np.zeros(sample_shape, np.float32)})
-    write_json(out_dir / "ground.json", {
-        "equation": "z = a*x + b*y + c (LiDAR frame, m)", "a": background.ground[0], "b": background.ground[1], "c": background.ground[2],
-    })
+    write_npz(
+        out_dir / "crops.npz",
+        {
+            "crops": np.concatenate(crops)
+            if crops
+            else np.zeros((0, camera.crop_px, camera.crop_px, 3), np.uint8)
+        },
+    )
+    write_npz(
+        out_dir / "points.npz",
+        {"points": np.concatenate(samples) if samples else np.zeros(sample_shape, np.float32)},
+    )
+    write_json(
+        out_dir / "ground.json",
+        {
+            "equation": "z = a*x + b*y + c (LiDAR frame, m)",
+            "a": background.ground[0],
+            "b": background.ground[1],
+            "c": background.ground[2],
+        },
+    )
     return {
         "frames": count,
         "camera_detections": len(camera_rows["frame"]),
@@ -139,16 +187,22 @@ def _import_camera(path: Path, store: FrameStore) -> tuple[dict[int, CameraDetec
         rows = np.flatnonzero(frames == frame)
         boxes = np.column_stack([np.asarray(table[k], float)[rows] for k in ("x0", "y0", "x1", "y1")])
         if np.any(boxes[:, 2] <= boxes[:, 0]) or np.any(boxes[:, 3] <= boxes[:, 1]):
-            raise InputError(f"{path}: a box has x1 <= x0 or y1 <= y0 (frame stamp {int(store.table['image_stamp_ns'][frame])})")
+            raise InputError(
+                f"{path}: a box has x1 <= x0 or y1 <= y0 (frame stamp {int(store.table['image_stamp_ns'][frame])})"
+            )
         out[int(frame)] = CameraDetections(
             boxes,
             np.asarray(scores, float)[rows] if scores is not None else np.ones(len(rows)),
-            np.asarray(labels, dtype="<U16")[rows] if labels is not None else np.full(len(rows), "", dtype="<U16"),
+            np.asarray(labels, dtype="<U16")[rows]
+            if labels is not None
+            else np.full(len(rows), "", dtype="<U16"),
         )
     return out, int(np.sum(frames < 0))
 
 
-def _import_lidar(path: Path, store: FrameStore) -> tuple[dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]], int]:
+def _import_lidar(
+    path: Path, store: FrameStore
+) -> tuple[dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]], int]:
     table = read_detection_table(path, LIDAR_COLUMNS)
     frames = assign_frames(np.asarray(table["stamp_ns"], np.int64), store.table["cloud_stamp_ns"])
     labels = table.get("label")
@@ -160,7 +214,12 @@ def _import_lidar(path: Path, store: FrameStore) -> tuple[dict[int, list[tuple[n
         if np.any(size <= 0):
             raise InputError(f"{path}: row {row} has a non-positive box size")
         out.setdefault(int(frames[row]), []).append(
-            (center, size, float(table["yaw"][row]), str(labels[row]) if labels is not None else "",
-             float(scores[row]) if scores is not None else 1.0)
+            (
+                center,
+                size,
+                float(table["yaw"][row]),
+                str(labels[row]) if labels is not None else "",
+                float(scores[row]) if scores is not None else 1.0,
+            )
         )
     return out, int(np.sum(frames < 0))

@@ -67,8 +67,8 @@ def batched_dlt(xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
     Rows that cannot be normalized (H[2, 2] ~ 0) are returned unscaled.
     """
     source_t, target_t = _hartley(xy.reshape(-1, 2)), _hartley(uv.reshape(-1, 2))
-    source = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2) @ source_t.T
-    target = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=2) @ target_t.T
+    source = np.concatenate([xy, np.ones((*xy.shape[:2], 1))], axis=2) @ source_t.T
+    target = np.concatenate([uv, np.ones((*uv.shape[:2], 1))], axis=2) @ target_t.T
     batch, count = xy.shape[:2]
     rows = np.zeros((batch, 2 * count, 9))
     rows[:, 0::2, 0:3] = source
@@ -85,7 +85,7 @@ def batched_dlt(xy: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def batched_project(H: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project xy (B, P, 2) with H (B, 3, 3): pixels (B, P, 2) and projective depth (B, P)."""
-    homogeneous = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2) @ np.transpose(H, (0, 2, 1))
+    homogeneous = np.concatenate([xy, np.ones((*xy.shape[:2], 1))], axis=2) @ np.transpose(H, (0, 2, 1))
     depth = homogeneous[:, :, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         pixels = homogeneous[:, :, :2] / depth[:, :, None]
@@ -108,10 +108,14 @@ def rmse(errors: np.ndarray) -> float:
     return float(np.sqrt(np.mean(errors**2))) if len(errors) else float("nan")
 
 
-def check_spread(xy: np.ndarray, uv: np.ndarray, min_spread_m: float = 1.0, min_spread_px: float = 20.0) -> None:
+def check_spread(
+    xy: np.ndarray, uv: np.ndarray, min_spread_m: float = 1.0, min_spread_px: float = 20.0
+) -> None:
     """Raise DegenerateError for fewer than 4 pairs, collinear or clustered points."""
     if len(xy) < 4:
-        raise DegenerateError(f"only {len(xy)} point pairs; a homography needs at least 4 (record more frames with objects)")
+        raise DegenerateError(
+            f"only {len(xy)} point pairs; a homography needs at least 4 (record more frames with objects)"
+        )
     for points, unit, minimum in ((xy, "m", min_spread_m), (uv, "px", min_spread_px)):
         centered = points - points.mean(axis=0)
         singular = np.linalg.svd(centered, compute_uv=False) / np.sqrt(len(points))
@@ -132,7 +136,9 @@ def check_mapping(H: np.ndarray, xy: np.ndarray) -> None:
         raise DegenerateError("the homography has non-finite entries")
     depth = projective_depth(H, xy)
     if np.any(depth <= 0) and np.any(depth >= 0):
-        raise DegenerateError("the homography maps part of the matched LiDAR area to infinity (horizon through the data)")
+        raise DegenerateError(
+            "the homography maps part of the matched LiDAR area to infinity (horizon through the data)"
+        )
     scale = np.abs(depth)
     if scale.min() < 1e-6 * scale.max():
         raise DegenerateError("the homography is near-singular over the matched LiDAR area")
@@ -154,7 +160,12 @@ class HomographyFit:
 
 
 def fit_homography(
-    xy: np.ndarray, uv: np.ndarray, threshold_px: float = 25.0, iterations: int = 5000, robust: bool = True, seed: int = 0
+    xy: np.ndarray,
+    uv: np.ndarray,
+    threshold_px: float = 25.0,
+    iterations: int = 5000,
+    robust: bool = True,
+    seed: int = 0,
 ) -> HomographyFit:
     """Robust homography from pairs LiDAR (N, 2) [m] -> pixels (N, 2), with degeneracy checks.
 
@@ -210,5 +221,7 @@ def _robust_refinement(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: 
         w = np.where(np.abs(w) < 1e-12, 1e-12, w)
         return (homogeneous[:, :2] / w - uv).ravel()
 
-    solution = least_squares(residuals, H.ravel()[:8], loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200)
+    solution = least_squares(
+        residuals, H.ravel()[:8], loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
+    )
     return np.append(solution.x, 1.0).reshape(3, 3)

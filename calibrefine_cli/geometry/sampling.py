@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def block_sample(pixels: np.ndarray, image_size: tuple[int, int], block_px: int, stride: int = 1) -> np.ndarray:
+def block_sample(
+    pixels: np.ndarray, image_size: tuple[int, int], block_px: int, stride: int = 1
+) -> np.ndarray:
     """Indices of pairs kept by block-based sampling.
 
     The image (width, height) is cut into block_px x block_px blocks; per block the pair whose camera

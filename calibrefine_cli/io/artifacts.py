@@ -122,7 +122,8 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
 
 def write_npz(target: Path, arrays: Mapping[str, np.ndarray]) -> None:
     with atomic_path(target) as temp_path, open(temp_path, "wb") as stream:
-        np.savez(stream, **{name: np.asarray(value) for name, value in arrays.items()})
+        payload: dict[str, Any] = {name: np.asarray(value) for name, value in arrays.items()}
+        np.savez(stream, **payload)
 
 
 def read_npz(path: Path) -> dict[str, np.ndarray]:
@@ -165,14 +166,18 @@ class StageRun:
     inputs: dict[str, str]
     started: float
 
-    def finish(self, outputs: list[str], counts: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> str:
+    def finish(
+        self, outputs: list[str], counts: Mapping[str, Any], extra: Mapping[str, Any] | None = None
+    ) -> str:
         sizes = {}
         for name in outputs:
             path = self.stage_dir / name
             if not path.exists():
                 raise ArtifactError(f"{path}: stage {self.stage} did not write it")
             sizes[name] = path.stat().st_size
-        run_id = params_digest({"params": self.params, "inputs": self.inputs, "sizes": sizes, "t": time.time()})
+        run_id = params_digest(
+            {"params": self.params, "inputs": self.inputs, "sizes": sizes, "t": time.time()}
+        )
         manifest = {
             "stage": self.stage,
             "tool_version": __version__,

@@ -36,7 +36,11 @@ def check_bag_path(path: Path) -> None:
     if not path.exists():
         raise BagError(f"{path}: no such file or folder; pass a .bag, .db3 or .mcap log or a ROS2 bag folder")
     if path.is_dir():
-        if not (path / "metadata.yaml").exists() and not any(path.glob("*.mcap")) and not any(path.glob("*.db3")):
+        if (
+            not (path / "metadata.yaml").exists()
+            and not any(path.glob("*.mcap"))
+            and not any(path.glob("*.db3"))
+        ):
             raise BagError(f"{path}: folder holds no metadata.yaml, .db3 or .mcap; is it a ROS2 bag folder?")
         return
     if path.suffix not in BAG_SUFFIXES:
@@ -55,7 +59,9 @@ def open_bag(path: Path) -> Iterator[Any]:
         reader = AnyReader([path], default_typestore=_typestore(path))
         reader.open()
     except Exception as error:
-        raise BagError(f"{path}: cannot open as a ROS bag ({_short(error)}); the file may be truncated or corrupt") from error
+        raise BagError(
+            f"{path}: cannot open as a ROS bag ({_short(error)}); the file may be truncated or corrupt"
+        ) from error
     try:
         yield reader
     finally:
@@ -91,7 +97,9 @@ def find_topics(reader: Any, path: Path, image_topic: str | None, cloud_topic: s
             return requested
         found = sorted(topic for topic, msgtype in by_topic.items() if msgtype in types)
         if not found:
-            raise TopicError(f"{path}: no {what} topic ({' or '.join(types)}); topics: {topic_listing(reader)}")
+            raise TopicError(
+                f"{path}: no {what} topic ({' or '.join(types)}); topics: {topic_listing(reader)}"
+            )
         if len(found) > 1:
             raise TopicError(f"{path}: several {what} topics ({', '.join(found)}); choose one with {option}")
         return found[0]
@@ -125,5 +133,7 @@ def iter_messages(reader: Any, path: Path, topics: list[str]) -> Iterator[tuple[
         except StopIteration:
             return
         except Exception as error:
-            raise BagError(f"{path}: unreadable record ({_short(error)}); the bag may be truncated or corrupt") from error
+            raise BagError(
+                f"{path}: unreadable record ({_short(error)}); the bag may be truncated or corrupt"
+            ) from error
         yield connection.topic, message

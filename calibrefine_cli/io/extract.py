@@ -46,7 +46,7 @@ def pair_stamps(cloud_ns: np.ndarray, image_ns: np.ndarray, offset_s: float, max
     """
     if image_ns.size == 0:
         return np.full(cloud_ns.shape, -1, np.int64)
-    corrected = image_ns + int(round(offset_s * 1e9))
+    corrected = image_ns + round(offset_s * 1e9)
     order = np.argsort(corrected, kind="stable")
     sorted_stamps = corrected[order]
     position = np.clip(np.searchsorted(sorted_stamps, cloud_ns), 1, max(len(sorted_stamps) - 1, 1))
@@ -118,10 +118,10 @@ def extract_bag(
                 "raise --max-dt or correct the clock with --time-offset"
             )
         dt_all = (images[nearest[paired]] + round(config.time_offset_s * 1e9) - clouds[paired]) / 1e9
-        wanted_images = {int(nearest[index]): [] for index in paired}
-        for frame, cloud_index in enumerate(paired):
-            wanted_images[int(nearest[cloud_index])].append(frame)
-        frame_of_cloud = {int(cloud_index): frame for frame, cloud_index in enumerate(paired)}
+        wanted_images: dict[int, list[int]] = {int(nearest[index]): [] for index in paired}
+        for frame, paired_index in enumerate(paired):
+            wanted_images[int(nearest[paired_index])].append(frame)
+        frame_of_cloud = {int(paired_index): frame for frame, paired_index in enumerate(paired)}
         count = int(paired.size)
         image_slot: dict[int, tuple[int, int, str, int, int]] = {}
         cloud_slot: dict[int, tuple[int, int, int]] = {}
@@ -137,12 +137,12 @@ def extract_bag(
             for topic, message in iter_messages(reader, bag, [topics.image, topics.cloud]):
                 if topic == topics.cloud:
                     cloud_index += 1
-                    frame = frame_of_cloud.get(cloud_index)
-                    if frame is None:
+                    cloud_frame = frame_of_cloud.get(cloud_index)
+                    if cloud_frame is None:
                         continue
                     points, dropped = cloud_to_array(message)
                     cloud_stream.write(points.astype(np.float32).tobytes())
-                    cloud_slot[frame] = (cloud_position, points.shape[0], dropped)
+                    cloud_slot[cloud_frame] = (cloud_position, points.shape[0], dropped)
                     cloud_position += points.shape[0]
                     done += 1
                     if progress:
@@ -162,7 +162,9 @@ def extract_bag(
                     image_position += len(payload)
     missing = [frame for frame in range(count) if frame not in image_slot or frame not in cloud_slot]
     if missing:
-        raise BagError(f"{bag}: {len(missing)} paired messages could not be read back; the bag may be corrupt")
+        raise BagError(
+            f"{bag}: {len(missing)} paired messages could not be read back; the bag may be corrupt"
+        )
     columns = {
         "frame": np.arange(count, dtype=np.int64),
         "cloud_stamp_ns": clouds[paired],

@@ -23,15 +23,25 @@ def decode_image(payload: bytes | np.ndarray, encoding: str, width: int = 0, hei
     if encoding in ("jpeg", "png"):
         image = cv2.imdecode(buffer, cv2.IMREAD_COLOR)
         if image is None:
-            raise InputError(f"cannot decode a {encoding} image ({buffer.size} bytes); the bag may be corrupt")
+            raise InputError(
+                f"cannot decode a {encoding} image ({buffer.size} bytes); the bag may be corrupt"
+            )
         return image
     if encoding not in RAW_ENCODINGS:
-        raise InputError(f"unsupported image encoding '{encoding}'; supported: jpeg, png, {', '.join(RAW_ENCODINGS)}")
+        raise InputError(
+            f"unsupported image encoding '{encoding}'; supported: jpeg, png, {', '.join(RAW_ENCODINGS)}"
+        )
     channels = 3 if encoding in ("rgb8", "bgr8") else 1
     expected = width * height * channels
     if buffer.size < expected:
-        raise InputError(f"{encoding} image holds {buffer.size} bytes, {expected} expected for {width}x{height}")
-    array = buffer[:expected].reshape(height, width, channels) if channels == 3 else buffer[:expected].reshape(height, width)
+        raise InputError(
+            f"{encoding} image holds {buffer.size} bytes, {expected} expected for {width}x{height}"
+        )
+    array = (
+        buffer[:expected].reshape(height, width, channels)
+        if channels == 3
+        else buffer[:expected].reshape(height, width)
+    )
     if encoding == "bgr8":
         return np.ascontiguousarray(array)
     if encoding == "rgb8":

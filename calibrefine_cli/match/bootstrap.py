@@ -25,7 +25,7 @@ from calibrefine_cli.geometry.homography import (
     fit_homography,
     project,
     projective_depth,
-    )
+)
 from calibrefine_cli.geometry.sampling import match_points
 from calibrefine_cli.match.frames import DetectionSet
 
@@ -35,7 +35,11 @@ def build_tracks(positions: list[np.ndarray], gate: float, min_length: int) -> l
     active: list[list[tuple[int, int]]] = []
     finished: list[list[tuple[int, int]]] = []
     for frame, points in enumerate(positions):
-        last = np.array([positions[track[-1][0]][track[-1][1]] for track in active]) if active else np.zeros((0, 2))
+        last = (
+            np.array([positions[track[-1][0]][track[-1][1]] for track in active])
+            if active
+            else np.zeros((0, 2))
+        )
         pairs = match_points(last, points, gate) if len(points) else []
         continued = set()
         taken = set()
@@ -96,7 +100,9 @@ def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return projected
 
 
-def one_to_one_support(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float, block_px: float, cap: float = 3.0) -> float:
+def one_to_one_support(
+    H: np.ndarray, det: DetectionSet, frames: list[int], gate: float, block_px: float, cap: float = 3.0
+) -> float:
     """Block coverage of greedy one-to-one matches within `gate` over `frames` (soft weights 1 - d / gate)."""
     points, weights = [], []
     for frame in frames:
@@ -141,13 +147,20 @@ def _batched_plausible(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, fit_px: fl
     errors[~np.isfinite(errors)] = np.inf
     one_side = np.all(depth > 0, axis=1) | np.all(depth < 0, axis=1)
     finite = np.all(np.isfinite(H.reshape(len(H), -1)), axis=1)
-    return finite & one_side & (np.median(errors, axis=1) < fit_px) & (np.percentile(errors, 80, axis=1) < 2 * fit_px)
+    return (
+        finite
+        & one_side
+        & (np.median(errors, axis=1) < fit_px)
+        & (np.percentile(errors, 80, axis=1) < 2 * fit_px)
+    )
 
 
 class _QuickScorer:
     """Batched quick score over a fixed frame subset: camera (F, C, 2), lidar (F, L, 2), NaN-padded."""
 
-    def __init__(self, camera: np.ndarray, lidar: np.ndarray, gate: float, block_px: float, cap: float = 3.0) -> None:
+    def __init__(
+        self, camera: np.ndarray, lidar: np.ndarray, gate: float, block_px: float, cap: float = 3.0
+    ) -> None:
         self.frames, self.camera_slots = camera.shape[:2]
         self.lidar_slots = lidar.shape[1]
         self.camera = camera
@@ -162,26 +175,36 @@ class _QuickScorer:
         _, inverse = np.unique(keys, return_inverse=True)
         self.block_of = np.where(valid, inverse, -1)
         self.blocks = int(inverse.max()) + 1 if len(inverse) else 0
+        self.columns = np.flatnonzero(self.block_of >= 0)
+        self.one_hot = np.zeros((len(self.columns), max(self.blocks, 1)))
+        self.one_hot[np.arange(len(self.columns)), self.block_of[self.columns]] = 1.0
 
     def __call__(self, H: np.ndarray) -> np.ndarray:
         """(S,) block-coverage scores of S homographies (S, 3, 3)."""
         count = len(H)
-        pixels, depth = batched_project(H, np.broadcast_to(self.lidar_filled, (count,) + self.lidar_filled.shape))
+        pixels, depth = batched_project(
+            H, np.broadcast_to(self.lidar_filled, (count, *self.lidar_filled.shape))
+        )
         usable = self.lidar_valid[None, :] & (depth > 0)
-        pixels = np.where(usable[:, :, None], pixels, np.nan).reshape(count, self.frames, 1, self.lidar_slots, 2)
+        pixels = np.where(usable[:, :, None], pixels, np.nan).reshape(
+            count, self.frames, 1, self.lidar_slots, 2
+        )
         distance = np.linalg.norm(self.camera[None, :, :, None, :] - pixels, axis=4)
         nearest = np.min(np.where(np.isfinite(distance), distance, np.inf), axis=3).reshape(count, -1)
         weights = np.clip(1.0 - nearest / self.gate, 0.0, 1.0)
         weights[:, self.block_of < 0] = 0.0
-        per_block = np.zeros((count, max(self.blocks, 1)))
-        columns = np.flatnonzero(self.block_of >= 0)
-        np.add.at(per_block, (slice(None), self.block_of[columns]), weights[:, columns])
+        per_block = weights[:, self.columns] @ self.one_hot
         return np.minimum(per_block, self.cap).sum(axis=1)
 
 
 def bootstrap(
-    det: DetectionSet, gate_px: float = 40.0, hypotheses: int = 300000, seed: int = 0,
-    lidar_track_gate_m: float = 2.5, camera_track_gate_px: float = 90.0, min_track: int = 5,
+    det: DetectionSet,
+    gate_px: float = 40.0,
+    hypotheses: int = 300000,
+    seed: int = 0,
+    lidar_track_gate_m: float = 2.5,
+    camera_track_gate_px: float = 90.0,
+    min_track: int = 5,
     block_px: float | None = None,
 ) -> BootstrapResult:
     """Find the homography consistent with the most frames' candidate pairs (see module doc).
@@ -230,15 +253,15 @@ def bootstrap(
     tried = len(first)
     scored: list[tuple[float, np.ndarray]] = []
     for begin in range(0, tried, _CHUNK):
-        a, b = first[begin:begin + _CHUNK], second[begin:begin + _CHUNK]
+        a, b = first[begin : begin + _CHUNK], second[begin : begin + _CHUNK]
         xy = np.concatenate([xy_samples[a], xy_samples[b]], axis=1)
         uv = np.concatenate([uv_samples[a], uv_samples[b]], axis=1)
         with np.errstate(all="ignore"):
             H = batched_dlt(xy, uv)
             keep = _batched_plausible(H, xy, uv, fit_px=gate_px / 2)
         for start_index in range(0, int(keep.sum()), _SCORE_CHUNK):
-            survivors = H[keep][start_index:start_index + _SCORE_CHUNK]
-            for value, matrix in zip(scorer(survivors), survivors):
+            survivors = H[keep][start_index : start_index + _SCORE_CHUNK]
+            for value, matrix in zip(scorer(survivors), survivors, strict=False):
                 scored.append((float(value), matrix))
     if not scored:
         raise DegenerateError(
@@ -255,10 +278,12 @@ def bootstrap(
         if support > best_support:
             best_H, best_support, best_pairs = refined, support, pairs
     assert best_H is not None
-    return BootstrapResult(best_H, best_pairs, int(round(best_support)), tried, len(candidates))
+    return BootstrapResult(best_H, best_pairs, round(best_support), tried, len(candidates))
 
 
-def _refine(H: np.ndarray, det: DetectionSet, gate_px: float) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
+def _refine(
+    H: np.ndarray, det: DetectionSet, gate_px: float
+) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
     pairs = gated_matches(H, det, gate_px * 1.5)
     for gate in (gate_px * 1.5, gate_px, gate_px):
         if len(pairs) < 8:

@@ -19,7 +19,9 @@ class DetectionSet:
     lidar_rows: list[np.ndarray]  # per frame: rows of lidar.parquet
     camera_uv: np.ndarray  # (Nc, 2) box centers, px
     camera_boxes: np.ndarray  # (Nc, 4)
-    lidar_xy: np.ndarray  # (Nl, 2) footprint centers fx, fy (minimum-area rectangle of the cluster on the ground), m
+    lidar_xy: (
+        np.ndarray
+    )  # (Nl, 2) footprint centers fx, fy (minimum-area rectangle of the cluster on the ground), m
     lidar_xyz: np.ndarray  # (Nl, 3)
     image_size: tuple[int, int]
 
@@ -39,9 +41,17 @@ def load_detections(work: Path) -> DetectionSet:
         frames=count,
         camera_rows=[camera_order[camera_split[i] : camera_split[i + 1]] for i in range(count)],
         lidar_rows=[lidar_order[lidar_split[i] : lidar_split[i + 1]] for i in range(count)],
-        camera_uv=np.column_stack([camera["u"], camera["v"]]).astype(float) if len(camera_frame) else np.zeros((0, 2)),
-        camera_boxes=np.column_stack([camera[k] for k in ("u0", "v0", "u1", "v1")]).astype(float) if len(camera_frame) else np.zeros((0, 4)),
-        lidar_xy=np.column_stack([lidar["fx"], lidar["fy"]]).astype(float) if len(lidar_frame) else np.zeros((0, 2)),
-        lidar_xyz=np.column_stack([lidar["x"], lidar["y"], lidar["z"]]).astype(float) if len(lidar_frame) else np.zeros((0, 3)),
+        camera_uv=np.column_stack([camera["u"], camera["v"]]).astype(float)
+        if len(camera_frame)
+        else np.zeros((0, 2)),
+        camera_boxes=np.column_stack([camera[k] for k in ("u0", "v0", "u1", "v1")]).astype(float)
+        if len(camera_frame)
+        else np.zeros((0, 4)),
+        lidar_xy=np.column_stack([lidar["fx"], lidar["fy"]]).astype(float)
+        if len(lidar_frame)
+        else np.zeros((0, 2)),
+        lidar_xyz=np.column_stack([lidar["x"], lidar["y"], lidar["z"]]).astype(float)
+        if len(lidar_frame)
+        else np.zeros((0, 3)),
         image_size=(int(frames["image_width"][0]), int(frames["image_height"][0])),
     )

@@ -41,7 +41,9 @@ class ResidualBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(outputs)
         self.shortcut: nn.Module = nn.Identity()
         if stride != 1 or inputs != outputs:
-            self.shortcut = nn.Sequential(nn.Conv2d(inputs, outputs, 1, stride, bias=False), nn.BatchNorm2d(outputs))
+            self.shortcut = nn.Sequential(
+                nn.Conv2d(inputs, outputs, 1, stride, bias=False), nn.BatchNorm2d(outputs)
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = torch.relu(self.bn1(self.conv1(x)))
@@ -55,7 +57,9 @@ class ImageEncoder(nn.Module):
         super().__init__()
         w = config.width
         self.stem = nn.Sequential(nn.Conv2d(3, w, 3, 2, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU())
-        self.blocks = nn.Sequential(ResidualBlock(w, w, 1), ResidualBlock(w, 2 * w, 2), ResidualBlock(2 * w, 4 * w, 2))
+        self.blocks = nn.Sequential(
+            ResidualBlock(w, w, 1), ResidualBlock(w, 2 * w, 2), ResidualBlock(2 * w, 4 * w, 2)
+        )
         self.embed = nn.Linear(4 * w, config.embedding)
         self.classify = nn.Linear(4 * w, NUM_CLASSES)
 
@@ -100,7 +104,9 @@ class SetAbstraction(nn.Module):
     def __init__(self, centers: int, radius: float, neighbours: int, inputs: int, outputs: int) -> None:
         super().__init__()
         self.centers, self.radius, self.neighbours = centers, radius, neighbours
-        self.mlp = nn.Sequential(nn.Linear(inputs + 3, outputs), nn.ReLU(), nn.Linear(outputs, outputs), nn.ReLU())
+        self.mlp = nn.Sequential(
+            nn.Linear(inputs + 3, outputs), nn.ReLU(), nn.Linear(outputs, outputs), nn.ReLU()
+        )
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         center_index = farthest_point_sample(xyz, self.centers)
@@ -137,7 +143,9 @@ class CommonFeatureDiscriminator(nn.Module):
         self.image = ImageEncoder(config)
         self.points = PointEncoder(config)
         inputs = POSITION_FEATURES + 2 * config.embedding + 2 * NUM_CLASSES
-        self.head = nn.Sequential(nn.Linear(inputs, 128), nn.ReLU(), nn.Linear(128, 64), nn.ReLU(), nn.Linear(64, 1))
+        self.head = nn.Sequential(
+            nn.Linear(inputs, 128), nn.ReLU(), nn.Linear(128, 64), nn.ReLU(), nn.Linear(64, 1)
+        )
 
     def encode_images(self, crops: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.image(crops)
@@ -146,21 +154,36 @@ class CommonFeatureDiscriminator(nn.Module):
         return self.points(points)
 
     def pair_logits(
-        self, position: torch.Tensor, z_lidar: torch.Tensor, z_camera: torch.Tensor, c_lidar: torch.Tensor, c_camera: torch.Tensor
+        self,
+        position: torch.Tensor,
+        z_lidar: torch.Tensor,
+        z_camera: torch.Tensor,
+        c_lidar: torch.Tensor,
+        c_camera: torch.Tensor,
     ) -> torch.Tensor:
         """(P,) same/differ logits for P pairs given their features."""
         features = torch.cat(
-            [position, nn.functional.normalize(z_lidar, dim=-1), nn.functional.normalize(z_camera, dim=-1),
-             c_lidar.softmax(-1), c_camera.softmax(-1)], dim=-1,
+            [
+                position,
+                nn.functional.normalize(z_lidar, dim=-1),
+                nn.functional.normalize(z_camera, dim=-1),
+                c_lidar.softmax(-1),
+                c_camera.softmax(-1),
+            ],
+            dim=-1,
         )
         return self.head(features).squeeze(-1)
 
 
-def position_features(uv: torch.Tensor, xy: torch.Tensor, image_size: tuple[int, int], range_scale: float) -> torch.Tensor:
+def position_features(
+    uv: torch.Tensor, xy: torch.Tensor, image_size: tuple[int, int], range_scale: float
+) -> torch.Tensor:
     """(P, 30): normalized camera center, LiDAR center, their difference delta_p, and Fourier features
     (sin, cos at 3 frequencies) of both centers, which let a small FFN learn the site's mapping."""
     camera = torch.stack([uv[:, 0] / image_size[0], uv[:, 1] / image_size[1]], dim=-1) * 2 - 1
     lidar = xy / range_scale
     centers = torch.cat([camera, lidar], dim=-1)
-    waves = [torch.sin(centers * (np.pi * 2**k)) for k in range(3)] + [torch.cos(centers * (np.pi * 2**k)) for k in range(3)]
+    waves = [torch.sin(centers * (np.pi * 2**k)) for k in range(3)] + [
+        torch.cos(centers * (np.pi * 2**k)) for k in range(3)
+    ]
     return torch.cat([camera, lidar, camera - lidar, *waves], dim=-1)

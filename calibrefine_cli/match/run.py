@@ -36,9 +36,15 @@ Progress = Callable[[int, int], None]
 
 def settings_of(config: MatchConfig) -> TrainSettings:
     return TrainSettings(
-        epochs=config.epochs, batch_frames=config.batch_frames, learning_rate=config.learning_rate,
-        weight_decay=config.weight_decay, warmup_ratio=config.warmup_ratio, ema_decay=config.ema_decay,
-        seed=config.seed, device=config.device, time_budget_s=config.time_budget_s,
+        epochs=config.epochs,
+        batch_frames=config.batch_frames,
+        learning_rate=config.learning_rate,
+        weight_decay=config.weight_decay,
+        warmup_ratio=config.warmup_ratio,
+        ema_decay=config.ema_decay,
+        seed=config.seed,
+        device=config.device,
+        time_budget_s=config.time_budget_s,
     )
 
 
@@ -46,7 +52,9 @@ def training_data(work: Path, det: DetectionSet | None = None) -> TrainingData:
     det = det or load_detections(work)
     crops = read_npz(work / "detect" / "crops.npz")["crops"]
     points = read_npz(work / "detect" / "points.npz")["points"]
-    return TrainingData(det, crops, points, set(), np.full(len(crops), -1, np.int64), np.full(len(points), -1, np.int64))
+    return TrainingData(
+        det, crops, points, set(), np.full(len(crops), -1, np.int64), np.full(len(points), -1, np.int64)
+    )
 
 
 def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -> list[np.ndarray]:
@@ -56,7 +64,9 @@ def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -
     for rows in det.lidar_rows:
         xy = det.lidar_xy[rows]
         uv = project(H, xy) if len(rows) else np.zeros((0, 2))
-        inside = (projective_depth(H, xy) > 0) & (uv[:, 0] > -margin * width) & (uv[:, 0] < (1 + margin) * width)
+        inside = (
+            (projective_depth(H, xy) > 0) & (uv[:, 0] > -margin * width) & (uv[:, 0] < (1 + margin) * width)
+        )
         inside &= (uv[:, 1] > -margin * height) & (uv[:, 1] < (1 + margin) * height)
         out.append(rows[inside])
     return out
@@ -76,10 +86,18 @@ def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
 
     table = read_detection_table(path, ("frame", "camera_det", "lidar_det"))
     positives = set()
-    for frame, camera_det, lidar_det in zip(table["frame"], table["camera_det"], table["lidar_det"], strict=True):
+    for frame, camera_det, lidar_det in zip(
+        table["frame"], table["camera_det"], table["lidar_det"], strict=True
+    ):
         frame, camera_det, lidar_det = int(frame), int(camera_det), int(lidar_det)
-        if not (0 <= frame < det.frames and 0 <= camera_det < len(det.camera_rows[frame]) and 0 <= lidar_det < len(det.lidar_rows[frame])):
-            raise InputError(f"{path}: label (frame {frame}, camera_det {camera_det}, lidar_det {lidar_det}) names no detection")
+        if not (
+            0 <= frame < det.frames
+            and 0 <= camera_det < len(det.camera_rows[frame])
+            and 0 <= lidar_det < len(det.lidar_rows[frame])
+        ):
+            raise InputError(
+                f"{path}: label (frame {frame}, camera_det {camera_det}, lidar_det {lidar_det}) names no detection"
+            )
         positives.add((int(det.camera_rows[frame][camera_det]), int(det.lidar_rows[frame][lidar_det])))
     if not positives:
         raise InputError(f"{path}: the label table is empty")
@@ -104,12 +122,16 @@ def truth_labels(work: Path, data: TrainingData, objects: Path | None = None) ->
     data.lidar_class[:] = [class_of.get(int(i), -1) if i >= 0 else -1 for i in lidar_ids]
 
 
-def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progress | None = None) -> dict[str, Any]:
+def match_stage(
+    work: Path, out_dir: Path, config: MatchConfig, progress: Progress | None = None
+) -> dict[str, Any]:
     import torch
 
     det = load_detections(work)
     if sum(len(r) for r in det.camera_rows) == 0 or sum(len(r) for r in det.lidar_rows) == 0:
-        raise InputError(f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)")
+        raise InputError(
+            f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)"
+        )
     data = training_data(work, det)
     factor = det.image_size[0] / 1920.0
     pixels = scaled_pixels(config, det.image_size[0])
@@ -123,20 +145,34 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
             data.positives = read_labels(Path(config.labels), det)
             counts["source"] = f"labels {config.labels}"
         else:
-            result = bootstrap(det, gate_px=pixels.bootstrap_gate_px, hypotheses=config.bootstrap_hypotheses,
-                               seed=config.seed, camera_track_gate_px=90.0 * factor)
+            result = bootstrap(
+                det,
+                gate_px=pixels.bootstrap_gate_px,
+                hypotheses=config.bootstrap_hypotheses,
+                seed=config.seed,
+                camera_track_gate_px=90.0 * factor,
+            )
             data.positives = {(c, lidar_row) for _, c, lidar_row in result.pairs}
             data.lidar_candidates = in_view_candidates(det, result.H)
             prior_H = result.H
-            write_json(out_dir / "bootstrap.json", {
-                "H_pixel_from_lidar_ground": result.H, "support": result.support, "hypotheses": result.hypotheses,
-                "candidate_track_pairs": result.candidate_track_pairs, "pseudo_positive_pairs": len(result.pairs),
-            })
+            write_json(
+                out_dir / "bootstrap.json",
+                {
+                    "H_pixel_from_lidar_ground": result.H,
+                    "support": result.support,
+                    "hypotheses": result.hypotheses,
+                    "candidate_track_pairs": result.candidate_track_pairs,
+                    "pseudo_positive_pairs": len(result.pairs),
+                },
+            )
             counts["source"] = "label-free bootstrap"
             counts["pseudo_positive_pairs"] = len(result.pairs)
         model, training = train_cfd(data, settings_of(config), out_dir / "model.pt", progress)
-        counts["training"] = {"validation": training["validation"], "seconds": training["seconds"],
-                              "epochs": len(training["history"])}
+        counts["training"] = {
+            "validation": training["validation"],
+            "seconds": training["seconds"],
+            "epochs": len(training["history"]),
+        }
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
     threshold = config.threshold if config.threshold is not None else 0.5
     if config.threshold is None and config.model is None:
@@ -145,10 +181,15 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
             threshold, f1 = tune_threshold(validation, data.positives)
             counts["threshold_f1_on_validation"] = f1
     counts["threshold"] = threshold
-    rows: dict[str, list[Any]] = {k: [] for k in ("frame", "camera_row", "lidar_row", "camera_det", "lidar_det", "u", "v", "x", "y", "score")}
+    rows: dict[str, list[Any]] = {
+        k: []
+        for k in ("frame", "camera_row", "lidar_row", "camera_det", "lidar_det", "u", "v", "x", "y", "score")
+    }
     for frame, (probabilities, rows_c, rows_l) in scores.items():
         if prior_H is not None:
-            probabilities = probabilities * prior_mask(prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], pixels.prior_gate_px)
+            probabilities = probabilities * prior_mask(
+                prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], pixels.prior_gate_px
+            )
         for i, j in select_matches(probabilities, threshold):
             c, lidar_row = int(rows_c[i]), int(rows_l[j])
             rows["frame"].append(frame)
@@ -161,7 +202,13 @@ def match_stage(work: Path, out_dir: Path, config: MatchConfig, progress: Progre
             rows["x"].append(float(det.lidar_xy[lidar_row, 0]))
             rows["y"].append(float(det.lidar_xy[lidar_row, 1]))
             rows["score"].append(float(probabilities[i, j]))
-    write_table(out_dir / "pairs.parquet", {k: np.array(v, dtype=float if k in ("u", "v", "x", "y", "score") else np.int64) for k, v in rows.items()})
+    write_table(
+        out_dir / "pairs.parquet",
+        {
+            k: np.array(v, dtype=float if k in ("u", "v", "x", "y", "score") else np.int64)
+            for k, v in rows.items()
+        },
+    )
     counts["matches"] = len(rows["frame"])
     counts["frames_with_matches"] = len(set(rows["frame"]))
     return counts

@@ -64,8 +64,12 @@ def _crops_tensor(crops: np.ndarray, device: torch.device) -> torch.Tensor:
 
 
 def frame_logits(
-    model: CommonFeatureDiscriminator, data: TrainingData, frame: int, device: torch.device,
-    image_size: tuple[int, int], cache: dict[str, Any] | None = None,
+    model: CommonFeatureDiscriminator,
+    data: TrainingData,
+    frame: int,
+    device: torch.device,
+    image_size: tuple[int, int],
+    cache: dict[str, Any] | None = None,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
     """Logits (C, L) of all camera x LiDAR pairs of one frame, with the rows and branch outputs."""
     det = data.detections
@@ -80,15 +84,24 @@ def frame_logits(
     count_c, count_l = len(camera_rows), len(lidar_rows)
     uv = torch.from_numpy(det.camera_uv[camera_rows]).float().to(device)
     xy = torch.from_numpy(det.lidar_xy[lidar_rows]).float().to(device)
-    position = position_features(uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m)
+    position = position_features(
+        uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m
+    )
     logits = model.pair_logits(
-        position, z_l.repeat(count_c, 1), z_c.repeat_interleave(count_l, 0), c_l.repeat(count_c, 1), c_c.repeat_interleave(count_l, 0)
+        position,
+        z_l.repeat(count_c, 1),
+        z_c.repeat_interleave(count_l, 0),
+        c_l.repeat(count_c, 1),
+        c_c.repeat_interleave(count_l, 0),
     ).reshape(count_c, count_l)
     return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
 
 
 def train_cfd(
-    data: TrainingData, settings: TrainSettings, checkpoint: Path | None = None, progress: Progress | None = None,
+    data: TrainingData,
+    settings: TrainSettings,
+    checkpoint: Path | None = None,
+    progress: Progress | None = None,
     config: CFDConfig | None = None,
 ) -> tuple[CommonFeatureDiscriminator, dict[str, Any]]:
     """Train (or resume from `checkpoint`) and return the EMA model and its validation metrics."""
@@ -96,10 +109,18 @@ def train_cfd(
     np.random.seed(settings.seed)
     device = _device(settings.device)
     det = data.detections
-    config = config or CFDConfig(crop_px=data.crops.shape[1] if len(data.crops) else 48, sample_points=data.points.shape[1] if len(data.points) else 128)
+    config = config or CFDConfig(
+        crop_px=data.crops.shape[1] if len(data.crops) else 48,
+        sample_points=data.points.shape[1] if len(data.points) else 128,
+    )
     model = CommonFeatureDiscriminator(config).to(device)
     ema = copy.deepcopy(model).eval()
-    optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, betas=(0.937, 0.999), weight_decay=settings.weight_decay)
+    optimizer = torch.optim.Adam(
+        model.parameters(),
+        lr=settings.learning_rate,
+        betas=(0.937, 0.999),
+        weight_decay=settings.weight_decay,
+    )
     usable = [f for f in range(det.frames) if len(det.camera_rows[f]) and len(_lidar_rows(data, f))]
     validation = [f for f in usable if f % settings.validation_every == settings.validation_every // 2]
     training = [f for f in usable if f not in set(validation)]
@@ -116,9 +137,17 @@ def train_cfd(
             ema.load_state_dict(state["ema_state"])
             optimizer.load_state_dict(state["optimizer"])
             start_epoch, history = int(state["finished_epochs"]), list(state.get("history", []))
-    positives = sum(1 for f in training for c in det.camera_rows[f] for lidar_row in _lidar_rows(data, f) if (int(c), int(lidar_row)) in data.positives)
+    positives = sum(
+        1
+        for f in training
+        for c in det.camera_rows[f]
+        for lidar_row in _lidar_rows(data, f)
+        if (int(c), int(lidar_row)) in data.positives
+    )
     pairs_total = sum(len(det.camera_rows[f]) * len(_lidar_rows(data, f)) for f in training)
-    pos_weight = torch.tensor(min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1))), device=device)
+    pos_weight = torch.tensor(
+        min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1))), device=device
+    )
     rng = np.random.default_rng(settings.seed)
     started = time.perf_counter()
     step = start_epoch * batches_per_epoch
@@ -129,7 +158,9 @@ def train_cfd(
         epoch_loss = 0.0
         for batch_start in range(0, len(order), settings.batch_frames):
             frames = order[batch_start : batch_start + settings.batch_frames]
-            scale = min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
+            scale = (
+                min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
+            )
             for group in optimizer.param_groups:
                 group["lr"] = settings.learning_rate * max(scale, 0.01)
             loss = _batch_loss(model, data, frames, device, det.image_size, pos_weight)
@@ -148,10 +179,17 @@ def train_cfd(
         if time.perf_counter() - started > settings.time_budget_s:
             break
     if checkpoint is not None:
-        save_checkpoint(checkpoint, ema, config, det.image_size, history, None, None, len(history), final=True)
-    return ema, {"history": history, "validation": metrics, "train_frames": len(training), "validation_frames": len(validation),
-                 "validation_frame_list": [int(f) for f in validation],
-                 "seconds": round(time.perf_counter() - started, 2)}
+        save_checkpoint(
+            checkpoint, ema, config, det.image_size, history, None, None, len(history), final=True
+        )
+    return ema, {
+        "history": history,
+        "validation": metrics,
+        "train_frames": len(training),
+        "validation_frames": len(validation),
+        "validation_frame_list": [int(f) for f in validation],
+        "seconds": round(time.perf_counter() - started, 2),
+    }
 
 
 def _lidar_rows(data: TrainingData, frame: int) -> np.ndarray:
@@ -159,8 +197,12 @@ def _lidar_rows(data: TrainingData, frame: int) -> np.ndarray:
 
 
 def _batch_loss(
-    model: CommonFeatureDiscriminator, data: TrainingData, frames: np.ndarray, device: torch.device,
-    image_size: tuple[int, int], pos_weight: torch.Tensor,
+    model: CommonFeatureDiscriminator,
+    data: TrainingData,
+    frames: np.ndarray,
+    device: torch.device,
+    image_size: tuple[int, int],
+    pos_weight: torch.Tensor,
 ) -> torch.Tensor:
     det = data.detections
     camera_rows = np.concatenate([det.camera_rows[f] for f in frames])
@@ -177,14 +219,28 @@ def _batch_loss(
         uv = torch.from_numpy(det.camera_uv[rows_c]).float().to(device)
         xy = torch.from_numpy(det.lidar_xy[rows_l]).float().to(device)
         count_c, count_l = len(rows_c), len(rows_l)
-        position = position_features(uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m)
+        position = position_features(
+            uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m
+        )
         zc, zl = z_c[index_c], z_l[index_l]
-        logits = model.pair_logits(position, zl.repeat(count_c, 1), zc.repeat_interleave(count_l, 0),
-                                   c_l[index_l].repeat(count_c, 1), c_c[index_c].repeat_interleave(count_l, 0))
-        labels = torch.tensor([[1.0 if (int(c), int(lidar_row)) in data.positives else 0.0 for lidar_row in rows_l] for c in rows_c],
-                              device=device).reshape(-1)
+        logits = model.pair_logits(
+            position,
+            zl.repeat(count_c, 1),
+            zc.repeat_interleave(count_l, 0),
+            c_l[index_l].repeat(count_c, 1),
+            c_c[index_c].repeat_interleave(count_l, 0),
+        )
+        labels = torch.tensor(
+            [
+                [1.0 if (int(c), int(lidar_row)) in data.positives else 0.0 for lidar_row in rows_l]
+                for c in rows_c
+            ],
+            device=device,
+        ).reshape(-1)
         losses.append(nn.functional.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight))
-        distance = torch.cdist(nn.functional.normalize(zc, dim=-1), nn.functional.normalize(zl, dim=-1)).reshape(-1)
+        distance = torch.cdist(
+            nn.functional.normalize(zc, dim=-1), nn.functional.normalize(zl, dim=-1)
+        ).reshape(-1)
         contrastive = labels * distance**2 + (1 - labels) * torch.clamp(0.8 - distance, min=0) ** 2
         losses.append(0.5 * contrastive.mean())
     loss = torch.stack(losses).mean()
@@ -208,7 +264,9 @@ def _ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int) -> No
 
 
 @torch.no_grad()
-def score_frames(model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def score_frames(
+    model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device
+) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Same-probabilities (C, L) per frame with the camera and LiDAR rows, batched per frame."""
     model.eval()
     out = {}
@@ -225,7 +283,9 @@ def select_matches(probabilities: np.ndarray, threshold: float) -> list[tuple[in
     return greedy_match(1.0 - probabilities, 1.0 - threshold)
 
 
-def tune_threshold(scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], positives: set[tuple[int, int]]) -> tuple[float, float]:
+def tune_threshold(
+    scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], positives: set[tuple[int, int]]
+) -> tuple[float, float]:
     """The same-probability threshold whose one-to-one matches best agree with the labels (F1), and that F1.
 
     scores: per frame (probabilities (C, L), camera rows, lidar rows), e.g. from `score_frames` on validation frames.
@@ -246,13 +306,17 @@ def tune_threshold(scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
 
 
 @torch.no_grad()
-def evaluate_cfd(model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device) -> dict[str, float]:
+def evaluate_cfd(
+    model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device
+) -> dict[str, float]:
     """Binary accuracy, class accuracies and match top-1 on `frames` (labels from `data`)."""
     scores = score_frames(model, data, frames, device)
     correct = total = 0
     found = wanted = 0
     for probabilities, rows_c, rows_l in scores.values():
-        labels = np.array([[(int(c), int(lidar_row)) in data.positives for lidar_row in rows_l] for c in rows_c])
+        labels = np.array(
+            [[(int(c), int(lidar_row)) in data.positives for lidar_row in rows_l] for c in rows_c]
+        )
         correct += int(((probabilities >= 0.5) == labels).sum())
         total += labels.size
         wanted += int(labels.sum())
@@ -261,23 +325,47 @@ def evaluate_cfd(model: CommonFeatureDiscriminator, data: TrainingData, frames: 
     det = data.detections
     camera_rows = np.concatenate([det.camera_rows[f] for f in frames]) if frames else np.zeros(0, np.int64)
     lidar_rows = np.concatenate([_lidar_rows(data, f) for f in frames]) if frames else np.zeros(0, np.int64)
-    accuracy = {"binary_accuracy": correct / total if total else float("nan"), "match_top1": found / wanted if wanted else float("nan")}
+    accuracy = {
+        "binary_accuracy": correct / total if total else float("nan"),
+        "match_top1": found / wanted if wanted else float("nan"),
+    }
     for name, rows, classes, encode in (
-        ("image_class_accuracy", camera_rows, data.camera_class, lambda r: model.encode_images(_crops_tensor(data.crops[r], device))[1]),
-        ("lidar_class_accuracy", lidar_rows, data.lidar_class, lambda r: model.encode_points(torch.from_numpy(data.points[r]).to(device))[1]),
+        (
+            "image_class_accuracy",
+            camera_rows,
+            data.camera_class,
+            lambda r: model.encode_images(_crops_tensor(data.crops[r], device))[1],
+        ),
+        (
+            "lidar_class_accuracy",
+            lidar_rows,
+            data.lidar_class,
+            lambda r: model.encode_points(torch.from_numpy(data.points[r]).to(device))[1],
+        ),
     ):
         known = rows[classes[rows] >= 0] if len(rows) else rows
         if len(known) == 0:
             accuracy[name] = float("nan")
             continue
-        predicted = torch.cat([encode(known[i : i + 256]).argmax(-1) for i in range(0, len(known), 256)]).cpu().numpy()
+        predicted = (
+            torch.cat([encode(known[i : i + 256]).argmax(-1) for i in range(0, len(known), 256)])
+            .cpu()
+            .numpy()
+        )
         accuracy[name] = float((predicted == classes[known]).mean())
     return accuracy
 
 
 def save_checkpoint(
-    path: Path, ema: CommonFeatureDiscriminator, config: CFDConfig, image_size: tuple[int, int], history: list[dict[str, Any]],
-    model: nn.Module | None, optimizer: torch.optim.Optimizer | None, finished_epochs: int, final: bool = False,
+    path: Path,
+    ema: CommonFeatureDiscriminator,
+    config: CFDConfig,
+    image_size: tuple[int, int],
+    history: list[dict[str, Any]],
+    model: nn.Module | None,
+    optimizer: torch.optim.Optimizer | None,
+    finished_epochs: int,
+    final: bool = False,
 ) -> None:
     from calibrefine_cli.io.artifacts import atomic_path
 
@@ -302,9 +390,13 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:
-        raise ModelError(f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it") from error
+        raise ModelError(
+            f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it"
+        ) from error
     if not isinstance(state, dict) or state.get("format") != "calibrefine-cfd-1":
-        raise ModelError(f"{path}: not a calibrefine CFD checkpoint (format {state.get('format') if isinstance(state, dict) else '?'})")
+        raise ModelError(
+            f"{path}: not a calibrefine CFD checkpoint (format {state.get('format') if isinstance(state, dict) else '?'})"
+        )
     return state
 
 
@@ -316,5 +408,7 @@ def load_model(path: Path, device: str = "cpu") -> tuple[CommonFeatureDiscrimina
         model = CommonFeatureDiscriminator(config)
         model.load_state_dict(state["ema_state"])
     except (TypeError, RuntimeError, KeyError) as error:
-        raise ModelError(f"{path}: checkpoint weights do not fit its configuration ({str(error).splitlines()[0][:160]}); retrain it") from error
+        raise ModelError(
+            f"{path}: checkpoint weights do not fit its configuration ({str(error).splitlines()[0][:160]}); retrain it"
+        ) from error
     return model.to(_device(device)).eval(), state

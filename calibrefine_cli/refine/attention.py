@@ -55,11 +55,15 @@ class VisionTransformer(nn.Module):
     def __init__(self, config: AttentionModelConfig) -> None:
         super().__init__()
         if config.image_size % config.patch:
-            raise ModelError(f"image size {config.image_size} is not a multiple of the patch size {config.patch}")
+            raise ModelError(
+                f"image size {config.image_size} is not a multiple of the patch size {config.patch}"
+            )
         patches = (config.image_size // config.patch) ** 2
         self.embed = nn.Conv2d(3, config.width, config.patch, stride=config.patch)
         self.position = nn.Parameter(torch.randn(1, patches, config.width) * 0.02)
-        layer = nn.TransformerEncoderLayer(config.width, config.heads, 2 * config.width, dropout=0.0, batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(
+            config.width, config.heads, 2 * config.width, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.blocks = nn.TransformerEncoder(layer, config.depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(config.width)
 
@@ -84,19 +88,31 @@ class AttentionRefiner(nn.Module):
         self.value = _mlp(3, config.width)  # LiDAR 3D coordinates, normalized
         self.cross = nn.MultiheadAttention(config.width, config.heads, batch_first=True)
         self.cross_norm = nn.LayerNorm(config.width)
-        self.fuse = nn.Sequential(nn.Linear(2 * config.width, config.width), nn.GELU(), nn.Linear(config.width, config.width), nn.GELU())
+        self.fuse = nn.Sequential(
+            nn.Linear(2 * config.width, config.width),
+            nn.GELU(),
+            nn.Linear(config.width, config.width),
+            nn.GELU(),
+        )
         self.head = nn.Linear(config.width, 9)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
     def forward(
-        self, images: torch.Tensor, queries: torch.Tensor, query_mask: torch.Tensor, keys: torch.Tensor, values: torch.Tensor,
+        self,
+        images: torch.Tensor,
+        queries: torch.Tensor,
+        query_mask: torch.Tensor,
+        keys: torch.Tensor,
+        values: torch.Tensor,
         key_mask: torch.Tensor,
     ) -> torch.Tensor:
         """theta (B, 9) from images (B, 3, S, S), queries (B, N, 4), keys (B, M, 2), values (B, M, 3); masks True = valid."""
         z_vit = self.vit(images)
         q = self.query(queries)
-        attended, _ = self.cross(q, self.key(keys), self.value(values), key_padding_mask=~key_mask, need_weights=False)
+        attended, _ = self.cross(
+            q, self.key(keys), self.value(values), key_padding_mask=~key_mask, need_weights=False
+        )
         a_cross = self.cross_norm(attended + q)
         fused = self.fuse(torch.cat([z_vit[:, None, :].expand(-1, a_cross.shape[1], -1), a_cross], dim=2))
         weights = query_mask.float()[:, :, None]
@@ -111,7 +127,9 @@ def lidar_normalization(xy: np.ndarray) -> np.ndarray:
     return np.array([[scale, 0.0, -scale * center[0]], [0.0, scale, -scale * center[1]], [0.0, 0.0, 1.0]])
 
 
-def corrected_homographies(H: torch.Tensor, normalization: torch.Tensor, theta: torch.Tensor, step: float) -> torch.Tensor:
+def corrected_homographies(
+    H: torch.Tensor, normalization: torch.Tensor, theta: torch.Tensor, step: float
+) -> torch.Tensor:
     """H* = H N^-1 (I + step * theta) N for theta (B, 9); returns (B, 3, 3)."""
     delta = torch.eye(3, dtype=theta.dtype, device=theta.device) + step * theta.reshape(-1, 3, 3)
     return H @ torch.linalg.inv(normalization) @ delta @ normalization
@@ -146,9 +164,20 @@ class AttentionData:
         return len(self.frames)
 
     def subset(self, rows: np.ndarray) -> AttentionData:
-        return AttentionData(self.frames[rows], self.images[rows], self.queries[rows], self.query_mask[rows], self.lidar_xy[rows],
-                             self.lidar_z[rows], self.key_mask[rows], self.pair_lidar[rows], self.pair_uv[rows], self.pair_mask[rows],
-                             self.image_size, self.normalization)
+        return AttentionData(
+            self.frames[rows],
+            self.images[rows],
+            self.queries[rows],
+            self.query_mask[rows],
+            self.lidar_xy[rows],
+            self.lidar_z[rows],
+            self.key_mask[rows],
+            self.pair_lidar[rows],
+            self.pair_uv[rows],
+            self.pair_mask[rows],
+            self.image_size,
+            self.normalization,
+        )
 
 
 @dataclass(frozen=True)
@@ -173,15 +202,17 @@ class _Batch:
         size = np.array([width, height], float)
         N = data.normalization
         xy = data.lidar_xy[rows]
-        homogeneous = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2)
+        homogeneous = np.concatenate([xy, np.ones((*xy.shape[:2], 1))], axis=2)
         projected = homogeneous @ H.T
         with np.errstate(divide="ignore", invalid="ignore"):
             keys = projected[..., :2] / projected[..., 2:3]
         keys = np.clip(np.nan_to_num(keys / size * 2.0 - 1.0, nan=0.0), -3.0, 3.0)
         normalized = (homogeneous @ N.T)[..., :2]
         values = np.concatenate([normalized, data.lidar_z[rows][..., None] / 5.0], axis=2)
+
         def tensor(array: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(array), dtype=dtype, device=device)
+
         self.images = tensor(data.images[rows]) / 255.0
         self.queries = tensor(data.queries[rows])
         self.query_mask = tensor(data.query_mask[rows], torch.bool)
@@ -214,8 +245,14 @@ def _device(name: str) -> torch.device:
 
 
 def train_attention(
-    data: AttentionData, H: np.ndarray, config: AttentionModelConfig, settings: AttentionSettings, train_rows: np.ndarray,
-    progress: Progress | None = None, start: AttentionRefiner | None = None, gate_px: float = 40.0,
+    data: AttentionData,
+    H: np.ndarray,
+    config: AttentionModelConfig,
+    settings: AttentionSettings,
+    train_rows: np.ndarray,
+    progress: Progress | None = None,
+    start: AttentionRefiner | None = None,
+    gate_px: float = 40.0,
 ) -> tuple[AttentionRefiner, list[dict[str, float]]]:
     """Self-supervised training on `train_rows`; returns the EMA model and the per-epoch loss history.
 
@@ -233,7 +270,12 @@ def train_attention(
     model = copy.deepcopy(start) if start is not None else AttentionRefiner(config)
     model = model.to(device).train()
     ema = copy.deepcopy(model).eval()
-    optimizer = torch.optim.Adam(model.parameters(), lr=settings.learning_rate, betas=(0.937, 0.999), weight_decay=settings.weight_decay)
+    optimizer = torch.optim.Adam(
+        model.parameters(),
+        lr=settings.learning_rate,
+        betas=(0.937, 0.999),
+        weight_decay=settings.weight_decay,
+    )
     H_tensor = torch.as_tensor(H, dtype=torch.float64, device=device)[None]
     normalization = torch.as_tensor(data.normalization, dtype=torch.float64, device=device)
     rng = np.random.default_rng(settings.seed)
@@ -248,7 +290,7 @@ def train_attention(
         epoch_loss, epoch_pairs = 0.0, 0
         order = train_rows[rng.permutation(len(train_rows))]
         for begin in range(0, len(order), settings.batch_size):
-            rows = order[begin:begin + settings.batch_size]
+            rows = order[begin : begin + settings.batch_size]
             batch = _Batch(data, rows, H, device)
             count = int(batch.pair_mask.sum())
             if count == 0:
@@ -265,7 +307,9 @@ def train_attention(
             optimizer.step()
             with torch.no_grad():
                 decay = min(settings.ema_decay, (1 + step) / (10 + step))
-                for target, source in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
+                for target, source in zip(
+                    ema.state_dict().values(), model.state_dict().values(), strict=True
+                ):
                     if target.dtype.is_floating_point:
                         target.mul_(decay).add_(source, alpha=1 - decay)
                     else:
@@ -273,8 +317,13 @@ def train_attention(
             epoch_loss += float(loss.detach()) * count
             epoch_pairs += count
             step += 1
-        history.append({"epoch": epoch + 1, "loss": epoch_loss / max(epoch_pairs, 1),
-                        "rms_px": math.sqrt(epoch_loss / max(epoch_pairs, 1)) * gate_px})
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "loss": epoch_loss / max(epoch_pairs, 1),
+                "rms_px": math.sqrt(epoch_loss / max(epoch_pairs, 1)) * gate_px,
+            }
+        )
         if progress:
             progress(epoch + 1, settings.epochs)
         if time.perf_counter() - started > settings.time_budget_s:
@@ -283,8 +332,14 @@ def train_attention(
 
 
 @torch.no_grad()
-def predict_homographies(model: AttentionRefiner, data: AttentionData, H: np.ndarray, rows: np.ndarray | None = None,
-                         device: str = "cpu", batch_size: int = 32) -> np.ndarray:
+def predict_homographies(
+    model: AttentionRefiner,
+    data: AttentionData,
+    H: np.ndarray,
+    rows: np.ndarray | None = None,
+    device: str = "cpu",
+    batch_size: int = 32,
+) -> np.ndarray:
     """(R, 3, 3) frame-wise H* for `rows` (default all), each scaled so H*[2, 2] = 1."""
     rows = np.arange(len(data)) if rows is None else rows
     torch_device = _device(device)
@@ -293,19 +348,36 @@ def predict_homographies(model: AttentionRefiner, data: AttentionData, H: np.nda
     normalization = torch.as_tensor(data.normalization, dtype=torch.float64, device=torch_device)
     out = []
     for begin in range(0, len(rows), batch_size):
-        batch = _Batch(data, rows[begin:begin + batch_size], H, torch_device)
+        batch = _Batch(data, rows[begin : begin + batch_size], H, torch_device)
         theta = _theta(model, batch).double()
-        out.append(corrected_homographies(H_tensor, normalization, theta, model.config.correction_scale).cpu().numpy())
+        out.append(
+            corrected_homographies(H_tensor, normalization, theta, model.config.correction_scale)
+            .cpu()
+            .numpy()
+        )
     stacked = np.concatenate(out) if out else np.zeros((0, 3, 3))
     return stacked / stacked[:, 2:3, 2:3]
 
 
-def save_attention(path: Path, model: AttentionRefiner, H_base: np.ndarray, normalization: np.ndarray, image_size: tuple[int, int],
-                   history: list[dict[str, float]]) -> None:
+def save_attention(
+    path: Path,
+    model: AttentionRefiner,
+    H_base: np.ndarray,
+    normalization: np.ndarray,
+    image_size: tuple[int, int],
+    history: list[dict[str, float]],
+) -> None:
     from calibrefine_cli.io.artifacts import atomic_path
 
-    payload = {"format": FORMAT, "config": model.config.to_dict(), "state": model.state_dict(), "H_base": np.asarray(H_base).tolist(),
-               "normalization": np.asarray(normalization).tolist(), "image_size": list(image_size), "history": history}
+    payload = {
+        "format": FORMAT,
+        "config": model.config.to_dict(),
+        "state": model.state_dict(),
+        "H_base": np.asarray(H_base).tolist(),
+        "normalization": np.asarray(normalization).tolist(),
+        "image_size": list(image_size),
+        "history": history,
+    }
     with atomic_path(path) as temporary:
         torch.save(payload, temporary)
 
@@ -317,12 +389,16 @@ def load_attention(path: Path) -> tuple[AttentionRefiner, dict[str, Any]]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:
-        raise ModelError(f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it") from error
+        raise ModelError(
+            f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it"
+        ) from error
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ModelError(f"{path}: not a calibrefine attention checkpoint")
     try:
         model = AttentionRefiner(AttentionModelConfig(**state["config"]))
         model.load_state_dict(state["state"])
     except (TypeError, RuntimeError, KeyError) as error:
-        raise ModelError(f"{path}: checkpoint weights do not fit its configuration ({str(error).splitlines()[0][:160]}); retrain it") from error
+        raise ModelError(
+            f"{path}: checkpoint weights do not fit its configuration ({str(error).splitlines()[0][:160]}); retrain it"
+        ) from error
     return model.eval(), state

@@ -25,7 +25,9 @@ from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.refine.iterative import frame_matches
 
 
-def build_attention_data(work: Path, det: DetectionSet, H: np.ndarray, config: AttentionConfig, gate_px: float) -> Any:
+def build_attention_data(
+    work: Path, det: DetectionSet, H: np.ndarray, config: AttentionConfig, gate_px: float
+) -> Any:
     """AttentionData for every frame: resized image, camera points, LiDAR points and pairs matched under H."""
     import cv2
 
@@ -67,8 +69,20 @@ def build_attention_data(work: Path, det: DetectionSet, H: np.ndarray, config: A
         pair_uv[frame, : len(lidar_index)] = uv[camera_index]
         pair_mask[frame, : len(lidar_index)] = True
     all_xy = det.lidar_xy if len(det.lidar_xy) else np.zeros((1, 2))
-    return AttentionData(np.arange(frames), images, queries, query_mask, lidar_xy, lidar_z, key_mask, pair_lidar, pair_uv,
-                         pair_mask, det.image_size, lidar_normalization(all_xy))
+    return AttentionData(
+        np.arange(frames),
+        images,
+        queries,
+        query_mask,
+        lidar_xy,
+        lidar_z,
+        key_mask,
+        pair_lidar,
+        pair_uv,
+        pair_mask,
+        det.image_size,
+        lidar_normalization(all_xy),
+    )
 
 
 def pair_errors(data: Any, rows: np.ndarray, H_by_row: np.ndarray) -> np.ndarray:
@@ -100,7 +114,12 @@ def update_frames(frames: int, every_k: int, flags: list[int]) -> list[tuple[int
 
 
 def refine_with_attention(
-    data: Any, H: np.ndarray, config: AttentionConfig, gate_px: float, flags: list[int], progress: Any = None,
+    data: Any,
+    H: np.ndarray,
+    config: AttentionConfig,
+    gate_px: float,
+    flags: list[int],
+    progress: Any = None,
 ) -> dict[str, Any]:
     """Train on the bag itself and judge on held-out frames; returns matrices, decisions and the model."""
     from calibrefine_cli.refine.attention import (
@@ -110,10 +129,22 @@ def refine_with_attention(
         train_attention,
     )
 
-    model_config = AttentionModelConfig(image_size=config.image_size, patch=config.patch, width=config.width, depth=config.depth,
-                                        heads=config.heads, tokens=config.tokens)
-    settings = AttentionSettings(epochs=config.epochs, batch_size=config.batch_size, learning_rate=config.learning_rate,
-                                 seed=config.seed, device=config.device, time_budget_s=config.time_budget_s)
+    model_config = AttentionModelConfig(
+        image_size=config.image_size,
+        patch=config.patch,
+        width=config.width,
+        depth=config.depth,
+        heads=config.heads,
+        tokens=config.tokens,
+    )
+    settings = AttentionSettings(
+        epochs=config.epochs,
+        batch_size=config.batch_size,
+        learning_rate=config.learning_rate,
+        seed=config.seed,
+        device=config.device,
+        time_budget_s=config.time_budget_s,
+    )
     frames = len(data)
     usable = data.pair_mask.any(axis=1)
     heldout = (np.arange(frames) % config.holdout_every == config.holdout_every // 2) & usable
@@ -125,12 +156,16 @@ def refine_with_attention(
         )
     schedule = update_frames(frames, config.every_k_frames, flags)
     framewise = np.repeat(H[None], frames, axis=0)
-    model, history, updates = None, [], []
+    model: Any = None
+    history: list[dict[str, float]] = []
+    updates: list[dict[str, Any]] = []
     for index, (frame, reason) in enumerate(schedule):
         rows = np.flatnonzero(training[:frame]) if reason != "end" else np.flatnonzero(training)
         started = time.perf_counter()
         try:
-            model, history = train_attention(data, H, model_config, settings, rows, progress, start=model, gate_px=gate_px)
+            model, history = train_attention(
+                data, H, model_config, settings, rows, progress, start=model, gate_px=gate_px
+            )
         except DegenerateError:
             if reason == "end":
                 raise
@@ -139,7 +174,14 @@ def refine_with_attention(
         predicted_from = 0 if reason == "end" else frame
         targets = np.arange(predicted_from, until)
         framewise[targets] = predict_homographies(model, data, H, targets, config.device)
-        updates.append({"frame": int(frame), "reason": reason, "train_frames": len(rows), "seconds": round(time.perf_counter() - started, 2)})
+        updates.append(
+            {
+                "frame": int(frame),
+                "reason": reason,
+                "train_frames": len(rows),
+                "seconds": round(time.perf_counter() - started, 2),
+            }
+        )
     if model is None:
         raise DegenerateError("attention refinement: no update had enough matched points to train on")
     inference_started = time.perf_counter()
@@ -159,11 +201,23 @@ def refine_with_attention(
     if not keep_framewise:
         framewise = np.repeat(H[None], frames, axis=0)
     return {
-        "model": model, "history": history, "updates": updates, "framewise": framewise, "global_H": global_H if keep_global else H,
-        "kept_framewise": bool(keep_framewise), "kept_global": bool(keep_global),
-        "heldout": {"frames": len(heldout_rows), "pairs": len(base_errors), "aed_iterative_px": aed(base_errors),
-                    "aed_framewise_px": aed(frame_errors), "aed_global_px": aed(global_errors),
-                    "rmse_iterative_px": rmse(base_errors), "rmse_framewise_px": rmse(frame_errors), "rmse_global_px": rmse(global_errors)},
+        "model": model,
+        "history": history,
+        "updates": updates,
+        "framewise": framewise,
+        "global_H": global_H if keep_global else H,
+        "kept_framewise": bool(keep_framewise),
+        "kept_global": bool(keep_global),
+        "heldout": {
+            "frames": len(heldout_rows),
+            "pairs": len(base_errors),
+            "aed_iterative_px": aed(base_errors),
+            "aed_framewise_px": aed(frame_errors),
+            "aed_global_px": aed(global_errors),
+            "rmse_iterative_px": rmse(base_errors),
+            "rmse_framewise_px": rmse(frame_errors),
+            "rmse_global_px": rmse(global_errors),
+        },
         "inference_ms_per_frame": inference_ms,
     }
 
@@ -193,25 +247,54 @@ def run_attention(work: Path, config: Config, force: bool = False, progress: Any
     started = time.perf_counter()
     outcome = refine_with_attention(data, H, attention, attention.gate_px, flags, progress("attention"))
     seconds = time.perf_counter() - started
-    save_attention(stage_dir / "model.pt", outcome["model"], H, data.normalization, det.image_size, outcome["history"])
-    write_npz(stage_dir / "framewise.npz", {"frame": np.arange(len(data)), "H_pixel_from_lidar_ground": outcome["framewise"]})
+    save_attention(
+        stage_dir / "model.pt", outcome["model"], H, data.normalization, det.image_size, outcome["history"]
+    )
+    write_npz(
+        stage_dir / "framewise.npz",
+        {"frame": np.arange(len(data)), "H_pixel_from_lidar_ground": outcome["framewise"]},
+    )
     all_rows = np.arange(len(data))
     final_errors = pair_errors(data, all_rows, np.repeat(outcome["global_H"][None], len(data), axis=0))
     framewise_errors = pair_errors(data, all_rows, outcome["framewise"])
     history = outcome["history"] or [{"epoch": 0, "loss": float("nan"), "rms_px": float("nan")}]
     write_table(stage_dir / "history.parquet", {k: np.array([h[k] for h in history]) for k in history[0]})
-    metrics = {"aed_px": aed(final_errors), "rmse_px": rmse(final_errors), "pairs": len(final_errors),
-               "framewise_aed_px": aed(framewise_errors), "framewise_rmse_px": rmse(framewise_errors),
-               "kept_global": outcome["kept_global"], "kept_framewise": outcome["kept_framewise"],
-               "heldout": outcome["heldout"], "updates": outcome["updates"], "train_seconds": round(seconds, 2),
-               "inference_ms_per_frame": outcome["inference_ms_per_frame"]}
-    truth = truth_errors(work, {"coarse": np.array(read_json(work / "coarse" / "calibration.json")["H_pixel_from_lidar_ground"]),
-                                "iterative": H, "attention": outcome["global_H"]},
-                         framewise={"attention_framewise": outcome["framewise"]})
-    document = calibration_document(outcome["global_H"], "attention", det.image_size, metrics,
-                                    {"iterative_metrics": refine["metrics"], "truth": truth,
-                                     "framewise_file": "framewise.npz (per-frame H* = H x H_delta, same direction)"})
+    metrics = {
+        "aed_px": aed(final_errors),
+        "rmse_px": rmse(final_errors),
+        "pairs": len(final_errors),
+        "framewise_aed_px": aed(framewise_errors),
+        "framewise_rmse_px": rmse(framewise_errors),
+        "kept_global": outcome["kept_global"],
+        "kept_framewise": outcome["kept_framewise"],
+        "heldout": outcome["heldout"],
+        "updates": outcome["updates"],
+        "train_seconds": round(seconds, 2),
+        "inference_ms_per_frame": outcome["inference_ms_per_frame"],
+    }
+    truth = truth_errors(
+        work,
+        {
+            "coarse": np.array(read_json(work / "coarse" / "calibration.json")["H_pixel_from_lidar_ground"]),
+            "iterative": H,
+            "attention": outcome["global_H"],
+        },
+        framewise={"attention_framewise": outcome["framewise"]},
+    )
+    document = calibration_document(
+        outcome["global_H"],
+        "attention",
+        det.image_size,
+        metrics,
+        {
+            "iterative_metrics": refine["metrics"],
+            "truth": truth,
+            "framewise_file": "framewise.npz (per-frame H* = H x H_delta, same direction)",
+        },
+    )
     write_calibration(stage_dir, document)
-    run.finish(["calibration.json", "calibration.yaml", "model.pt", "framewise.npz", "history.parquet"],
-               {k: v for k, v in metrics.items() if k not in ("heldout", "updates")})
+    run.finish(
+        ["calibration.json", "calibration.yaml", "model.pt", "framewise.npz", "history.parquet"],
+        {k: v for k, v in metrics.items() if k not in ("heldout", "updates")},
+    )
     return _finished(stage_dir, "attention", False)

@@ -20,13 +20,18 @@ class CoarseResult:
 
     def metrics(self) -> dict[str, float]:
         return {
-            "aed_px": aed(self.errors[self.inliers]), "rmse_px": rmse(self.errors[self.inliers]),
-            "aed_all_pairs_px": aed(self.errors), "pairs": len(self.errors),
-            "inliers": int(self.inliers.sum()), "sampled": len(self.sampled),
+            "aed_px": aed(self.errors[self.inliers]),
+            "rmse_px": rmse(self.errors[self.inliers]),
+            "aed_all_pairs_px": aed(self.errors),
+            "pairs": len(self.errors),
+            "inliers": int(self.inliers.sum()),
+            "sampled": len(self.sampled),
         }
 
 
-def coarse_calibration(xy: np.ndarray, uv: np.ndarray, image_size: tuple[int, int], config: CoarseConfig) -> CoarseResult:
+def coarse_calibration(
+    xy: np.ndarray, uv: np.ndarray, image_size: tuple[int, int], config: CoarseConfig
+) -> CoarseResult:
     """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit.
 
     Block sampling keeps one inlier per block on every (stride + 1)-th block; when that leaves fewer
@@ -42,7 +47,9 @@ def coarse_calibration(xy: np.ndarray, uv: np.ndarray, image_size: tuple[int, in
         sampled = inlier_index
     if len(sampled) >= 8:
         try:
-            final = fit_homography(xy[sampled], uv[sampled], config.ransac_threshold_px, config.ransac_iterations)
+            final = fit_homography(
+                xy[sampled], uv[sampled], config.ransac_threshold_px, config.ransac_iterations
+            )
             H = final.H
         except Exception:
             H = first.H

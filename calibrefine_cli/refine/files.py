@@ -10,11 +10,18 @@ import numpy as np
 from calibrefine_cli import __version__
 from calibrefine_cli.io.artifacts import atomic_open, write_json
 
-DIRECTION = "H_pixel_from_lidar_ground maps LiDAR-frame ground-plane points (x, y, 1) [m] to image pixels (u, v, 1)"
+DIRECTION = (
+    "H_pixel_from_lidar_ground maps LiDAR-frame ground-plane points (x, y, 1) [m] to image pixels (u, v, 1)"
+)
 
 
-def calibration_document(H: np.ndarray, stage: str, image_size: tuple[int, int], metrics: dict[str, Any],
-                         extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def calibration_document(
+    H: np.ndarray,
+    stage: str,
+    image_size: tuple[int, int],
+    metrics: dict[str, Any],
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     H = np.asarray(H, float) / float(H[2, 2])
     document = {
         "calibrefine_version": __version__,

@@ -21,6 +21,7 @@ Re-convergence is the first frame whose window residual is back under the thresh
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,7 +39,9 @@ from calibrefine_cli.match.bootstrap import project_in_front
 from calibrefine_cli.match.frames import DetectionSet
 
 
-def frame_matches(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+def frame_matches(
+    H: np.ndarray, xy: np.ndarray, uv: np.ndarray, gate: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Greedy matches of one frame under H: (K,) lidar indices and (K,) camera indices."""
     if len(xy) == 0 or len(uv) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -62,7 +65,9 @@ def fair_score(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float,
         lidar_index, camera_index = frame_matches(H, xy, uv, gate)
         distances = np.full(len(camera_rows), cap)
         if len(lidar_index):
-            distances[camera_index] = np.minimum(reprojection_errors(H, xy[lidar_index], uv[camera_index]), cap)
+            distances[camera_index] = np.minimum(
+                reprojection_errors(H, xy[lidar_index], uv[camera_index]), cap
+            )
         total += float(distances.sum())
     return total / count if count else float("inf")
 
@@ -73,7 +78,9 @@ class RefineResult:
     evolution: list[dict[str, float | int | bool]] = field(default_factory=list)
     monitor: list[dict[str, float | int | bool]] = field(default_factory=list)
     flags: list[dict[str, int]] = field(default_factory=list)
-    pairs: list[tuple[int, int, int]] = field(default_factory=list)  # accumulated (frame, camera row, lidar row)
+    pairs: list[tuple[int, int, int]] = field(
+        default_factory=list
+    )  # accumulated (frame, camera row, lidar row)
     final_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
@@ -83,7 +90,9 @@ def iterative_refinement(
     """Algorithm 1 over the frames in order, from H0 = H_coarse (see module doc)."""
     H_best = H0.copy()
     accumulated: list[tuple[int, int, int]] = []
-    residual_log: list[tuple[int, np.ndarray, np.ndarray]] = []  # (frame, camera points, residual vectors) under the H in force
+    residual_log: list[
+        tuple[int, np.ndarray, np.ndarray]
+    ] = []  # (frame, camera points, residual vectors) under the H in force
     result = RefineResult(H_best)
     start_frame = 0  # first frame of the current accumulation (moves on a decalibration flag)
     adopted_frame = 0  # frame from which the H in force has been used
@@ -95,14 +104,22 @@ def iterative_refinement(
         uv = det.camera_uv[camera_rows]
         xy = det.lidar_xy[lidar_rows]
         lidar_index, camera_index = frame_matches(H_best, xy, uv, config.gate_px)
-        residuals = uv[camera_index] - project(H_best, xy[lidar_index]) if len(lidar_index) else np.zeros((0, 2))
+        residuals = (
+            uv[camera_index] - project(H_best, xy[lidar_index]) if len(lidar_index) else np.zeros((0, 2))
+        )
         if len(lidar_index):
             kept = block_sample(uv[camera_index], det.image_size, config.block_px, config.block_stride)
-            accumulated.extend((frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept)
+            accumulated.extend(
+                (frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept
+            )
         residual_log.append((frame, uv[camera_index] if len(lidar_index) else np.zeros((0, 2)), residuals))
-        shift, z_score, offset = _monitor(residual_log, frame, adopted_frame, config.monitor_window, config.block_px)
+        shift, z_score, offset = _monitor(
+            residual_log, frame, adopted_frame, config.monitor_window, config.block_px
+        )
         flagged = False
-        exceeded = recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z
+        exceeded = (
+            recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z
+        )
         if not exceeded:
             persisted = 0
         elif len(lidar_index):
@@ -112,27 +129,43 @@ def iterative_refinement(
             recovering_since = frame
             result.flags.append({"flagged_frame": frame, "reconverged_frame": -1})
             # first-order recovery: move the projection by the measured image shift, then re-acquire pairs
-            prior_H, prior_accumulated, prior_start, prior_adopted = H_best, accumulated, start_frame, adopted_frame
+            prior_H, prior_accumulated, prior_start, prior_adopted = (
+                H_best,
+                accumulated,
+                start_frame,
+                adopted_frame,
+            )
             translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
             H_best = translation @ H_best
             H_best /= H_best[2, 2]
             adopted_frame = frame + 1
             accumulated = []
             start_frame = frame + 1
-        elif recovering_since is not None and (frame == det.frames - 1 or frame - start_frame >= config.monitor_window and (
-            len(accumulated) >= config.monitor_refit_pairs or frame - start_frame >= 3 * config.monitor_window
-        )):
+        elif recovering_since is not None and (
+            frame == det.frames - 1
+            or (
+                frame - start_frame >= config.monitor_window
+                and (
+                    len(accumulated) >= config.monitor_refit_pairs
+                    or frame - start_frame >= 3 * config.monitor_window
+                )
+            )
+        ):
             # verify the flag: the matrix before it, the shifted one and a refit compete on the frames since;
             # the refit uses every other frame and all are scored on the others, so none is judged in-sample
             candidates = {"before_flag": prior_H, "shifted": H_best}
             fit_pairs = [p for p in accumulated if (p[0] - start_frame) % 2 == 0]
-            try:
-                candidates["refit"] = fit_homography(det.lidar_xy[[p[2] for p in fit_pairs]], det.camera_uv[[p[1] for p in fit_pairs]],
-                                                     config.gate_px / 2).H
-            except DegenerateError:
-                pass
+            with contextlib.suppress(DegenerateError):
+                candidates["refit"] = fit_homography(
+                    det.lidar_xy[[p[2] for p in fit_pairs]],
+                    det.camera_uv[[p[1] for p in fit_pairs]],
+                    config.gate_px / 2,
+                ).H
             frames_since = list(range(start_frame + 1, frame + 1, 2))
-            scores = {name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px) for name, H in candidates.items()}
+            scores = {
+                name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px)
+                for name, H in candidates.items()
+            }
             winner = min(scores, key=lambda name: scores[name])
             recovering_since = None
             result.flags[-1]["verified_frame"] = frame
@@ -145,18 +178,35 @@ def iterative_refinement(
                 result.flags[-1]["dismissed"] = False
                 result.flags[-1]["recalibrated_frame"] = frame
                 if winner == "refit":  # final matrix from all the pairs since the flag
-                    try:
-                        candidates["refit"] = fit_homography(det.lidar_xy[[p[2] for p in accumulated]], det.camera_uv[[p[1] for p in accumulated]],
-                                                             config.gate_px / 2).H
-                    except DegenerateError:
-                        pass
+                    with contextlib.suppress(DegenerateError):
+                        candidates["refit"] = fit_homography(
+                            det.lidar_xy[[p[2] for p in accumulated]],
+                            det.camera_uv[[p[1] for p in accumulated]],
+                            config.gate_px / 2,
+                        ).H
                 H_best = candidates[winner]
                 adopted_frame = frame + 1
-        elif result.flags and not result.flags[-1].get("dismissed") and result.flags[-1]["reconverged_frame"] < 0 and recovering_since is None:
-            if frame - adopted_frame >= config.monitor_window // 2 and _window_median_norm(residual_log, frame, config.monitor_window // 2) <= config.monitor_min_shift_px:
-                result.flags[-1]["reconverged_frame"] = frame
-        result.monitor.append({"frame": frame, "matches": len(lidar_index), "shift_px": shift, "z": z_score,
-                               "flagged": flagged, "recovering": recovering_since is not None})
+        elif (
+            result.flags
+            and not result.flags[-1].get("dismissed")
+            and result.flags[-1]["reconverged_frame"] < 0
+            and recovering_since is None
+        ) and (
+            frame - adopted_frame >= config.monitor_window // 2
+            and _window_median_norm(residual_log, frame, config.monitor_window // 2)
+            <= config.monitor_min_shift_px
+        ):
+            result.flags[-1]["reconverged_frame"] = frame
+        result.monitor.append(
+            {
+                "frame": frame,
+                "matches": len(lidar_index),
+                "shift_px": shift,
+                "z": z_score,
+                "flagged": flagged,
+                "recovering": recovering_since is not None,
+            }
+        )
         if (frame + 1) % config.interval_frames == 0 and recovering_since is None:
             previous = H_best
             H_best = _recalibrate(det, H_best, accumulated, start_frame, frame, config, result)
@@ -174,7 +224,11 @@ def iterative_refinement(
 
 
 def _monitor(
-    log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, adopted_frame: int, window: int, cell_px: float,
+    log: list[tuple[int, np.ndarray, np.ndarray]],
+    frame: int,
+    adopted_frame: int,
+    window: int,
+    cell_px: float,
 ) -> tuple[float, float, np.ndarray]:
     """Shift (px) of the last window's residuals from the baseline residual field, its z, and the shift vector.
 
@@ -184,7 +238,9 @@ def _monitor(
     consecutive frames come from the same objects, so the standard error counts the distinct image cells
     (cell_px squares) the recent matches fall in, not the matches; fewer than 5 cells decide nothing.
     """
-    recent = [(points, residuals) for f, points, residuals in log if f > frame - window and f >= adopted_frame]
+    recent = [
+        (points, residuals) for f, points, residuals in log if f > frame - window and f >= adopted_frame
+    ]
     baseline = [(points, residuals) for f, points, residuals in log if adopted_frame <= f <= frame - window]
     if len(recent) < window or len(baseline) < window:
         return 0.0, 0.0, np.zeros(2)
@@ -204,7 +260,11 @@ def _monitor(
     effective = len(np.unique(np.floor(current_points / cell_px).astype(np.int64), axis=0))
     if effective < 5:
         return 0.0, 0.0, np.zeros(2)
-    return float(np.linalg.norm(offset)), float(np.linalg.norm(offset) / (spread / np.sqrt(effective))), offset
+    return (
+        float(np.linalg.norm(offset)),
+        float(np.linalg.norm(offset) / (spread / np.sqrt(effective))),
+        offset,
+    )
 
 
 def _window_median_norm(log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, window: int) -> float:
@@ -214,17 +274,33 @@ def _window_median_norm(log: list[tuple[int, np.ndarray, np.ndarray]], frame: in
 
 
 def _recalibrate(
-    det: DetectionSet, H_best: np.ndarray, accumulated: list[tuple[int, int, int]], start_frame: int, frame: int,
-    config: RefineConfig, result: RefineResult,
+    det: DetectionSet,
+    H_best: np.ndarray,
+    accumulated: list[tuple[int, int, int]],
+    start_frame: int,
+    frame: int,
+    config: RefineConfig,
+    result: RefineResult,
 ) -> np.ndarray:
     xy = det.lidar_xy[[p[2] for p in accumulated]] if accumulated else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in accumulated]] if accumulated else np.zeros((0, 2))
-    row: dict[str, float | int | bool] = {"interval_start": start_frame, "interval_end": frame, "pairs": len(accumulated)}
+    row: dict[str, float | int | bool] = {
+        "interval_start": start_frame,
+        "interval_end": frame,
+        "pairs": len(accumulated),
+    }
     try:
         H_new = fit_homography(xy, uv, config.gate_px / 2).H
     except DegenerateError:
-        row.update({"aed_new_px": float("nan"), "aed_best_px": aed(reprojection_errors(H_best, xy, uv)) if len(xy) else float("nan"),
-                    "score_new_px": float("nan"), "score_best_px": float("nan"), "updated": False})
+        row.update(
+            {
+                "aed_new_px": float("nan"),
+                "aed_best_px": aed(reprojection_errors(H_best, xy, uv)) if len(xy) else float("nan"),
+                "score_new_px": float("nan"),
+                "score_best_px": float("nan"),
+                "updated": False,
+            }
+        )
         result.evolution.append(row)
         return H_best
     frames = list(range(start_frame, frame + 1))
@@ -233,7 +309,15 @@ def _recalibrate(
     updated = score_new < score_best
     own_new = _own_pairs_aed(H_new, det, frames, config.gate_px)
     own_best = _own_pairs_aed(H_best, det, frames, config.gate_px)
-    row.update({"aed_new_px": own_new, "aed_best_px": own_best, "score_new_px": score_new, "score_best_px": score_best, "updated": bool(updated)})
+    row.update(
+        {
+            "aed_new_px": own_new,
+            "aed_best_px": own_best,
+            "score_new_px": score_new,
+            "score_best_px": score_best,
+            "updated": bool(updated),
+        }
+    )
     result.evolution.append(row)
     return H_new if updated else H_best
 

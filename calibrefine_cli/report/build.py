@@ -17,7 +17,9 @@ MARKER = ".calibrefine-report"
 def check_out_dir(out: Path, force: bool) -> None:
     """A folder that holds anything but an earlier report is only written into with --force."""
     if out.exists() and any(out.iterdir()) and not (out / MARKER).exists() and not force:
-        raise ArtifactError(f"{out}: exists and is not a calibrefine report folder; choose another --out or pass --force")
+        raise ArtifactError(
+            f"{out}: exists and is not a calibrefine report folder; choose another --out or pass --force"
+        )
 
 
 def figures_for(work: Path, metrics: dict[str, Any]) -> dict[str, bytes]:
@@ -32,18 +34,25 @@ def figures_for(work: Path, metrics: dict[str, Any]) -> dict[str, bytes]:
     matrices = stage_matrices(work)
     _, xy, uv = stage_pairs(work)
     figures["errors_common"] = plots.error_histograms(
-        {STAGE_NAMES[s]: reprojection_errors(M, xy, uv) for s, M in matrices.items()}, "error distribution on the common pairs (the iterative stage's matches)")
+        {STAGE_NAMES[s]: reprojection_errors(M, xy, uv) for s, M in matrices.items()},
+        "error distribution on the common pairs (the iterative stage's matches)",
+    )
     truth_pairs = _truth_pairs(work)
     if truth_pairs is not None:
         _, txy, tuv = truth_pairs
         figures["errors_truth"] = plots.error_histograms(
-            {STAGE_NAMES[s]: reprojection_errors(M, txy, tuv) for s, M in matrices.items()}, "error distribution on the true object-center pairs")
+            {STAGE_NAMES[s]: reprojection_errors(M, txy, tuv) for s, M in matrices.items()},
+            "error distribution on the true object-center pairs",
+        )
     evolution = plots.evolution(work)
     if evolution is not None:
         figures["evolution"] = evolution
     refine_params = metrics.get("configuration", {}).get("refine") or {}
-    monitor = plots.monitor_timeline(work, metrics.get("decalibration_flags") or [],
-                                     float(refine_params.get("monitor_min_shift_px", 7.5)) * metrics["image_width"] / 1920.0)
+    monitor = plots.monitor_timeline(
+        work,
+        metrics.get("decalibration_flags") or [],
+        float(refine_params.get("monitor_min_shift_px", 7.5)) * metrics["image_width"] / 1920.0,
+    )
     if monitor is not None:
         figures["monitor"] = monitor
     if metrics.get("timings"):
@@ -64,9 +73,16 @@ def _truth_pairs(work: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
     return (frames, xy, uv) if len(xy) else None
 
 
-def build_report(work: Path, out: Path, camera_info: Path | None = None, force: bool = False, figures: bool = True) -> dict[str, Any]:
+def build_report(
+    work: Path, out: Path, camera_info: Path | None = None, force: bool = False, figures: bool = True
+) -> dict[str, Any]:
     """Write the report folder; returns the metrics document (also written as metrics.json)."""
-    from calibrefine_cli.report.exports import extrinsic_for_work, frames_of, write_extrinsic, write_homography
+    from calibrefine_cli.report.exports import (
+        extrinsic_for_work,
+        frames_of,
+        write_extrinsic,
+        write_homography,
+    )
     from calibrefine_cli.report.render import render_html, render_markdown
 
     metrics = collect(work)
@@ -83,7 +99,10 @@ def build_report(work: Path, out: Path, camera_info: Path | None = None, force: 
         extrinsic, source = found
         camera_frame, lidar_frame = frames_of(work)
         exports["extrinsic"] = write_extrinsic(out, extrinsic, source, camera_frame, lidar_frame)
-        metrics["extrinsic"] = {k: exports["extrinsic"][k] for k in ("T_camera_lidar", "translation_xyz_m", "quaternion_xyzw", "parent_frame", "child_frame")}
+        metrics["extrinsic"] = {
+            k: exports["extrinsic"][k]
+            for k in ("T_camera_lidar", "translation_xyz_m", "quaternion_xyzw", "parent_frame", "child_frame")
+        }
         files += ["extrinsic.json", "extrinsic.yaml", "static_transform_publisher.sh", "urdf_joint.xml"]
     files += ["metrics.json", "summary.md", "report.html"]
     exports["files"] = files

@@ -16,21 +16,36 @@ STAGE_NAMES = {"coarse": "Coarse", "refine": "Iterative", "attention": "Attentio
 TIMED = ("extract", "detect", "match", "coarse", "refine", "attention")
 
 
+UPSTREAM = {"coarse": "match", "refine": "coarse", "attention": "refine"}
+
+
+def is_current(work: Path, stage: str) -> bool:
+    """The stage finished and was computed from the upstream stage's present result (not a stale leftover)."""
+    manifest = load_manifest(work / stage)
+    if manifest is None or not (work / stage / "calibration.json").exists():
+        return False
+    parent = load_manifest(work / UPSTREAM[stage])
+    return parent is not None and manifest.get("inputs", {}).get(UPSTREAM[stage]) == parent.get("run_id")
+
+
 def final_stage(work: Path) -> str:
-    """The last calibration stage with a finished manifest: attention, refine or coarse."""
+    """The last calibration stage that is current: attention, refine or coarse."""
     for stage in reversed(STAGES):
-        if load_manifest(work / stage) is not None and (work / stage / "calibration.json").exists():
+        if is_current(work, stage):
             return stage
-    raise InputError(f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first")
+    raise InputError(
+        f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first"
+    )
 
 
 def stage_matrices(work: Path) -> dict[str, np.ndarray]:
     """H of every finished calibration stage, keyed by stage directory name."""
     out = {}
     for stage in STAGES:
-        path = work / stage / "calibration.json"
-        if load_manifest(work / stage) is not None and path.exists():
-            out[stage] = np.array(read_json(path)["H_pixel_from_lidar_ground"], float)
+        if is_current(work, stage):
+            out[stage] = np.array(
+                read_json(work / stage / "calibration.json")["H_pixel_from_lidar_ground"], float
+            )
     return out
 
 
@@ -68,27 +83,45 @@ def collect(work: Path) -> dict[str, Any]:
     matrices = stage_matrices(work)
     frames, xy, uv = stage_pairs(work)
     extract = load_manifest(work / "extract") or {}
-    frame_count = int(extract.get("counts", {}).get("frames", 0)) or int(frames.max() + 1 if len(frames) else 0)
+    frame_count = int(extract.get("counts", {}).get("frames", 0)) or int(
+        frames.max() + 1 if len(frames) else 0
+    )
     table = []
     for stage, H in matrices.items():
         own = read_json(work / stage / "calibration.json")["metrics"]
         errors = reprojection_errors(H, xy, uv)
-        table.append({
-            "stage": STAGE_NAMES[stage], "directory": stage,
-            "aed_px": float(own["aed_px"]), "rmse_px": float(own["rmse_px"]), "pairs": int(own.get("pairs", 0)),
-            "common_aed_px": aed(errors), "common_rmse_px": rmse(errors), "common_pairs": len(errors),
-            "frames": frame_count,
-        })
+        table.append(
+            {
+                "stage": STAGE_NAMES[stage],
+                "directory": stage,
+                "aed_px": float(own["aed_px"]),
+                "rmse_px": float(own["rmse_px"]),
+                "pairs": int(own.get("pairs", 0)),
+                "common_aed_px": aed(errors),
+                "common_rmse_px": rmse(errors),
+                "common_pairs": len(errors),
+                "frames": frame_count,
+            }
+        )
     truth = document.get("truth")
     timings = {}
     for stage in TIMED:
         manifest = load_manifest(work / stage)
         if manifest is not None:
             seconds = float(manifest.get("seconds") or 0.0)
-            timings[stage] = {"seconds": seconds, "ms_per_frame": 1000 * seconds / frame_count if frame_count else float("nan")}
+            timings[stage] = {
+                "seconds": seconds,
+                "ms_per_frame": 1000 * seconds / frame_count if frame_count else float("nan"),
+            }
     matcher = _matcher_metrics(work)
-    configuration = {stage: (load_manifest(work / stage) or {}).get("params") for stage in TIMED if load_manifest(work / stage)}
-    refine_metrics = read_json(work / "refine" / "calibration.json")["metrics"] if "refine" in matrices else {}
+    configuration = {
+        stage: (load_manifest(work / stage) or {}).get("params")
+        for stage in TIMED
+        if load_manifest(work / stage)
+    }
+    refine_metrics = (
+        read_json(work / "refine" / "calibration.json")["metrics"] if "refine" in matrices else {}
+    )
     return {
         "work": str(work.resolve()),
         "bag": extract.get("bag_path"),
@@ -117,8 +150,11 @@ def _matcher_metrics(work: Path) -> dict[str, Any]:
     if manifest is None:
         return {}
     counts = manifest.get("counts", {})
-    out: dict[str, Any] = {"source": counts.get("source"), "matches": counts.get("matches"),
-                           "frames_with_matches": counts.get("frames_with_matches")}
+    out: dict[str, Any] = {
+        "source": counts.get("source"),
+        "matches": counts.get("matches"),
+        "frames_with_matches": counts.get("frames_with_matches"),
+    }
     training = counts.get("training")
     if training:
         out["validation_on_training_labels"] = training.get("validation")

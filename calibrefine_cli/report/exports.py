@@ -25,9 +25,15 @@ def write_homography(out: Path, document: dict[str, Any]) -> list[Path]:
     import yaml
 
     H = np.asarray(document["H_pixel_from_lidar_ground"], float)
-    payload = {"H_pixel_from_lidar_ground": H.tolist(), "direction": document["direction"],
-               "source_frame": document.get("source_frame"), "target_frame": document.get("target_frame"),
-               "image_width": document["image_width"], "image_height": document["image_height"], "stage": document["stage"]}
+    payload = {
+        "H_pixel_from_lidar_ground": H.tolist(),
+        "direction": document["direction"],
+        "source_frame": document.get("source_frame"),
+        "target_frame": document.get("target_frame"),
+        "image_width": document["image_width"],
+        "image_height": document["image_height"],
+        "stage": document["stage"],
+    }
     write_json(out / "homography.json", payload)
     with atomic_open(out / "homography.yaml", "w") as stream:
         stream.write(f"# {document['direction']}\n")
@@ -67,29 +73,38 @@ def frames_of(work: Path) -> tuple[str, str]:
     return camera, lidar
 
 
-def write_extrinsic(out: Path, extrinsic: Extrinsic, source: str, camera_frame: str, lidar_frame: str) -> dict[str, Any]:
+def write_extrinsic(
+    out: Path, extrinsic: Extrinsic, source: str, camera_frame: str, lidar_frame: str
+) -> dict[str, Any]:
     """extrinsic.json/.yaml, a static_transform_publisher line and a URDF joint; returns the JSON document."""
     import yaml
 
     x, y, z = (float(v) for v in extrinsic.translation)
     qx, qy, qz, qw = (float(v) for v in extrinsic.quaternion_xyzw)
     roll, pitch, yaw = (float(v) for v in extrinsic.rpy)
-    tf_line = (f"ros2 run tf2_ros static_transform_publisher --x {x:.6f} --y {y:.6f} --z {z:.6f} "
-               f"--qx {qx:.9f} --qy {qy:.9f} --qz {qz:.9f} --qw {qw:.9f} --frame-id {camera_frame} --child-frame-id {lidar_frame}")
-    urdf = (f'<joint name="{camera_frame}_to_{lidar_frame}" type="fixed">\n'
-            f'  <parent link="{camera_frame}"/>\n  <child link="{lidar_frame}"/>\n'
-            f'  <origin xyz="{x:.6f} {y:.6f} {z:.6f}" rpy="{roll:.9f} {pitch:.9f} {yaw:.9f}"/>\n</joint>\n')
+    tf_line = (
+        f"ros2 run tf2_ros static_transform_publisher --x {x:.6f} --y {y:.6f} --z {z:.6f} "
+        f"--qx {qx:.9f} --qy {qy:.9f} --qz {qz:.9f} --qw {qw:.9f} --frame-id {camera_frame} --child-frame-id {lidar_frame}"
+    )
+    urdf = (
+        f'<joint name="{camera_frame}_to_{lidar_frame}" type="fixed">\n'
+        f'  <parent link="{camera_frame}"/>\n  <child link="{lidar_frame}"/>\n'
+        f'  <origin xyz="{x:.6f} {y:.6f} {z:.6f}" rpy="{roll:.9f} {pitch:.9f} {yaw:.9f}"/>\n</joint>\n'
+    )
     document = {
         "T_camera_lidar": extrinsic.T_camera_lidar.tolist(),
         "translation_xyz_m": [x, y, z],
         "quaternion_xyzw": [qx, qy, qz, qw],
         "rpy_rad": [roll, pitch, yaw],
-        "parent_frame": camera_frame, "child_frame": lidar_frame,
+        "parent_frame": camera_frame,
+        "child_frame": lidar_frame,
         "conventions": CONVENTIONS,
         "intrinsics_from": source,
         "decomposition_residual": extrinsic.residual,
-        "method": ("plane-induced homography decomposition; plane: the LiDAR ground plane fitted by the detect stage, raised to "
-               "the median height of the matched object centers (the points H was fitted to)"),
+        "method": (
+            "plane-induced homography decomposition; plane: the LiDAR ground plane fitted by the detect stage, raised to "
+            "the median height of the matched object centers (the points H was fitted to)"
+        ),
         "static_transform_publisher": tf_line,
         "urdf_joint": urdf,
     }

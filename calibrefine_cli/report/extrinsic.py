@@ -65,7 +65,9 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     return q if q[3] >= 0 else -q
 
 
-def extrinsic_from_homography(H: np.ndarray, K: np.ndarray, plane: tuple[float, float, float], in_view_xy: np.ndarray) -> Extrinsic:
+def extrinsic_from_homography(
+    H: np.ndarray, K: np.ndarray, plane: tuple[float, float, float], in_view_xy: np.ndarray
+) -> Extrinsic:
     """T_camera_lidar from H (3, 3), K (3, 3) and the LiDAR-frame ground plane z = a x + b y + c (m).
 
     in_view_xy (N, 2) [m]: LiDAR ground points the camera sees (e.g. matched object centers); they fix
@@ -73,13 +75,19 @@ def extrinsic_from_homography(H: np.ndarray, K: np.ndarray, plane: tuple[float, 
     """
     K = np.asarray(K, float)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-9:
-        raise InputError("camera intrinsics K must be a finite, invertible 3x3 matrix (check the camera_info file)")
+        raise InputError(
+            "camera intrinsics K must be a finite, invertible 3x3 matrix (check the camera_info file)"
+        )
     a, b, c = plane
     if abs(c) < 1e-6:
-        raise InputError("the ground plane passes through the LiDAR origin (c = 0); the extrinsic is undetermined")
+        raise InputError(
+            "the ground plane passes through the LiDAR origin (c = 0); the extrinsic is undetermined"
+        )
     A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [a, b, c]])
     M = np.linalg.inv(K) @ np.asarray(H, float)
-    scale = 0.5 * (np.linalg.norm(A[:, 0]) / np.linalg.norm(M[:, 0]) + np.linalg.norm(A[:, 1]) / np.linalg.norm(M[:, 1]))
+    scale = 0.5 * (
+        np.linalg.norm(A[:, 0]) / np.linalg.norm(M[:, 0]) + np.linalg.norm(A[:, 1]) / np.linalg.norm(M[:, 1])
+    )
     depth = np.column_stack([in_view_xy, np.ones(len(in_view_xy))]) @ np.asarray(H, float)[2]
     if len(depth) == 0 or not np.isfinite(depth).all():
         raise InputError("no in-view LiDAR points to orient the extrinsic; run the refine stage first")
@@ -105,4 +113,6 @@ def camera_info_from_yaml(text: str) -> tuple[np.ndarray, np.ndarray, int, int]:
         D = np.array(document.get("distortion_coefficients", {}).get("data", []), float)
         return K, D, int(document.get("image_width", 0)), int(document.get("image_height", 0))
     except (yaml.YAMLError, KeyError, TypeError, ValueError) as error:
-        raise InputError(f"not a ROS camera_info YAML with camera_matrix.data (9 numbers): {error}") from error
+        raise InputError(
+            f"not a ROS camera_info YAML with camera_matrix.data (9 numbers): {error}"
+        ) from error

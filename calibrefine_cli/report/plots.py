@@ -64,16 +64,47 @@ def overlay(work: Path, frame: int, H: np.ndarray, max_range_m: float = 80.0) ->
     if len(points) > 60000:
         points = points[:: len(points) // 60000 + 1]
     projected = project_in_front(H, points[:, :2].astype(float))
-    inside = np.isfinite(projected[:, 0]) & (projected[:, 0] >= 0) & (projected[:, 0] < width) & (projected[:, 1] >= 0) & (projected[:, 1] < height)
+    inside = (
+        np.isfinite(projected[:, 0])
+        & (projected[:, 0] >= 0)
+        & (projected[:, 0] < width)
+        & (projected[:, 1] >= 0)
+        & (projected[:, 1] < height)
+    )
     det = load_detections(work)
     figure, axes = _figure(9.0, 9.0 * height / width + 0.4)
     axes.imshow(image)
     ranges = np.linalg.norm(points[inside, :3], axis=1)
-    scatter = axes.scatter(projected[inside, 0], projected[inside, 1], c=ranges, s=1.2, cmap="turbo", vmin=0, vmax=min(max_range_m, 60.0), linewidths=0)
+    scatter = axes.scatter(
+        projected[inside, 0],
+        projected[inside, 1],
+        c=ranges,
+        s=1.2,
+        cmap="turbo",
+        vmin=0,
+        vmax=min(max_range_m, 60.0),
+        linewidths=0,
+    )
     uv = det.camera_uv[det.camera_rows[frame]]
     centers = project_in_front(H, det.lidar_xy[det.lidar_rows[frame]])
-    axes.scatter(uv[:, 0], uv[:, 1], s=70, facecolors="none", edgecolors="#00ff66", linewidths=1.6, label="camera box centers")
-    axes.scatter(centers[:, 0], centers[:, 1], s=60, marker="x", c="#ff2d2d", linewidths=1.8, label="projected LiDAR centers")
+    axes.scatter(
+        uv[:, 0],
+        uv[:, 1],
+        s=70,
+        facecolors="none",
+        edgecolors="#00ff66",
+        linewidths=1.6,
+        label="camera box centers",
+    )
+    axes.scatter(
+        centers[:, 0],
+        centers[:, 1],
+        s=60,
+        marker="x",
+        c="#ff2d2d",
+        linewidths=1.8,
+        label="projected LiDAR centers",
+    )
     axes.set_xlim(0, width)
     axes.set_ylim(height, 0)
     axes.set_axis_off()
@@ -97,8 +128,22 @@ def trajectories(work: Path, H: np.ndarray) -> bytes:
     projected = project_in_front(H, det.lidar_xy) if len(det.lidar_xy) else np.zeros((0, 2))
     figure, axes = _figure(9.0, 9.0 * height / width + 0.4)
     axes.imshow(image, alpha=0.55)
-    axes.scatter(det.camera_uv[:, 0], det.camera_uv[:, 1], s=3, c="#00c853", label="camera centers, all frames", linewidths=0)
-    axes.scatter(projected[:, 0], projected[:, 1], s=3, c="#ff1744", label="projected LiDAR centers, all frames", linewidths=0)
+    axes.scatter(
+        det.camera_uv[:, 0],
+        det.camera_uv[:, 1],
+        s=3,
+        c="#00c853",
+        label="camera centers, all frames",
+        linewidths=0,
+    )
+    axes.scatter(
+        projected[:, 0],
+        projected[:, 1],
+        s=3,
+        c="#ff1744",
+        label="projected LiDAR centers, all frames",
+        linewidths=0,
+    )
     axes.set_xlim(0, width)
     axes.set_ylim(height, 0)
     axes.set_axis_off()
@@ -116,8 +161,14 @@ def error_histograms(errors: dict[str, np.ndarray], title: str) -> bytes:
         if not len(kept):
             continue
         ordered = np.sort(kept)
-        axes.step(ordered, np.arange(1, len(ordered) + 1) / len(ordered), where="post", linewidth=1.8, color=STAGE_COLORS.get(name),
-                  label=f"{name}: AED {kept.mean():.2f} px, median {np.median(kept):.2f} px")
+        axes.step(
+            ordered,
+            np.arange(1, len(ordered) + 1) / len(ordered),
+            where="post",
+            linewidth=1.8,
+            color=STAGE_COLORS.get(name),
+            label=f"{name}: AED {kept.mean():.2f} px, median {np.median(kept):.2f} px",
+        )
     axes.set_xlim(0, top)
     axes.set_ylim(0, 1.01)
     axes.set_xlabel("reprojection error, px")
@@ -141,9 +192,24 @@ def evolution(work: Path) -> bytes | None:
     for index, end in enumerate(ends):
         if bool(table["updated"][index]):
             axes.axvspan(int(table["interval_start"][index]), end, color="#2ca02c", alpha=0.12, linewidth=0)
-    axes.plot(ends, table["score_new_px"], "o-", color="#ff7f0e", markersize=10, markerfacecolor="none", markeredgewidth=2,
-              label="new H (fair score)")
-    axes.plot(ends, table["score_best_px"], "s-", color="#1f77b4", markersize=5, label="best H before the interval (fair score)")
+    axes.plot(
+        ends,
+        table["score_new_px"],
+        "o-",
+        color="#ff7f0e",
+        markersize=10,
+        markerfacecolor="none",
+        markeredgewidth=2,
+        label="new H (fair score)",
+    )
+    axes.plot(
+        ends,
+        table["score_best_px"],
+        "s-",
+        color="#1f77b4",
+        markersize=5,
+        label="best H before the interval (fair score)",
+    )
     axes.set_xlabel("frame (end of interval); shaded: the new matrix was kept")
     axes.set_ylabel("truncated mean error, px")
     top = float(np.nanmax(np.concatenate([table["score_new_px"], table["score_best_px"]])))
@@ -164,9 +230,16 @@ def monitor_timeline(work: Path, flags: list[dict[str, int]], threshold_px: floa
     axes.plot(table["frame"], table["shift_px"], color="#444", linewidth=1.2, label="window residual shift")
     axes.axhline(threshold_px, color="#999", linestyle=":", label=f"min shift {threshold_px:.1f} px")
     for flag in flags:
-        axes.axvline(flag["flagged_frame"], color="#d62728", linewidth=1.5, label=f"flagged at {flag['flagged_frame']}")
+        axes.axvline(
+            flag["flagged_frame"], color="#d62728", linewidth=1.5, label=f"flagged at {flag['flagged_frame']}"
+        )
         if flag.get("reconverged_frame", -1) >= 0:
-            axes.axvline(flag["reconverged_frame"], color="#2ca02c", linewidth=1.5, label=f"re-converged at {flag['reconverged_frame']}")
+            axes.axvline(
+                flag["reconverged_frame"],
+                color="#2ca02c",
+                linewidth=1.5,
+                label=f"re-converged at {flag['reconverged_frame']}",
+            )
     axes.set_xlabel("frame")
     axes.set_ylabel("shift, px")
     axes.set_title("decalibration monitor", fontsize=10)

@@ -44,7 +44,9 @@ def junit_xml(runs: list[dict[str, Any]], bounds: dict[str, float | None]) -> st
             value = float(metrics[name])
             case = ElementTree.SubElement(suite, "testcase", classname="calibrefine.calibration", name=name)
             bound = bounds.get(name)
-            ElementTree.SubElement(case, "system-out").text = f"{name} = {value:.6f} px (stage {metrics['stage']})"
+            ElementTree.SubElement(
+                case, "system-out"
+            ).text = f"{name} = {value:.6f} px (stage {metrics['stage']})"
             if bound is not None and not value <= bound:
                 failures += 1
                 failure = ElementTree.SubElement(case, "failure", message=f"{name} {value:.3f} > {bound:g}")
@@ -56,7 +58,9 @@ def junit_xml(runs: list[dict[str, Any]], bounds: dict[str, float | None]) -> st
 
 def _table(header: list[str], rows: list[list[Any]]) -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(_number(c))}</td>" for c in row) + "</tr>" for row in rows)
+    body = "".join(
+        "<tr>" + "".join(f"<td>{html.escape(_number(c))}</td>" for c in row) + "</tr>" for row in rows
+    )
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
@@ -67,8 +71,27 @@ def _markdown_table(header: list[str], rows: list[list[Any]]) -> str:
 
 
 def stage_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
-    header = ["stage", "AED px (own pairs)", "RMSE px (own pairs)", "pairs", "AED px (common pairs)", "RMSE px (common pairs)", "frames"]
-    rows = [[s["stage"], s["aed_px"], s["rmse_px"], s["pairs"], s["common_aed_px"], s["common_rmse_px"], s["frames"]] for s in metrics["stages"]]
+    header = [
+        "stage",
+        "AED px (own pairs)",
+        "RMSE px (own pairs)",
+        "pairs",
+        "AED px (common pairs)",
+        "RMSE px (common pairs)",
+        "frames",
+    ]
+    rows = [
+        [
+            s["stage"],
+            s["aed_px"],
+            s["rmse_px"],
+            s["pairs"],
+            s["common_aed_px"],
+            s["common_rmse_px"],
+            s["frames"],
+        ]
+        for s in metrics["stages"]
+    ]
     return header, rows
 
 
@@ -76,9 +99,14 @@ def truth_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | N
     truth = metrics.get("truth")
     if not truth:
         return None
-    names = {"coarse": "Coarse", "iterative": "Iterative", "attention": "Attention (global H*)",
-             "attention_framewise": "Attention (frame-wise H*)", "floor": "Floor: H fitted to the true pairs",
-             "ground_plane_H_gt": "True ground-plane H"}
+    names = {
+        "coarse": "Coarse",
+        "iterative": "Iterative",
+        "attention": "Attention (global H*)",
+        "attention_framewise": "Attention (frame-wise H*)",
+        "floor": "Floor: H fitted to the true pairs",
+        "ground_plane_H_gt": "True ground-plane H",
+    }
     rows = [[names.get(k, k), v["aed_px"], v["rmse_px"]] for k, v in truth.items() if isinstance(v, dict)]
     return ["H", "AED px on true pairs", "RMSE px on true pairs"], rows
 
@@ -89,8 +117,17 @@ def compare_rows(runs: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]
     for metrics in runs:
         truth = metrics.get("truth") or {}
         final_key = {"Attention": "attention", "Iterative": "iterative", "Coarse": "coarse"}[metrics["stage"]]
-        rows.append([metrics["work"], metrics["stage"], metrics["aed_px"], metrics["rmse_px"], metrics["frames"],
-                     (truth.get(final_key) or {}).get("aed_px"), (truth.get("floor") or {}).get("aed_px")])
+        rows.append(
+            [
+                metrics["work"],
+                metrics["stage"],
+                metrics["aed_px"],
+                metrics["rmse_px"],
+                metrics["frames"],
+                (truth.get(final_key) or {}).get("aed_px"),
+                (truth.get("floor") or {}).get("aed_px"),
+            ]
+        )
     return header, rows
 
 
@@ -119,50 +156,97 @@ def _image(png: bytes, alt: str) -> str:
 
 def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dict[str, Any]) -> str:
     """The self-contained report (every image embedded as a data URI)."""
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>calibrefine report</title><style>{STYLE}</style></head><body>"]
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>calibrefine report</title><style>{STYLE}</style></head><body>"
+    ]
     parts.append("<h1>LiDAR-camera calibration report</h1>")
-    parts.append(f"<p class='sub'>{html.escape(str(metrics.get('bag') or metrics['work']))} &middot; calibrefine {html.escape(metrics['tool_version'])}"
-                 f" &middot; {metrics['frames']} frames &middot; {metrics['image_width']}x{metrics['image_height']} px</p>")
+    parts.append(
+        f"<p class='sub'>{html.escape(str(metrics.get('bag') or metrics['work']))} &middot; calibrefine {html.escape(metrics['tool_version'])}"
+        f" &middot; {metrics['frames']} frames &middot; {metrics['image_width']}x{metrics['image_height']} px</p>"
+    )
     truth = metrics.get("truth") or {}
-    cards = [("final stage", metrics["stage"]), ("AED", f"{metrics['aed_px']:.2f} px"), ("RMSE", f"{metrics['rmse_px']:.2f} px")]
+    cards = [
+        ("final stage", metrics["stage"]),
+        ("AED", f"{metrics['aed_px']:.2f} px"),
+        ("RMSE", f"{metrics['rmse_px']:.2f} px"),
+    ]
     final_key = {"Attention": "attention", "Iterative": "iterative", "Coarse": "coarse"}[metrics["stage"]]
     if truth.get(final_key):
         cards.append(("truth-pair AED", f"{truth[final_key]['aed_px']:.2f} px"))
-    parts.append("<div class='cards'>" + "".join(f"<div class='card'>{html.escape(k)}<b>{html.escape(v)}</b></div>" for k, v in cards) + "</div>")
-    parts.append("<h2>Stages</h2><p class='note'>AED and RMSE as the paper defines them (mean and root-mean-square Euclidean"
-                 " distance, pixels). <i>Own pairs</i>: the pairs each stage fitted; <i>common pairs</i>: every stage's H on the"
-                 " iterative stage's accumulated matches, so the rows compare.</p>")
+    parts.append(
+        "<div class='cards'>"
+        + "".join(f"<div class='card'>{html.escape(k)}<b>{html.escape(v)}</b></div>" for k, v in cards)
+        + "</div>"
+    )
+    parts.append(
+        "<h2>Stages</h2><p class='note'>AED and RMSE as the paper defines them (mean and root-mean-square Euclidean"
+        " distance, pixels). <i>Own pairs</i>: the pairs each stage fitted; <i>common pairs</i>: every stage's H on the"
+        " iterative stage's accumulated matches, so the rows compare.</p>"
+    )
     parts.append(_table(*stage_rows(metrics)))
     rows = truth_rows(metrics)
     if rows:
-        parts.append("<h2>Against ground truth</h2><p class='note'>" + html.escape(str(truth.get("definition", ""))) +
-                     f" ({truth.get('pairs')} pairs).</p>" + _table(*rows))
-    parts.append("<h2>Overlays</h2><p class='note'>LiDAR points projected with the final H, colored by range; green circles:"
-                 " camera box centers; red crosses: LiDAR object centers projected with H.</p>")
+        parts.append(
+            "<h2>Against ground truth</h2><p class='note'>"
+            + html.escape(str(truth.get("definition", "")))
+            + f" ({truth.get('pairs')} pairs).</p>"
+            + _table(*rows)
+        )
+    parts.append(
+        "<h2>Overlays</h2><p class='note'>LiDAR points projected with the final H, colored by range; green circles:"
+        " camera box centers; red crosses: LiDAR object centers projected with H.</p>"
+    )
     parts += [_image(png, name) for name, png in figures.items() if name.startswith("overlay")]
     if "trajectories" in figures:
         parts.append("<h2>Trajectory image</h2>" + _image(figures["trajectories"], "trajectories"))
     parts.append("<h2>Error distributions</h2>")
     parts += [_image(figures[name], name) for name in ("errors_common", "errors_truth") if name in figures]
+    parts.append("<h2>Iterative refinement evolution</h2>")
     if "evolution" in figures:
-        parts.append("<h2>Iterative refinement evolution</h2>" + _image(figures["evolution"], "evolution"))
+        parts.append(_image(figures["evolution"], "evolution"))
+    else:
+        interval = ((metrics.get("configuration") or {}).get("refine") or {}).get("interval_frames")
+        parts.append(
+            f"<p>No recalibration interval completed: the bag has {metrics['frames']} frames and the interval is"
+            f" {interval} frames (--interval).</p>"
+        )
     flags = metrics.get("decalibration_flags") or []
     parts.append("<h2>Decalibration monitor</h2>")
     if flags:
-        parts.append(_table(["flagged at frame", "re-calibrated at frame", "re-converged at frame"],
-                            [[f["flagged_frame"], f.get("recalibrated_frame", "-"), f["reconverged_frame"] if f["reconverged_frame"] >= 0 else "not yet"] for f in flags]))
+        parts.append(
+            _table(
+                ["flagged at frame", "re-calibrated at frame", "re-converged at frame"],
+                [
+                    [
+                        f["flagged_frame"],
+                        f.get("recalibrated_frame", "-"),
+                        f["reconverged_frame"] if f["reconverged_frame"] >= 0 else "not yet",
+                    ]
+                    for f in flags
+                ],
+            )
+        )
         if "monitor" in figures:
             parts.append(_image(figures["monitor"], "monitor"))
     else:
         parts.append("<p>No decalibration was flagged.</p>")
     dismissed = metrics.get("dismissed_flags") or []
     if dismissed:
-        parts.append("<p class='note'>Dismissed as false alarms (the matrix before the flag still explained the later frames best): "
-                     + ", ".join(f"frame {f['flagged_frame']} (verified at {f.get('verified_frame')})" for f in dismissed) + ".</p>")
+        parts.append(
+            "<p class='note'>Dismissed as false alarms (the matrix before the flag still explained the later frames best): "
+            + ", ".join(
+                f"frame {f['flagged_frame']} (verified at {f.get('verified_frame')})" for f in dismissed
+            )
+            + ".</p>"
+        )
     matcher = metrics.get("matcher") or {}
     if matcher:
         parts.append("<h2>Matcher (Common Feature Discriminator)</h2>")
-        rows_m = [["source", matcher.get("source")], ["matches", matcher.get("matches")], ["frames with matches", matcher.get("frames_with_matches")]]
+        rows_m = [
+            ["source", matcher.get("source")],
+            ["matches", matcher.get("matches")],
+            ["frames with matches", matcher.get("frames_with_matches")],
+        ]
         for key, value in (matcher.get("validation_on_training_labels") or {}).items():
             rows_m.append([f"validation {key} (on its training labels)", value])
         for key, value in (matcher.get("against_truth") or {}).items():
@@ -170,35 +254,73 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
         parts.append(_table(["metric", "value"], rows_m))
     if metrics.get("timings"):
         parts.append("<h2>Timing profile</h2>")
-        parts.append(_table(["stage", "seconds", "ms per frame"], [[k, v["seconds"], v["ms_per_frame"]] for k, v in metrics["timings"].items()]))
+        parts.append(
+            _table(
+                ["stage", "seconds", "ms per frame"],
+                [[k, v["seconds"], v["ms_per_frame"]] for k, v in metrics["timings"].items()],
+            )
+        )
         if "timing" in figures:
             parts.append(_image(figures["timing"], "timing"))
     parts.append("<h2>Exports</h2>")
-    parts.append("<p>H maps LiDAR ground-plane points (x, y, 1) in metres to pixels (u, v, 1):</p><pre>" +
-                 html.escape(_matrix(metrics["H_pixel_from_lidar_ground"])) + "</pre>")
+    parts.append(
+        "<p>H maps LiDAR ground-plane points (x, y, 1) in metres to pixels (u, v, 1):</p><pre>"
+        + html.escape(_matrix(metrics["H_pixel_from_lidar_ground"]))
+        + "</pre>"
+    )
     extrinsic = exports.get("extrinsic")
     if extrinsic:
-        parts.append(f"<p>6-DoF extrinsic from H and K ({html.escape(extrinsic['intrinsics_from'])}). {html.escape(extrinsic['conventions'])}</p>")
-        parts.append("<pre>T_camera_lidar =\n" + html.escape(_matrix(extrinsic["T_camera_lidar"])) +
-                     f"\ntranslation xyz [m] = {_vector(extrinsic['translation_xyz_m'])}\nquaternion xyzw = {_vector(extrinsic['quaternion_xyzw'])}</pre>")
-        parts.append("<pre>" + html.escape(extrinsic["static_transform_publisher"]) + "</pre><pre>" + html.escape(extrinsic["urdf_joint"]) + "</pre>")
+        parts.append(
+            f"<p>6-DoF extrinsic from H and K ({html.escape(extrinsic['intrinsics_from'])}). {html.escape(extrinsic['conventions'])}</p>"
+        )
+        parts.append(
+            "<pre>T_camera_lidar =\n"
+            + html.escape(_matrix(extrinsic["T_camera_lidar"]))
+            + f"\ntranslation xyz [m] = {_vector(extrinsic['translation_xyz_m'])}\nquaternion xyzw = {_vector(extrinsic['quaternion_xyzw'])}</pre>"
+        )
+        parts.append(
+            "<pre>"
+            + html.escape(extrinsic["static_transform_publisher"])
+            + "</pre><pre>"
+            + html.escape(extrinsic["urdf_joint"])
+            + "</pre>"
+        )
     else:
-        parts.append("<p>No intrinsics (no CameraInfo topic in the bag, no --camera-info file): the 6-DoF extrinsic is not exported.</p>")
+        parts.append(
+            "<p>No intrinsics (no CameraInfo topic in the bag, no --camera-info file): the 6-DoF extrinsic is not exported.</p>"
+        )
     parts.append("<p>Files: " + ", ".join(html.escape(f) for f in exports.get("files", [])) + "</p>")
-    parts.append("<h2>Configuration</h2><pre>" + html.escape(json.dumps(metrics.get("configuration"), indent=1)) + "</pre>")
+    parts.append(
+        "<h2>Configuration</h2><pre>"
+        + html.escape(json.dumps(metrics.get("configuration"), indent=1))
+        + "</pre>"
+    )
     parts.append("</body></html>")
     return "\n".join(parts)
 
 
 def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
-    lines = [f"# Calibration report: {metrics.get('bag') or metrics['work']}", "",
-             f"Final stage **{metrics['stage']}**: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px "
-             f"({metrics['frames']} frames, calibrefine {metrics['tool_version']}).", "", _markdown_table(*stage_rows(metrics)), ""]
+    lines = [
+        f"# Calibration report: {metrics.get('bag') or metrics['work']}",
+        "",
+        f"Final stage **{metrics['stage']}**: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px "
+        f"({metrics['frames']} frames, calibrefine {metrics['tool_version']}).",
+        "",
+        _markdown_table(*stage_rows(metrics)),
+        "",
+    ]
     rows = truth_rows(metrics)
     if rows:
-        lines += ["Against ground truth (" + str((metrics.get("truth") or {}).get("definition", "")) + "):", "", _markdown_table(*rows), ""]
+        lines += [
+            "Against ground truth (" + str((metrics.get("truth") or {}).get("definition", "")) + "):",
+            "",
+            _markdown_table(*rows),
+            "",
+        ]
     for flag in metrics.get("decalibration_flags") or []:
-        lines.append(f"- decalibration flagged at frame {flag['flagged_frame']}, re-converged at {flag['reconverged_frame']}")
+        lines.append(
+            f"- decalibration flagged at frame {flag['flagged_frame']}, re-converged at {flag['reconverged_frame']}"
+        )
     extrinsic = exports.get("extrinsic")
     if extrinsic:
         lines += ["", "```", extrinsic["static_transform_publisher"], "```"]

@@ -23,7 +23,9 @@ class RenderedFrame:
 class Renderer:
     """Pinhole rasterizer: warped ground texture, painter-ordered shaded boxes, id buffer."""
 
-    def __init__(self, model: CameraModel, texture: np.ndarray, texture_to_world: np.ndarray, seed: int) -> None:
+    def __init__(
+        self, model: CameraModel, texture: np.ndarray, texture_to_world: np.ndarray, seed: int
+    ) -> None:
         import cv2
 
         self.model = model
@@ -35,7 +37,9 @@ class Renderer:
         self.distortion_maps: tuple[np.ndarray, np.ndarray] | None = None
         if model.distortion_k1 != 0.0 or model.distortion_k2 != 0.0:
             # for every distorted output pixel, the undistorted (pinhole) pixel it shows
-            grid = np.stack(np.meshgrid(np.arange(model.width), np.arange(model.height)), axis=-1).reshape(-1, 1, 2)
+            grid = np.stack(np.meshgrid(np.arange(model.width), np.arange(model.height)), axis=-1).reshape(
+                -1, 1, 2
+            )
             undistorted = cv2.undistortPoints(grid.astype(np.float64), self.K, model.distortion(), P=self.K)
             maps = undistorted.reshape(model.height, model.width, 2).astype(np.float32)
             self.distortion_maps = (maps[..., 0], maps[..., 1])
@@ -46,7 +50,9 @@ class Renderer:
         normalized = camera[:, :2] / camera[:, 2:3]
         if self.distortion_maps is not None:
             radius2 = np.sum(normalized**2, axis=1, keepdims=True)
-            normalized = normalized * (1 + self.model.distortion_k1 * radius2 + self.model.distortion_k2 * radius2**2)
+            normalized = normalized * (
+                1 + self.model.distortion_k1 * radius2 + self.model.distortion_k2 * radius2**2
+            )
         return normalized @ self.K[:2, :2].T + self.K[:2, 2]
 
     def render(
@@ -64,8 +70,12 @@ class Renderer:
         width, height = self.model.width, self.model.height
         ground_h = self.K @ np.column_stack([rotation_cw[:, 0], rotation_cw[:, 1], translation_cw])
         image = cv2.warpPerspective(
-            self.texture, ground_h @ self.texture_to_world, (width, height), flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT, borderValue=(95, 105, 100),
+            self.texture,
+            ground_h @ self.texture_to_world,
+            (width, height),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(95, 105, 100),
         )
         # pixels whose ray points above the horizon show sky
         rotation_wc = rotation_cw.T
@@ -77,7 +87,9 @@ class Renderer:
         ids = np.full((height, width), -1, np.int32)
         camera_position = -rotation_wc @ translation_cw
         drawn: list[tuple[int, Box]] = [(-1, box) for box in static[4:]] + agents
-        drawn.sort(key=lambda item: -float(np.hypot(item[1].x - camera_position[0], item[1].y - camera_position[1])))
+        drawn.sort(
+            key=lambda item: -float(np.hypot(item[1].x - camera_position[0], item[1].y - camera_position[1]))
+        )
         ordered = [(-1, box) for box in static[:4]] + drawn
         silhouettes: dict[int, list[np.ndarray]] = {}
         for identifier, box in ordered:
@@ -92,7 +104,9 @@ class Renderer:
         image = np.clip(noisy, 0, 255).astype(np.uint8)
         if self.distortion_maps is not None:
             image = cv2.remap(image, *self.distortion_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            ids = cv2.remap(ids.astype(np.float32), *self.distortion_maps, cv2.INTER_NEAREST, borderValue=-1).astype(np.int32)
+            ids = cv2.remap(
+                ids.astype(np.float32), *self.distortion_maps, cv2.INTER_NEAREST, borderValue=-1
+            ).astype(np.int32)
         boxes, visible_boxes, visibility = {}, {}, {}
         for identifier, box in agents:
             amodal = self._amodal_box(box, rotation_cw, translation_cw)
@@ -115,8 +129,10 @@ class Renderer:
             if visible > 0:
                 rows_visible, cols_visible = np.nonzero(mask)
                 visible_boxes[identifier] = (
-                    float(cols_visible.min() + offset[0]), float(rows_visible.min() + offset[1]),
-                    float(cols_visible.max() + offset[0] + 1), float(rows_visible.max() + offset[1] + 1),
+                    float(cols_visible.min() + offset[0]),
+                    float(rows_visible.min() + offset[1]),
+                    float(cols_visible.max() + offset[0] + 1),
+                    float(rows_visible.max() + offset[1] + 1),
                 )
         return RenderedFrame(image, boxes, visible_boxes, visibility)
 
@@ -163,7 +179,9 @@ class Renderer:
             return None
         return float(u0), float(v0), float(u1), float(v1)
 
-    def _distorted_silhouette_area(self, box: Box, rotation_cw: np.ndarray, translation_cw: np.ndarray) -> int:
+    def _distorted_silhouette_area(
+        self, box: Box, rotation_cw: np.ndarray, translation_cw: np.ndarray
+    ) -> int:
         import cv2
 
         dense = _densify(box_corners(box), 24)
@@ -173,7 +191,7 @@ class Renderer:
             return 0
         pixels = self.project(rotation_cw, translation_cw, dense).astype(np.float32)
         hull = cv2.convexHull(pixels)
-        return int(round(cv2.contourArea(hull)))
+        return round(cv2.contourArea(hull))
 
 
 def _densify(corners: np.ndarray, steps: int = 8) -> np.ndarray:

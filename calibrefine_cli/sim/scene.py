@@ -24,7 +24,13 @@ CLASS_SIZE = {
     "pedestrian": (0.55, 0.55, 1.75),
     "cyclist": (1.8, 0.65, 1.7),
 }
-CLASS_SPEED = {"car": (9.0, 12.0), "truck": (7.0, 9.0), "bus": (6.5, 8.5), "pedestrian": (1.1, 1.6), "cyclist": (4.0, 6.0)}
+CLASS_SPEED = {
+    "car": (9.0, 12.0),
+    "truck": (7.0, 9.0),
+    "bus": (6.5, 8.5),
+    "pedestrian": (1.1, 1.6),
+    "cyclist": (4.0, 6.0),
+}
 CLASS_MIX = {"car": 0.5, "truck": 0.1, "bus": 0.07, "pedestrian": 0.2, "cyclist": 0.13}
 
 
@@ -81,8 +87,25 @@ def static_boxes() -> list[Box]:
     middle = ROAD_HALF_WIDTH + half
     for sx in (-1, 1):
         for sy in (-1, 1):
-            boxes.append(Box(sx * middle, sy * middle, 0.0, 2 * half, 2 * half, SIDEWALK_HEIGHT, 0.0, 0.3, (150, 155, 160)))
-    walls = [(24.0, 17.0, 18.0, 0.4, 6.0), (-26.0, 19.0, 22.0, 0.4, 8.0), (19.0, -25.0, 0.4, 16.0, 5.0), (30.0, 30.0, 12.0, 0.4, 7.0)]
+            boxes.append(
+                Box(
+                    sx * middle,
+                    sy * middle,
+                    0.0,
+                    2 * half,
+                    2 * half,
+                    SIDEWALK_HEIGHT,
+                    0.0,
+                    0.3,
+                    (150, 155, 160),
+                )
+            )
+    walls = [
+        (24.0, 17.0, 18.0, 0.4, 6.0),
+        (-26.0, 19.0, 22.0, 0.4, 8.0),
+        (19.0, -25.0, 0.4, 16.0, 5.0),
+        (30.0, 30.0, 12.0, 0.4, 7.0),
+    ]
     for x, y, length, width, height in walls:
         boxes.append(Box(x, y, SIDEWALK_HEIGHT, length, width, height, 0.0, 0.45, (120, 130, 150)))
     for x, y in [(9.0, 9.0), (9.0, -9.0), (-9.0, 9.0), (16.0, 8.5), (8.5, 20.0), (-16.0, 8.5), (8.5, -16.0)]:
@@ -124,7 +147,13 @@ def _rotate(points: np.ndarray, quarter_turns: int) -> np.ndarray:
 def make_agents(rng: np.random.Generator, duration_s: float, mean_objects: int) -> list[Agent]:
     """Agents whose schedule keeps about `mean_objects` in the scene over [0, duration_s]."""
     base = _eastbound_routes()
-    lane_of = {"straight_inner": "inner", "left": "inner", "straight_outer": "outer", "right": "outer", "bike": "bike"}
+    lane_of = {
+        "straight_inner": "inner",
+        "left": "inner",
+        "straight_outer": "outer",
+        "right": "outer",
+        "bike": "bike",
+    }
     lane_speed: dict[tuple[int, str], float] = {}
     lane_free_at: dict[tuple[int, str], float] = {}
     agents: list[Agent] = []
@@ -148,7 +177,11 @@ def make_agents(rng: np.random.Generator, duration_s: float, mean_objects: int) 
             if kind == "cyclist":
                 name = "bike"
             else:
-                name = str(rng.choice(["straight_inner", "straight_outer", "right", "left"], p=[0.35, 0.35, 0.15, 0.15]))
+                name = str(
+                    rng.choice(
+                        ["straight_inner", "straight_outer", "right", "left"], p=[0.35, 0.35, 0.15, 0.15]
+                    )
+                )
             lane = (arm, lane_of[name])
             route = _rotate(base[name], arm)
             if lane not in lane_speed:
@@ -163,7 +196,17 @@ def make_agents(rng: np.random.Generator, duration_s: float, mean_objects: int) 
         color = tuple(int(c) for c in rng.integers(30, 230, 3))
         reflectivity = float(rng.uniform(0.2, 0.8))
         agents.append(
-            Agent(identifier, kind, route, cumulative, start, speed, (size[0], size[1], size[2]), reflectivity, (color[0], color[1], color[2]))
+            Agent(
+                identifier,
+                kind,
+                route,
+                cumulative,
+                start,
+                speed,
+                (size[0], size[1], size[2]),
+                reflectivity,
+                (color[0], color[1], color[2]),
+            )
         )
         identifier += 1
     return agents
@@ -191,10 +234,10 @@ def ground_texture(resolution_m: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """
     import cv2
 
-    size = int(round(2 * SCENE_HALF_EXTENT / resolution_m))
+    size = round(2 * SCENE_HALF_EXTENT / resolution_m)
     rng = np.random.default_rng(1234)
     grain = rng.normal(0, 9, (size, size)).astype(np.float32)
-    grain = cv2.GaussianBlur(grain, (0, 0), 1.2)
+    grain = np.asarray(cv2.GaussianBlur(grain, (0, 0), 1.2), np.float32)
     texture = np.full((size, size, 3), 78, np.float32)
     texture += grain[..., None]
     coords = (np.arange(size) + 0.5) * resolution_m - SCENE_HALF_EXTENT
@@ -211,17 +254,21 @@ def ground_texture(resolution_m: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     # centre lines (double yellow approximated in grey), lane dashes, crosswalk stripes, stop bars
     paint(on_ew & outside & (np.abs(np.abs(y) - 0.15) < 0.08) & np.ones_like(x, bool), 190)
     paint(on_ns & (np.abs(y) > 9.0) & (np.abs(np.abs(x) - 0.15) < 0.08), 190)
-    dash = (np.floor(np.abs(x) / 3.0) % 2 == 0)
+    dash = np.floor(np.abs(x) / 3.0) % 2 == 0
     paint(on_ew & outside & dash & (np.abs(np.abs(y) - 3.5) < 0.07), 210)
-    dash_ns = (np.floor(np.abs(y) / 3.0) % 2 == 0)
+    dash_ns = np.floor(np.abs(y) / 3.0) % 2 == 0
     paint(on_ns & (np.abs(y) > 9.0) & dash_ns & (np.abs(np.abs(x) - 3.5) < 0.07), 210)
-    stripe_x = (np.floor((x + 100.0) / 0.6) % 2 == 0)
-    stripe_y = (np.floor((y + 100.0) / 0.6) % 2 == 0)
+    stripe_x = np.floor((x + 100.0) / 0.6) % 2 == 0
+    stripe_y = np.floor((y + 100.0) / 0.6) % 2 == 0
     paint(on_ew & (np.abs(np.abs(x) - 9.5) < 1.5) & stripe_y & np.ones_like(x, bool), 220)
     paint(on_ns & (np.abs(np.abs(y) - 9.5) < 1.5) & stripe_x & np.ones_like(y, bool), 220)
     texture = np.clip(texture, 0, 255).astype(np.uint8)
     to_world = np.array(
-        [[resolution_m, 0.0, -SCENE_HALF_EXTENT + 0.5 * resolution_m], [0.0, -resolution_m, SCENE_HALF_EXTENT - 0.5 * resolution_m], [0.0, 0.0, 1.0]]
+        [
+            [resolution_m, 0.0, -SCENE_HALF_EXTENT + 0.5 * resolution_m],
+            [0.0, -resolution_m, SCENE_HALF_EXTENT - 0.5 * resolution_m],
+            [0.0, 0.0, 1.0],
+        ]
     )
     return texture, to_world
 

@@ -11,7 +11,14 @@ from calibrefine_cli.sim.scene import Box
 
 def rotation_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
     """(3, 3) rotation R = Rz(yaw) @ Ry(pitch) @ Rx(roll), radians."""
-    cz, sz, cy, sy, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    cz, sz, cy, sy, cx, sx = (
+        np.cos(yaw),
+        np.sin(yaw),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(roll),
+        np.sin(roll),
+    )
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -89,13 +96,21 @@ def cast_rays(
     for index, box in enumerate(boxes):
         c, s = np.cos(box.yaw), np.sin(box.yaw)
         center = np.array([box.x, box.y, box.z0 + box.height / 2])
-        distance_to_box = np.linalg.norm(center - origin) - 0.5 * np.sqrt(box.length**2 + box.width**2 + box.height**2)
+        distance_to_box = np.linalg.norm(center - origin) - 0.5 * np.sqrt(
+            box.length**2 + box.width**2 + box.height**2
+        )
         if distance_to_box > max_range:
             continue
         relative = origin - center
-        local_origin = np.array([c * relative[0] + s * relative[1], -s * relative[0] + c * relative[1], relative[2]])
+        local_origin = np.array(
+            [c * relative[0] + s * relative[1], -s * relative[0] + c * relative[1], relative[2]]
+        )
         local_dirs = np.column_stack(
-            [c * directions[:, 0] + s * directions[:, 1], -s * directions[:, 0] + c * directions[:, 1], directions[:, 2]]
+            [
+                c * directions[:, 0] + s * directions[:, 1],
+                -s * directions[:, 0] + c * directions[:, 1],
+                directions[:, 2],
+            ]
         )
         half = np.array([box.length / 2, box.width / 2, box.height / 2])
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -101,7 +101,9 @@ def ground_homography(K: np.ndarray, T_camera_lidar: np.ndarray, plane: np.ndarr
 
 def _poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     lidar_rotation = rotation_zyx(
-        np.radians(config.lidar_yaw_deg), np.radians(config.lidar_pitch_deg), np.radians(config.lidar_roll_deg)
+        np.radians(config.lidar_yaw_deg),
+        np.radians(config.lidar_pitch_deg),
+        np.radians(config.lidar_roll_deg),
     )
     T_world_lidar = transform(lidar_rotation, np.array([-12.0, -12.0, config.lidar_height]))
     yaw, pitch = np.radians(config.camera_yaw_deg), np.radians(config.camera_pitch_deg)
@@ -160,7 +162,9 @@ class _BagSink:
 
     def _header(self, stamp_ns: int, frame_id: str) -> Any:
         types = self.typestore.types
-        stamp = types["builtin_interfaces/msg/Time"](sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+        stamp = types["builtin_interfaces/msg/Time"](
+            sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000)
+        )
         self.sequence += 1
         if self.ros1:
             return types["std_msgs/msg/Header"](seq=self.sequence, stamp=stamp, frame_id=frame_id)
@@ -179,10 +183,15 @@ class _BagSink:
         point_field = types["sensor_msgs/msg/PointField"]
         count = len(columns["x"])
         message = types["sensor_msgs/msg/PointCloud2"](
-            header=self._header(stamp_ns, "lidar"), height=1, width=count,
+            header=self._header(stamp_ns, "lidar"),
+            height=1,
+            width=count,
             fields=[point_field(name=n, offset=o, datatype=d, count=1) for n, o, d in fields],
-            is_bigendian=False, point_step=step, row_step=step * count,
-            data=np.frombuffer(payload, np.uint8), is_dense=True,
+            is_bigendian=False,
+            point_step=step,
+            row_step=step * count,
+            data=np.frombuffer(payload, np.uint8),
+            is_dense=True,
         )
         self._write("cloud", log_ns, message, "sensor_msgs/msg/PointCloud2")
 
@@ -197,27 +206,49 @@ class _BagSink:
             ok, encoded = cv2.imencode(extension, image, params)
             if not ok:
                 raise InputError(f"cannot encode a {self.image_format} image")
-            message = types["sensor_msgs/msg/CompressedImage"](header=header, format=self.image_format, data=encoded.reshape(-1))
+            message = types["sensor_msgs/msg/CompressedImage"](
+                header=header, format=self.image_format, data=encoded.reshape(-1)
+            )
             self._write("image", log_ns, message, self.image_type)
             return
         pixels = image if self.image_format == "bgr8" else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
         height, width = pixels.shape[:2]
         message = types["sensor_msgs/msg/Image"](
-            header=header, height=height, width=width, encoding=self.image_format, is_bigendian=0,
-            step=width * 3, data=np.ascontiguousarray(pixels).reshape(-1),
+            header=header,
+            height=height,
+            width=width,
+            encoding=self.image_format,
+            is_bigendian=0,
+            step=width * 3,
+            data=np.ascontiguousarray(pixels).reshape(-1),
         )
         self._write("image", log_ns, message, self.image_type)
 
-    def camera_info(self, log_ns: int, stamp_ns: int, K: np.ndarray, D: np.ndarray, width: int, height: int) -> None:
+    def camera_info(
+        self, log_ns: int, stamp_ns: int, K: np.ndarray, D: np.ndarray, width: int, height: int
+    ) -> None:
         types = self.typestore.types
         projection = np.hstack([K, np.zeros((3, 1))])
-        fields = {"d": D.astype(np.float64), "k": K.reshape(-1), "r": np.eye(3).reshape(-1), "p": projection.reshape(-1)}
+        fields = {
+            "d": D.astype(np.float64),
+            "k": K.reshape(-1),
+            "r": np.eye(3).reshape(-1),
+            "p": projection.reshape(-1),
+        }
         if self.ros1:
             fields = {"D": fields["d"], "K": fields["k"], "R": fields["r"], "P": fields["p"]}
-        roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+        roi = types["sensor_msgs/msg/RegionOfInterest"](
+            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+        )
         message = types["sensor_msgs/msg/CameraInfo"](
-            header=self._header(stamp_ns, "camera"), height=height, width=width, distortion_model="plumb_bob",
-            binning_x=0, binning_y=0, roi=roi, **fields,
+            header=self._header(stamp_ns, "camera"),
+            height=height,
+            width=width,
+            distortion_model="plumb_bob",
+            binning_x=0,
+            binning_y=0,
+            roi=roi,
+            **fields,
         )
         self._write("info", log_ns, message, "sensor_msgs/msg/CameraInfo")
 
@@ -225,7 +256,9 @@ class _BagSink:
         self.writer.close()
 
 
-def simulate(config: SimConfig, out: Path, progress: Progress | None = None, force: bool = False) -> dict[str, Any]:
+def simulate(
+    config: SimConfig, out: Path, progress: Progress | None = None, force: bool = False
+) -> dict[str, Any]:
     """Simulate `config.frames` sweeps and the camera frames between them into a bag at `out`."""
     import shutil
 
@@ -245,12 +278,19 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
     out.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(config.seed)
     lidar = LidarModel(
-        channels=config.channels, azimuth_steps=config.azimuth_steps, rate_hz=config.lidar_rate_hz,
-        min_elevation_deg=config.lidar_min_elevation_deg, max_elevation_deg=config.lidar_max_elevation_deg,
+        channels=config.channels,
+        azimuth_steps=config.azimuth_steps,
+        rate_hz=config.lidar_rate_hz,
+        min_elevation_deg=config.lidar_min_elevation_deg,
+        max_elevation_deg=config.lidar_max_elevation_deg,
     )
     camera = CameraModel(
-        width=config.width, height=config.height, focal_px=config.focal_px, rate_hz=config.camera_rate_hz,
-        distortion_k1=config.distortion_k1, distortion_k2=config.distortion_k2,
+        width=config.width,
+        height=config.height,
+        focal_px=config.focal_px,
+        rate_hz=config.camera_rate_hz,
+        distortion_k1=config.distortion_k1,
+        distortion_k2=config.distortion_k2,
     )
     K = camera.intrinsics()
     D = camera.distortion()
@@ -270,7 +310,9 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
     sweep_times = np.arange(config.frames) / config.lidar_rate_hz
     image_count = int(np.floor((duration - config.camera_phase_s) * config.camera_rate_hz)) + 1
     image_times = config.camera_phase_s + np.arange(max(image_count, 1)) / config.camera_rate_hz
-    events = sorted([(t, 0, i) for i, t in enumerate(sweep_times)] + [(t, 1, j) for j, t in enumerate(image_times)])
+    events = sorted(
+        [(t, 0, i) for i, t in enumerate(sweep_times)] + [(t, 1, j) for j, t in enumerate(image_times)]
+    )
     base_ns = 1_700_000_000_000_000_000
     sink = _BagSink(out, config.bag_format, config.image_format, config.compress)
     rendered: dict[int, Any] = {}
@@ -280,7 +322,7 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
     try:
         sink.camera_info(base_ns, base_ns, K, D, camera.width, camera.height)
         for time, kind, index in events:
-            log_ns = base_ns + int(round(time * 1e9))
+            log_ns = base_ns + round(time * 1e9)
             present = agent_boxes(agents, time)
             boxes = statics + [box for _, box in present]
             if kind == 0:
@@ -292,14 +334,18 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
                 owner = which[hit]
                 intensity = np.empty(len(owner), np.float32)
                 on_ground = owner == -1
-                brightness = texture_brightness(texture, texture_to_world, world[on_ground, 0], world[on_ground, 1])
+                brightness = texture_brightness(
+                    texture, texture_to_world, world[on_ground, 0], world[on_ground, 1]
+                )
                 intensity[on_ground] = 5.0 + 90.0 * brightness**2
                 reflect = np.array([box.reflectivity for box in boxes] + [0.0])
                 intensity[~on_ground] = 100.0 * reflect[owner[~on_ground]]
                 intensity += rng.normal(0, 2.0, len(intensity)).astype(np.float32)
                 columns = {
-                    "x": points[:, 0].astype(np.float32), "y": points[:, 1].astype(np.float32),
-                    "z": points[:, 2].astype(np.float32), "intensity": np.clip(intensity, 0, 255).astype(np.float32),
+                    "x": points[:, 0].astype(np.float32),
+                    "y": points[:, 1].astype(np.float32),
+                    "z": points[:, 2].astype(np.float32),
+                    "intensity": np.clip(intensity, 0, 255).astype(np.float32),
                     "ring": rings[hit].astype(np.uint16),
                     "time": (fractions[hit] / lidar.rate_hz).astype(np.float32),
                 }
@@ -310,28 +356,46 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
                     center = T_lidar_world @ center_world
                     yaw_lidar = box.yaw - np.radians(config.lidar_yaw_deg)
                     hits = int(mask.sum())
-                    lidar_rows.append({
-                        "frame": index, "cloud_stamp_ns": log_ns, "object_id": agent.identifier,
-                        "class": agent.kind, "class_index": CLASS_INDEX[agent.kind],
-                        "cx": center[0], "cy": center[1], "cz": center[2],
-                        "sx": box.length, "sy": box.width, "sz": box.height,
-                        "yaw": float(np.arctan2(np.sin(yaw_lidar), np.cos(yaw_lidar))), "hits": hits,
-                        "hit_cx": float(points[mask, 0].mean()) if hits else np.nan,
-                        "hit_cy": float(points[mask, 1].mean()) if hits else np.nan,
-                        "image": int(nearest_image[index]),
-                    })
+                    lidar_rows.append(
+                        {
+                            "frame": index,
+                            "cloud_stamp_ns": log_ns,
+                            "object_id": agent.identifier,
+                            "class": agent.kind,
+                            "class_index": CLASS_INDEX[agent.kind],
+                            "cx": center[0],
+                            "cy": center[1],
+                            "cz": center[2],
+                            "sx": box.length,
+                            "sy": box.width,
+                            "sz": box.height,
+                            "yaw": float(np.arctan2(np.sin(yaw_lidar), np.cos(yaw_lidar))),
+                            "hits": hits,
+                            "hit_cx": float(points[mask, 0].mean()) if hits else np.nan,
+                            "hit_cy": float(points[mask, 1].mean()) if hits else np.nan,
+                            "image": int(nearest_image[index]),
+                        }
+                    )
                 done += 1
                 if progress:
                     progress(done, config.frames)
             else:
-                pose = T_world_camera_bumped if bump_time is not None and time >= bump_time - 1e-9 else T_world_camera
+                pose = (
+                    T_world_camera_bumped
+                    if bump_time is not None and time >= bump_time - 1e-9
+                    else T_world_camera
+                )
                 T_camera_world = np.linalg.inv(pose)
                 gain = 1.0 + 0.12 * np.sin(2 * np.pi * time / 17.0) + 0.02 * float(rng.normal())
                 frame = renderer.render(
-                    T_camera_world[:3, :3], T_camera_world[:3, 3], statics,
-                    [(agent.identifier, box) for agent, box in present], gain, index,
+                    T_camera_world[:3, :3],
+                    T_camera_world[:3, 3],
+                    statics,
+                    [(agent.identifier, box) for agent, box in present],
+                    gain,
+                    index,
                 )
-                stamp = log_ns + int(round(config.clock_offset_s * 1e9))
+                stamp = log_ns + round(config.clock_offset_s * 1e9)
                 sink.image(log_ns, stamp, frame.image, config.jpeg_quality)
                 if index in set(nearest_image.tolist()):
                     rendered[index] = (stamp, frame.boxes, frame.visible_boxes, frame.visibility)
@@ -346,7 +410,9 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
         row["image_stamp_ns"] = stamp
         row["in_image"] = amodal is not None
         for prefix, box in (("", amodal), ("visible_", visible)):
-            for key, value in zip(("u0", "v0", "u1", "v1"), box if box is not None else (np.nan,) * 4, strict=True):
+            for key, value in zip(
+                ("u0", "v0", "u1", "v1"), box if box is not None else (np.nan,) * 4, strict=True
+            ):
                 row[prefix + key] = float(value)
         row["visibility"] = float(visibility.get(row["object_id"], 0.0))
         rows.append(row)
@@ -357,7 +423,9 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
     T_camera_lidar = np.linalg.inv(T_world_camera) @ T_world_lidar
     rotation = T_world_lidar[:3, :3]
     translation = T_world_lidar[:3, 3]
-    plane = np.array([-rotation[2, 0] / rotation[2, 2], -rotation[2, 1] / rotation[2, 2], -translation[2] / rotation[2, 2]])
+    plane = np.array(
+        [-rotation[2, 0] / rotation[2, 2], -rotation[2, 1] / rotation[2, 2], -translation[2] / rotation[2, 2]]
+    )
     H_gt = ground_homography(K, T_camera_lidar, plane)
     T_camera_lidar_bumped = np.linalg.inv(T_world_camera_bumped) @ T_world_lidar
     truth = {
@@ -370,10 +438,18 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
         "T_camera_lidar": T_camera_lidar.tolist(),
         "T_world_lidar": T_world_lidar.tolist(),
         "T_world_camera": T_world_camera.tolist(),
-        "ground_plane_lidar": {"a": plane[0], "b": plane[1], "c": plane[2], "equation": "z = a*x + b*y + c (LiDAR frame, m)"},
+        "ground_plane_lidar": {
+            "a": plane[0],
+            "b": plane[1],
+            "c": plane[2],
+            "equation": "z = a*x + b*y + c (LiDAR frame, m)",
+        },
         "H_pixel_from_lidar_ground": H_gt.tolist(),
-        "bump": None if config.bump_frame is None else {
-            "frame": config.bump_frame, "deg": config.bump_deg,
+        "bump": None
+        if config.bump_frame is None
+        else {
+            "frame": config.bump_frame,
+            "deg": config.bump_deg,
             "T_camera_lidar_after": T_camera_lidar_bumped.tolist(),
             "H_pixel_from_lidar_ground_after": ground_homography(K, T_camera_lidar_bumped, plane).tolist(),
         },
@@ -383,4 +459,11 @@ def simulate(config: SimConfig, out: Path, progress: Progress | None = None, for
     }
     with open(truth_file, "w") as stream:
         json.dump(truth, stream, indent=2)
-    return {"bag": str(out), "truth": str(truth_file), "objects": str(objects_file), "sweeps": config.frames, "images": len(image_times), "agents": len(agents)}
+    return {
+        "bag": str(out),
+        "truth": str(truth_file),
+        "objects": str(objects_file),
+        "sweeps": config.frames,
+        "images": len(image_times),
+        "agents": len(agents),
+    }

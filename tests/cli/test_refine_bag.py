@@ -3,40 +3,59 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
+import shutil
 from pathlib import Path
 
 import numpy as np
 
-from calibrefine_cli.sim.simulate import SimConfig, simulate
+from tests.conftest import REFINE_ARGS, RefinedSite, run_calib
 
 
-def calib(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True, timeout=900)
-
-
-def test_refine_bag_end_to_end_with_attention_and_cache(tmp_path: Path) -> None:
-    bag = tmp_path / "site"
-    simulate(SimConfig(seed=21, frames=80, width=640, height=360, channels=16, azimuth_steps=720, objects=18), bag)
-    result = calib("refine", str(bag), "--json", "-q", "--attention", "--attention-epochs", "6", "--epochs", "6")
-    assert result.returncode == 0, result.stderr
-    summary = json.loads(result.stdout)
+def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None:
+    summary = refined_site.summary
     H = np.array(summary["H"])
     assert H.shape == (3, 3) and summary["stage"] == "attention"
     assert Path(summary["calibration_file"]).is_file()
-    # H against truth: on the true object-center pairs it is within 1.6x of the best homography (the floor)
+    assert summary["skipped"] == []
+    # against truth: on the true object-center pairs, within 1.5x of the best homography (the floor)
     truth = summary["truth"]
-    assert truth["iterative"]["aed_px"] < 1.6 * truth["floor"]["aed_px"], truth
+    assert truth["iterative"]["aed_px"] < 1.5 * truth["floor"]["aed_px"], truth
     assert truth["attention"]["aed_px"] <= 1.01 * truth["iterative"]["aed_px"], truth
-    # a second run reuses every stage
-    again = calib("refine", str(bag), "--json", "-q", "--attention", "--attention-epochs", "6", "--epochs", "6")
+
+
+def test_second_run_reuses_every_stage_and_a_changed_option_reruns_downstream(
+    refined_site: RefinedSite, tmp_path: Path
+) -> None:
+    again = run_calib("refine", str(refined_site.bag), *REFINE_ARGS)
     assert again.returncode == 0, again.stderr
-    assert set(json.loads(again.stdout)["skipped"]) == {"extract", "detect", "match", "coarse", "refine", "attention"}
+    assert set(json.loads(again.stdout)["skipped"]) == {
+        "extract",
+        "detect",
+        "match",
+        "coarse",
+        "refine",
+        "attention",
+    }
+    work = tmp_path / "work"
+    shutil.copytree(refined_site.work, work)
+    changed = run_calib(
+        "refine",
+        str(refined_site.bag),
+        "--work",
+        str(work),
+        "--json",
+        "-q",
+        "--epochs",
+        "6",
+        "--interval",
+        "40",
+    )
+    assert changed.returncode == 0, changed.stderr
+    assert set(json.loads(changed.stdout)["skipped"]) == {"extract", "detect", "match", "coarse"}
 
 
-def test_refine_without_bag_or_work_is_a_usage_error(tmp_path: Path) -> None:
-    result = calib("refine")
+def test_refine_without_bag_or_work_is_a_usage_error() -> None:
+    result = run_calib("refine")
     assert result.returncode == 2
     assert "give a bag" in result.stdout + result.stderr
     assert "Traceback" not in result.stdout + result.stderr

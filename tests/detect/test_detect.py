@@ -36,9 +36,27 @@ def test_imported_detections_land_on_their_frames(small_bag: Path, tmp_path: Pat
     frames = read_table(tmp_path / "extract" / "frames.parquet")
     stamps = frames["image_stamp_ns"]
     csv = tmp_path / "boxes.csv"
-    csv.write_text("stamp_ns,x0,y0,x1,y1,label\n" + f"{stamps[3]},10,20,60,90,car\n{stamps[3]},100,100,150,160,bus\n{stamps[7]},5,5,40,40,car\n123,1,1,5,5,car\n")
-    result = subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", "detect", "--work", str(tmp_path), "--camera-detections", str(csv), "-q", "--json"],
-                            capture_output=True, text=True, timeout=300)
+    csv.write_text(
+        "stamp_ns,x0,y0,x1,y1,label\n"
+        + f"{stamps[3]},10,20,60,90,car\n{stamps[3]},100,100,150,160,bus\n{stamps[7]},5,5,40,40,car\n123,1,1,5,5,car\n"
+    )
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "calibrefine_cli.cli.app",
+            "detect",
+            "--work",
+            str(tmp_path),
+            "--camera-detections",
+            str(csv),
+            "-q",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
     camera = read_table(tmp_path / "detect" / "camera.parquet")
     assert camera["frame"].tolist() == [3, 3, 7]
@@ -49,6 +67,20 @@ def test_bad_import_file_exits_2(small_bag: Path, tmp_path: Path) -> None:
     run_extract(small_bag, tmp_path, Config())
     csv = tmp_path / "bad.csv"
     csv.write_text("stamp_ns,x0,y0\n1,2,3\n")
-    result = subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", "detect", "--work", str(tmp_path), "--camera-detections", str(csv), "-q"],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "calibrefine_cli.cli.app",
+            "detect",
+            "--work",
+            str(tmp_path),
+            "--camera-detections",
+            str(csv),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 2 and "missing column" in result.stderr and "Traceback" not in result.stderr

@@ -13,10 +13,14 @@ from tests.conftest import make_bag
 
 
 def calib(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True, timeout=300
+    )
 
 
-@pytest.mark.parametrize("bag_format, image_format", [("mcap", "jpeg"), ("db3", "bgr8"), ("bag", "rgb8"), ("mcap", "png")])
+@pytest.mark.parametrize(
+    "bag_format, image_format", [("mcap", "jpeg"), ("db3", "bgr8"), ("bag", "rgb8"), ("mcap", "png")]
+)
 def test_simulate_extract_round_trip(tmp_path: Path, bag_format: str, image_format: str) -> None:
     name = "ros1.bag" if bag_format == "bag" else "bag"
     bag = make_bag(tmp_path, name, bag_format=bag_format, image_format=image_format, frames=5)

@@ -17,7 +17,11 @@ def moving_scene(frames: int, seed: int, objects: int = 12, camera_only: int = 2
     """Objects moving along straight lanes; half of the LiDAR objects lie outside the camera view."""
     rng = np.random.default_rng(seed)
     start = rng.uniform([-40, -40], [60, 40], (objects, 2))
-    velocity = rng.choice([-1, 1], (objects, 1)) * rng.uniform(0.5, 1.2, (objects, 1)) * rng.permutation(np.eye(2)[rng.integers(0, 2, objects)])
+    velocity = (
+        rng.choice([-1, 1], (objects, 1))
+        * rng.uniform(0.5, 1.2, (objects, 1))
+        * rng.permutation(np.eye(2)[rng.integers(0, 2, objects)])
+    )
     camera_rows, lidar_rows, uv_all, xy_all = [], [], [], []
     for frame in range(frames):
         xy = start + velocity * frame
@@ -31,8 +35,16 @@ def moving_scene(frames: int, seed: int, objects: int = 12, camera_only: int = 2
         xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
         uv_all.append(seen)
     xy = np.vstack(xy_all)
-    return DetectionSet(frames, camera_rows, lidar_rows, np.vstack(uv_all), np.zeros((0, 4)), xy,
-                        np.column_stack([xy, np.zeros(len(xy))]), (1920, 1080))
+    return DetectionSet(
+        frames,
+        camera_rows,
+        lidar_rows,
+        np.vstack(uv_all),
+        np.zeros((0, 4)),
+        xy,
+        np.column_stack([xy, np.zeros(len(xy))]),
+        (1920, 1080),
+    )
 
 
 def test_label_free_bootstrap_recovers_the_true_homography() -> None:
@@ -69,7 +81,9 @@ def tiny_data(seed: int) -> TrainingData:
 def test_tiny_cfd_trains_and_its_checkpoint_round_trips(tmp_path: Path) -> None:
     torch.set_num_threads(2)
     data = tiny_data(0)
-    model, report = train_cfd(data, TrainSettings(epochs=6, batch_frames=6, learning_rate=3e-3), tmp_path / "cfd.pt")
+    model, report = train_cfd(
+        data, TrainSettings(epochs=6, batch_frames=6, learning_rate=3e-3), tmp_path / "cfd.pt"
+    )
     losses = [row["loss"] for row in report["history"]]
     assert losses[-1] < losses[0]
     loaded, _ = load_model(tmp_path / "cfd.pt")

@@ -34,16 +34,27 @@ def synthetic(frames: int, rng: np.random.Generator, H_data: np.ndarray, points:
     queries[..., 2:] = 0.02
     images = rng.integers(0, 255, (frames, 3, SMALL.image_size, SMALL.image_size), dtype=np.uint8)
     return AttentionData(
-        np.arange(frames), images, queries, np.ones((frames, points), bool), xy, np.full((frames, points), 0.8),
-        np.ones((frames, points), bool), np.tile(np.arange(points), (frames, 1)), uv, np.ones((frames, points), bool),
-        (1920, 1080), lidar_normalization(xy.reshape(-1, 2)),
+        np.arange(frames),
+        images,
+        queries,
+        np.ones((frames, points), bool),
+        xy,
+        np.full((frames, points), 0.8),
+        np.ones((frames, points), bool),
+        np.tile(np.arange(points), (frames, 1)),
+        uv,
+        np.ones((frames, points), bool),
+        (1920, 1080),
+        lidar_normalization(xy.reshape(-1, 2)),
     )
 
 
 def test_untrained_model_returns_identity_correction() -> None:
     data = synthetic(4, np.random.default_rng(0), H_TRUE)
     predicted = predict_homographies(AttentionRefiner(SMALL), data, H_TRUE)
-    np.testing.assert_allclose(predicted, np.repeat((H_TRUE / H_TRUE[2, 2])[None], 4, axis=0), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        predicted, np.repeat((H_TRUE / H_TRUE[2, 2])[None], 4, axis=0), rtol=1e-9, atol=1e-9
+    )
 
 
 def test_training_reduces_the_reprojection_error_of_a_distorted_mapping() -> None:
@@ -67,7 +78,9 @@ def test_checkpoint_round_trip_gives_identical_homographies(tmp_path: Path) -> N
     model, history = train_attention(data, H_TRUE, SMALL, settings, np.arange(6), gate_px=40.0)
     save_attention(tmp_path / "model.pt", model, H_TRUE, data.normalization, data.image_size, history)
     loaded, state = load_attention(tmp_path / "model.pt")
-    np.testing.assert_array_equal(predict_homographies(model, data, H_TRUE), predict_homographies(loaded, data, H_TRUE))
+    np.testing.assert_array_equal(
+        predict_homographies(model, data, H_TRUE), predict_homographies(loaded, data, H_TRUE)
+    )
     assert state["config"] == SMALL.to_dict()
 
 

@@ -8,7 +8,9 @@ from calibrefine_cli.refine.iterative import iterative_refinement
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
 
 
-def synthetic(frames: int, rng: np.random.Generator, bump_frame: int | None = None, bump_px: float = 0.0) -> DetectionSet:
+def synthetic(
+    frames: int, rng: np.random.Generator, bump_frame: int | None = None, bump_px: float = 0.0
+) -> DetectionSet:
     camera_rows, lidar_rows, uv_all, xy_all = [], [], [], []
     for frame in range(frames):
         xy = rng.uniform([6, -25], [50, 25], (14, 2))
@@ -24,8 +26,16 @@ def synthetic(frames: int, rng: np.random.Generator, bump_frame: int | None = No
         xy_all.append(xy)
         uv_all.append(uv)
     xy = np.vstack(xy_all)
-    return DetectionSet(frames, camera_rows, lidar_rows, np.vstack(uv_all), np.zeros((0, 4)), xy,
-                        np.column_stack([xy, np.zeros(len(xy))]), (1920, 1080))
+    return DetectionSet(
+        frames,
+        camera_rows,
+        lidar_rows,
+        np.vstack(uv_all),
+        np.zeros((0, 4)),
+        xy,
+        np.column_stack([xy, np.zeros(len(xy))]),
+        (1920, 1080),
+    )
 
 
 def truth_aed(H: np.ndarray) -> float:

@@ -4,32 +4,25 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 from xml.etree import ElementTree
 
 import numpy as np
 import pytest
 
-from calibrefine_cli.config import Config, MatchConfig
 from calibrefine_cli.errors import InputError
-from calibrefine_cli.pipeline import run_pipeline
 from calibrefine_cli.report.extrinsic import camera_info_from_yaml, extrinsic_from_homography
-from calibrefine_cli.sim.simulate import SimConfig, ground_homography, simulate
+from calibrefine_cli.sim.simulate import SimConfig, ground_homography
+from tests.conftest import RefinedSite, run_calib
 
 
 def calib(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True, timeout=600)
+    return run_calib(*args)
 
 
 @pytest.fixture(scope="module")
-def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    folder = tmp_path_factory.mktemp("report")
-    bag = folder / "site"
-    simulate(SimConfig(seed=8, frames=60, width=640, height=360, channels=16, azimuth_steps=720, objects=18), bag)
-    work = folder / "work"
-    run_pipeline(bag, work, Config(match=MatchConfig(epochs=4)))
-    return work
+def finished_run(refined_site: RefinedSite) -> Path:
+    return refined_site.work
 
 
 def test_report_has_every_section_and_exports(finished_run: Path, tmp_path: Path) -> None:
@@ -38,11 +31,22 @@ def test_report_has_every_section_and_exports(finished_run: Path, tmp_path: Path
     assert result.returncode == 0, result.stderr
     metrics = json.loads(result.stdout)
     html = (out / "report.html").read_text()
-    for section in ("Stages", "Against ground truth", "Overlays", "Trajectory image", "Error distributions",
-                    "Iterative refinement evolution", "Decalibration monitor", "Matcher", "Timing profile", "Exports", "Configuration"):
+    for section in (
+        "Stages",
+        "Against ground truth",
+        "Overlays",
+        "Trajectory image",
+        "Error distributions",
+        "Iterative refinement evolution",
+        "Decalibration monitor",
+        "Matcher",
+        "Timing profile",
+        "Exports",
+        "Configuration",
+    ):
         assert f"<h2>{section}" in html, section
-    assert html.count("data:image/png;base64,") >= 6 and "src=\"http" not in html  # self-contained
-    assert [s["stage"] for s in metrics["stages"]] == ["Coarse", "Iterative"]
+    assert html.count("data:image/png;base64,") >= 6 and 'src="http' not in html  # self-contained
+    assert [s["stage"] for s in metrics["stages"]] == ["Coarse", "Iterative", "Attention"]
     assert json.loads((out / "metrics.json").read_text())["aed_px"] == pytest.approx(metrics["aed_px"])
     H = np.load(out / "H_pixel_from_lidar_ground.npy")
     np.testing.assert_allclose(H, metrics["H_pixel_from_lidar_ground"])
@@ -54,24 +58,50 @@ def test_report_has_every_section_and_exports(finished_run: Path, tmp_path: Path
 
 
 def test_gates_exit_1_when_exceeded_and_0_otherwise(finished_run: Path, tmp_path: Path) -> None:
-    metrics = json.loads(calib("report", "--work", str(finished_run), "--out", str(tmp_path / "r"), "--no-figures", "--json").stdout)
+    metrics = json.loads(
+        calib(
+            "report", "--work", str(finished_run), "--out", str(tmp_path / "r"), "--no-figures", "--json"
+        ).stdout
+    )
     junit = tmp_path / "gates.xml"
-    failing = calib("report", "--work", str(finished_run), "--out", str(tmp_path / "r"), "--no-figures",
-                    "--max-aed", f"{metrics['aed_px'] * 0.5:.4f}", "--junit", str(junit))
+    failing = calib(
+        "report",
+        "--work",
+        str(finished_run),
+        "--out",
+        str(tmp_path / "r"),
+        "--no-figures",
+        "--max-aed",
+        f"{metrics['aed_px'] * 0.5:.4f}",
+        "--junit",
+        str(junit),
+    )
     assert failing.returncode == 1
     assert "aed_px" in failing.stderr and "Traceback" not in failing.stderr
     suites = ElementTree.parse(junit).getroot()
     cases = suites.findall("testsuite/testcase")
     assert [c.get("name") for c in cases] == ["aed_px", "rmse_px"]
     assert cases[0].find("failure") is not None and cases[1].find("failure") is None
-    passing = calib("report", "--work", str(finished_run), "--out", str(tmp_path / "r"), "--no-figures",
-                    "--max-aed", f"{metrics['aed_px'] * 1.5:.4f}", "--max-rmse", f"{metrics['rmse_px'] * 1.5:.4f}")
+    passing = calib(
+        "report",
+        "--work",
+        str(finished_run),
+        "--out",
+        str(tmp_path / "r"),
+        "--no-figures",
+        "--max-aed",
+        f"{metrics['aed_px'] * 1.5:.4f}",
+        "--max-rmse",
+        f"{metrics['rmse_px'] * 1.5:.4f}",
+    )
     assert passing.returncode == 0, passing.stderr
 
 
 def test_compare_writes_one_case_per_metric_per_run(finished_run: Path, tmp_path: Path) -> None:
     junit = tmp_path / "compare.xml"
-    result = calib("report", "--compare", str(finished_run), str(finished_run), "--junit", str(junit), "--json")
+    result = calib(
+        "report", "--compare", str(finished_run), str(finished_run), "--junit", str(junit), "--json"
+    )
     assert result.returncode == 0, result.stderr
     assert len(json.loads(result.stdout)["runs"]) == 2
     assert len(ElementTree.parse(junit).getroot().findall("testsuite")) == 2
@@ -95,12 +125,14 @@ def test_extrinsic_from_simulated_H_and_true_K_matches_truth() -> None:
     config = SimConfig(seed=3)
     rng = np.random.default_rng(0)
     for _ in range(5):
-        yaw, pitch, roll = rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 0.5), rng.uniform(-0.05, 0.05)
-        cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-        # camera looking down at the ground: optical z forward, tilted by pitch; LiDAR z up
+        yaw, pitch = rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 0.5)
+        # LiDAR (x forward, y left, z up) -> camera optical (x right, y down, z forward), camera tilted down by pitch
         base = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-        tilt = np.array([[1, 0, 0], [0, np.cos(pitch), -np.sin(pitch)], [0, np.sin(pitch), np.cos(pitch)]]) @ np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
-        R = tilt.T @ base @ np.array([[cy, sy, 0], [-sy, cy, 0], [0, 0, 1]]) if False else np.array([[1, 0, 0], [0, cp, sp], [0, -sp, cp]]) @ base @ np.array([[cy, sy, 0], [-sy, cy, 0], [0, 0, 1]])
+        tilt = np.array(
+            [[1.0, 0.0, 0.0], [0.0, np.cos(pitch), np.sin(pitch)], [0.0, -np.sin(pitch), np.cos(pitch)]]
+        )
+        turn = np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        R = tilt @ base @ turn
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = rng.uniform(-1, 1, 3)
@@ -110,7 +142,9 @@ def test_extrinsic_from_simulated_H_and_true_K_matches_truth() -> None:
         ahead = np.linalg.inv(R) @ np.array([0.0, 0.0, 1.0])
         in_view = np.array([[ahead[0] * 20 + dx, ahead[1] * 20 + dy] for dx, dy in ((0, 0), (2, 1), (-1, 2))])
         recovered = extrinsic_from_homography(H * 3.7, K, plane, in_view)
-        angle = np.degrees(np.arccos(np.clip((np.trace(recovered.T_camera_lidar[:3, :3].T @ R) - 1) / 2, -1, 1)))
+        angle = np.degrees(
+            np.arccos(np.clip((np.trace(recovered.T_camera_lidar[:3, :3].T @ R) - 1) / 2, -1, 1))
+        )
         assert angle < 1e-3  # degrees
         assert np.linalg.norm(recovered.translation - T[:3, 3]) < 1e-3  # metres
         assert recovered.residual < 1e-6

@@ -16,7 +16,9 @@ def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag, 
     ground_z = plane["a"] * cloud[:, 0] + plane["b"] * cloud[:, 1] + plane["c"]
     ground = cloud[np.abs(cloud[:, 2] - ground_z) < 0.1]
     assert len(ground) > 500
-    on_plane = np.column_stack([ground[:, 0], ground[:, 1], plane["a"] * ground[:, 0] + plane["b"] * ground[:, 1] + plane["c"]])
+    on_plane = np.column_stack(
+        [ground[:, 0], ground[:, 1], plane["a"] * ground[:, 0] + plane["b"] * ground[:, 1] + plane["c"]]
+    )
     camera = on_plane @ T[:3, :3].T + T[:3, 3]
     front = camera[:, 2] > 1.0
     pixels = camera[front] @ K.T
