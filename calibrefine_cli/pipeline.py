@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from calibrefine_cli.config import Config, to_dict
-from calibrefine_cli.errors import ArtifactError
+from calibrefine_cli.errors import ArtifactError, InputError, ModelError
 from calibrefine_cli.io.artifacts import (
     begin_stage,
     file_fingerprint,
@@ -113,9 +113,21 @@ def run_match(
     stage_dir = work / "match"
     params = to_dict(config.match)
     inputs = upstream(work, "detect")
-    for key in ("model", "labels"):
-        if params[key]:
-            inputs[key] = file_fingerprint(Path(params[key]))
+    from calibrefine_cli.match.train import resolve_model
+
+    if params["model"]:
+        model_path = resolve_model(params["model"])
+        if not model_path.is_file():
+            raise ModelError(
+                f"{model_path}: no such CFD checkpoint; train one with `calib match train` or omit --model"
+            )
+        inputs["model"] = file_fingerprint(model_path)
+    if params["labels"] and params["labels"] != "truth":
+        if not Path(params["labels"]).is_file():
+            raise InputError(
+                f"{params['labels']}: no such label table; give a CSV/Parquet of frame, camera_det, lidar_det"
+            )
+        inputs["labels"] = file_fingerprint(Path(params["labels"]))
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "match", True)
     run = begin_stage(stage_dir, "match", params, inputs)

@@ -314,7 +314,9 @@ def match(
     work: WorkOption = Path("work"),
     model: Annotated[
         Path | None,
-        typer.Option(help="CFD checkpoint (default: label-free bootstrap + training on this bag)."),
+        typer.Option(
+            help="CFD checkpoint, or `default` for the shipped simulated-site model (default: label-free bootstrap + training on this bag)."
+        ),
     ] = None,
     labels: Annotated[
         Path | None, typer.Option(help="Label table (frame, camera_det, lidar_det) to train on instead.")
@@ -435,7 +437,8 @@ def refine(
     ] = 0.0,
     max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
     model: Annotated[
-        Path | None, typer.Option(help="CFD checkpoint for this site (skips label-free training).")
+        Path | None,
+        typer.Option(help="CFD checkpoint for this site, or `default` (skips label-free training)."),
     ] = None,
     epochs: Annotated[int | None, typer.Option(help="CFD training epochs (label-free).")] = None,
     attention: Annotated[

@@ -384,7 +384,16 @@ def save_checkpoint(
         torch.save(payload, temporary)
 
 
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "cfd_sim_default.pt"
+
+
+def resolve_model(name: str | Path) -> Path:
+    """A checkpoint path; the name `default` is the checkpoint shipped in the package (see docs/models.md)."""
+    return DEFAULT_MODEL if str(name) == "default" else Path(name)
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
+    path = resolve_model(path)
     if not path.is_file():
         raise ModelError(f"{path}: no such CFD checkpoint; train one with `calib match train`")
     try:

@@ -58,7 +58,7 @@ def test_label_free_bootstrap_recovers_the_true_homography() -> None:
 
 def test_bootstrap_with_too_few_objects_is_a_clear_error() -> None:
     det = moving_scene(3, seed=1, objects=1, camera_only=0)
-    with pytest.raises(DegenerateError, match="too few|track pairs"):
+    with pytest.raises(DegenerateError, match=r"too few|track pairs"):
         bootstrap(det)
 
 

@@ -1,0 +1,29 @@
+"""Shared helpers for the benchmark and accuracy scripts: cached simulated bags of one site."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from calibrefine_cli.sim.simulate import SimConfig, simulate
+
+
+def site_bag(folder: Path, seed: int, frames: int = 300, **overrides: Any) -> Path:
+    """A 1080p / 32-channel bag of the default site (sensor poses fixed; `seed` moves the traffic), cached."""
+    name = f"site_s{seed}_f{frames}" + "".join(f"_{k}{v}" for k, v in sorted(overrides.items()))
+    bag = folder / name
+    if not (bag / "metadata.yaml").exists() and not bag.with_suffix(".bag").exists():
+        simulate(SimConfig(seed=seed, frames=frames, **overrides), bag)
+    return bag
+
+
+def calib(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run the CLI as a user would; raise with its stderr when it fails."""
+    result = subprocess.run(
+        [sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True
+    )
+    if result.returncode != 0:
+        raise SystemExit(f"calib {' '.join(args)} failed ({result.returncode}):\n{result.stderr[-2000:]}")
+    return result

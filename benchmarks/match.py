@@ -1,0 +1,104 @@
+"""CFD speed and the paper's Table I on simulated data; label-free precision on a held-out bag.
+
+Usage: python benchmarks/match.py [--frames 300] [--epochs 12] [--bags DIR]
+1. Table I: the CFD trained on the truth labels of one seed's bag, tested on another seed's bag of the
+   same site: binary same/differ accuracy, image and LiDAR class accuracy, match top-1 against truth.
+2. Speed: training seconds per epoch and matching frames/s (all C x L candidate pairs of a frame in one batch).
+3. Label-free on the held-out bag: pseudo-label precision of the bootstrap and top-1/precision of the
+   final matches, with no labels or truth used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from common import site_bag
+
+from calibrefine_cli.config import Config
+from calibrefine_cli.evaluation import detection_truth_ids, locate_truth, score_matches
+from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.run import training_data, truth_labels
+from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, train_cfd
+from calibrefine_cli.pipeline import run_detect, run_extract, run_match
+
+
+def prepared(bag: Path, work: Path) -> Path:
+    config = Config()
+    run_extract(bag, work, config)
+    run_detect(work, config)
+    return work
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--epochs", type=int, default=12)
+    parser.add_argument(
+        "--objects",
+        type=int,
+        default=24,
+        help="Mean moving objects (about 15 x 15 candidates per frame at 24).",
+    )
+    parser.add_argument("--bags", type=Path, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    with tempfile.TemporaryDirectory() as temporary:
+        bags = args.bags or Path(temporary)
+        bags.mkdir(parents=True, exist_ok=True)
+        train_work = prepared(
+            site_bag(bags, 201, args.frames, objects=args.objects), Path(temporary) / "train.calib"
+        )
+        test_work = prepared(
+            site_bag(bags, 202, args.frames, objects=args.objects), Path(temporary) / "test.calib"
+        )
+        train_data = training_data(train_work)
+        truth_labels(train_work, train_data)
+        test_data = training_data(test_work)
+        truth_labels(test_work, test_data)
+        settings = TrainSettings(epochs=args.epochs, time_budget_s=1e9)
+        model, training = train_cfd(train_data, settings)
+        per_epoch = training["seconds"] / max(1, len(training["history"]))
+        frames = list(range(test_data.detections.frames))
+        table = evaluate_cfd(model, test_data, frames, torch.device("cpu"))
+        started = time.perf_counter()
+        score_frames(model, test_data, frames, torch.device("cpu"))
+        scoring = time.perf_counter() - started
+        det = test_data.detections
+        candidates = np.mean([len(det.camera_rows[f]) * len(det.lidar_rows[f]) for f in frames])
+        print(
+            f"Table I analog (trained on seed 201 truth, tested on seed 202, {args.frames} frames each, {args.epochs} epochs):"
+        )
+        for key in ("binary_accuracy", "image_class_accuracy", "lidar_class_accuracy", "match_top1"):
+            print(f"  {key:22s} {100 * table[key]:6.2f} %")
+        print(
+            f"speed: training {per_epoch:.2f} s/epoch ({training['train_frames']} frames); matching {len(frames) / scoring:.1f} frames/s "
+            f"({candidates:.0f} candidate pairs per frame, about {np.sqrt(candidates):.0f} x {np.sqrt(candidates):.0f})"
+        )
+        # label-free on the held-out bag
+        factor = det.image_size[0] / 1920.0
+        result = bootstrap(det, gate_px=40.0 * factor, camera_track_gate_px=90.0 * factor)
+        _, objects = locate_truth(test_work)
+        camera_ids, lidar_ids = detection_truth_ids(test_work, objects)
+        correct = sum(
+            1
+            for _, c, lidar_row in result.pairs
+            if camera_ids[c] >= 0 and camera_ids[c] == lidar_ids[lidar_row]
+        )
+        print(
+            f"label-free on seed 202: pseudo-label precision {100 * correct / max(1, len(result.pairs)):.2f} % of {len(result.pairs)} pairs"
+        )
+        run_match(test_work, Config())
+        final = score_matches(test_work, objects)
+        print(
+            f"  final matches: top-1 {100 * final['top1']:.2f} %, precision {100 * final['precision']:.2f} % "
+            f"({final['matches']} matches, {final['true_pairs']} true pairs)"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,71 @@
+"""End-to-end throughput of `calib refine BAG` (attention off) at 1080p / 32 channels, beside the extract floor.
+
+Usage: python benchmarks/refine.py [--frames 300] [--bags DIR]
+1. Site bag A, first run on a new site: label-free bootstrap + CFD training included (wall time; target < 5 min).
+2. Site bag B (same site, other traffic) with A's trained matcher (`--model`): frames/s of all stages
+   (target >= 25 frames/s on 2 cores), beside the bare read+decode floor of B measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from common import calib, site_bag
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--bags", type=Path, default=None, help="Folder to cache the simulated bags in.")
+    args = parser.parse_args()
+    from extract import floor
+
+    with tempfile.TemporaryDirectory() as temporary:
+        bags = args.bags or Path(temporary)
+        bags.mkdir(parents=True, exist_ok=True)
+        bag_a, bag_b = site_bag(bags, 101, args.frames), site_bag(bags, 102, args.frames)
+        work_a, work_b = Path(temporary) / "a.calib", Path(temporary) / "b.calib"
+        started = time.perf_counter()
+        first = json.loads(calib("refine", str(bag_a), "--work", str(work_a), "--json", "-q").stdout)
+        first_s = time.perf_counter() - started
+        model = work_a / "match" / "model.pt"
+        floor_fps = floor(bag_b)
+        started = time.perf_counter()
+        second = json.loads(
+            calib("refine", str(bag_b), "--work", str(work_b), "--model", str(model), "--json", "-q").stdout
+        )
+        second_s = time.perf_counter() - started
+        frames = args.frames
+        print(
+            f"site A, new site (label-free matcher training included): {first_s:.1f} s for {frames} frames; stages {first['seconds']}"
+        )
+        print(
+            "  truth-pair AED px: "
+            + ", ".join(
+                f"{k} {v['aed_px']:.2f}" for k, v in (first.get("truth") or {}).items() if isinstance(v, dict)
+            )
+        )
+        print(
+            f"site B, trained matcher: {second_s:.1f} s -> {frames / second_s:.1f} frames/s end to end (process start included)"
+        )
+        stage_sum = sum(v for v in second["seconds"].values() if v)
+        print(f"  stages only: {frames / stage_sum:.1f} frames/s; stages {second['seconds']}")
+        print(
+            f"  extract floor (read + decode) of B in this run: {floor_fps:.1f} frames/s; end-to-end / floor = {frames / second_s / floor_fps:.2f}"
+        )
+        print(
+            "  truth-pair AED px: "
+            + ", ".join(
+                f"{k} {v['aed_px']:.2f}"
+                for k, v in (second.get("truth") or {}).items()
+                if isinstance(v, dict)
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()
