@@ -34,6 +34,13 @@ class CameraDetectConfig:
     min_box_px: int = 12  # pixels at 1920 px width (scaled with the image width): smallest box side
     min_area_px: int = 250  # pixels^2 at 1920 px width (scaled): smallest blob area kept
     crop_px: int = 48  # side of the square crop handed to the matcher
+    merge_gap_px: float = (
+        24.0  # pixels at 1920 px width: side-by-side fragments this close (same chroma) are one object
+    )
+    split_chroma: float = (
+        6.0  # rg chromaticity x 100: split a blob when its two color clusters lie this far apart (0: never)
+    )
+    split_min_fraction: float = 0.05  # smallest share of the blob's pixels a split part may have
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,9 @@
 The background is the per-pixel median over frames sampled across the whole bag, so the first
 frames are detected as well as the last. Each frame is brightness-normalized against it (a global
 gain), shadow-like darkening with unchanged chroma is ignored, and the foreground mask is cleaned
-with morphology before connected components give the boxes.
+with morphology before connected components give the blobs. Fragments of one object cut apart by a
+pole are merged back (same rows, small gap, same chroma); a blob of two occluding objects of clearly
+different chroma is split in two.
 """
 
 from __future__ import annotations
@@ -57,6 +59,10 @@ class BackgroundModel:
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
         """(h, w) uint8 mask at the processing scale (255 = foreground)."""
+        return self._foreground(frame)[0]
+
+    def _foreground(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Foreground mask and the brightness-normalized frame, both at the processing scale."""
         import cv2
 
         small = self._shrink(frame)
@@ -76,31 +82,136 @@ class BackgroundModel:
             moving[rows[shadow], cols[shadow]] = False
         mask = moving.astype(np.uint8) * 255
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self.open_kernel)
-        return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self.close_kernel)
+        return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self.close_kernel), normalized
 
     def detect(self, frame: np.ndarray) -> CameraDetections:
+        """Boxes of the foreground blobs: side-by-side fragments of one object merged, blobs of two
+        differently colored objects split (see `_merge_fragments` and `_split`)."""
         import cv2
 
-        mask = self.foreground(frame)
-        count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        mask, normalized = self._foreground(frame)
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         scale = self.config.scale
         boxes, scores = [], []
         size_factor = self.full_size[0] / 1920.0  # size limits are stated for a 1920 px wide image
         min_area = self.config.min_area_px * (scale * size_factor) ** 2
         min_side = self.config.min_box_px * scale * size_factor
-        for index in range(1, count):
-            x, y, w, h, area = stats[index]
+        use_chroma = self.config.split_chroma > 0
+        chroma = normalized if use_chroma else None  # chromaticity is computed inside blob boxes only
+        groups = self._merge_fragments(
+            labels, stats, chroma, min_area / 4, self.config.merge_gap_px * scale * size_factor
+        )
+        for members in groups:
+            x0 = min(int(stats[m, 0]) for m in members)
+            y0 = min(int(stats[m, 1]) for m in members)
+            x1 = max(int(stats[m, 0] + stats[m, 2]) for m in members)
+            y1 = max(int(stats[m, 1] + stats[m, 3]) for m in members)
+            w, h = x1 - x0, y1 - y0
+            area = int(sum(int(stats[m, 4]) for m in members))
             if area < min_area or w < min_side or h < min_side:
                 continue
-            fill = area / float(w * h)
-            boxes.append([x / scale, y / scale, (x + w) / scale, (y + h) / scale])
-            scores.append(min(1.0, 0.5 + 0.5 * fill))
+            parts: list[tuple[int, int, int, int, int]] = []
+            if chroma is not None and area >= 4 * min_area:
+                blob = np.isin(labels[y0:y1, x0:x1], members)
+                parts = self._split(blob, chromaticity(chroma[y0:y1, x0:x1]), min_area, min_side)
+            for px, py, pw, ph, part_area in parts or [(0, 0, w, h, area)]:
+                fill = part_area / float(pw * ph)
+                u0, v0 = x0 + px, y0 + py
+                boxes.append([u0 / scale, v0 / scale, (u0 + pw) / scale, (v0 + ph) / scale])
+                scores.append(min(1.0, 0.5 + 0.5 * fill))
         if not boxes:
             return CameraDetections.empty()
         array = np.array(boxes, float)
         array[:, [0, 2]] = np.clip(array[:, [0, 2]], 0, self.full_size[0])
         array[:, [1, 3]] = np.clip(array[:, [1, 3]], 0, self.full_size[1])
         return CameraDetections(array, np.array(scores), np.full(len(boxes), "", dtype="<U16"))
+
+    def _merge_fragments(
+        self, labels: np.ndarray, stats: np.ndarray, chroma: np.ndarray | None, min_area: float, gap: float
+    ) -> list[list[int]]:
+        """Components grouped into objects: side-by-side fragments of one object (split by a pole or a
+        sign in front of it) share most of their rows, lie within `gap` pixels and have the same chroma.
+
+        `chroma` is the brightness-normalized BGR frame (None: merge by geometry alone)."""
+        kept = [i for i in range(1, len(stats)) if stats[i, 4] >= min_area]
+        means = {}
+        if chroma is not None:
+            for i in kept:
+                x, y, w, h = (int(v) for v in stats[i, :4])
+                means[i] = chromaticity(chroma[y : y + h, x : x + w])[labels[y : y + h, x : x + w] == i].mean(
+                    axis=0
+                )
+        parent = {i: i for i in kept}
+
+        def root(i: int) -> int:
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        for a_index, a in enumerate(kept):
+            ax, ay, aw, ah = (int(v) for v in stats[a, :4])
+            for b in kept[a_index + 1 :]:
+                bx, by, bw, bh = (int(v) for v in stats[b, :4])
+                rows = min(ay + ah, by + bh) - max(ay, by)
+                horizontal_gap = max(bx - (ax + aw), ax - (bx + bw))
+                if rows < 0.6 * min(ah, bh) or horizontal_gap > gap:
+                    continue
+                if (
+                    chroma is not None
+                    and float(np.linalg.norm(means[a] - means[b])) >= self.config.split_chroma
+                ):
+                    continue
+                parent[root(b)] = root(a)
+        groups: dict[int, list[int]] = {}
+        for i in kept:
+            groups.setdefault(root(i), []).append(i)
+        return list(groups.values())
+
+    def _split(
+        self, blob: np.ndarray, chroma: np.ndarray, min_area: float, min_side: float
+    ) -> list[tuple[int, int, int, int, int]]:
+        """Boxes (x, y, w, h, area) within a blob when it holds two objects of clearly different chroma.
+
+        Occluding objects merge into one foreground blob. Shading scales R, G and B alike, so it leaves the
+        rg chromaticity unchanged: a two-cluster split of the blob's chromaticity whose centres lie
+        `split_chroma` apart and whose parts are each a sizeable connected region separates the objects;
+        otherwise the blob stays whole ([]).
+        """
+        import cv2
+
+        pixels = chroma[blob]
+        if len(pixels) < 8:
+            return []
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
+        sample = np.ascontiguousarray(pixels[:: max(1, len(pixels) // 2000)])
+        _, _, centers = cv2.kmeans(sample, 2, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
+        if float(np.linalg.norm(centers[0] - centers[1])) < self.config.split_chroma:
+            return []
+        nearest = np.linalg.norm(pixels[:, None, :] - centers[None, :, :], axis=2).argmin(axis=1)
+        parts = []
+        for cluster in (0, 1):
+            part = np.zeros(blob.shape, np.uint8)
+            part[blob] = (nearest == cluster).astype(np.uint8) * 255
+            part = cv2.morphologyEx(part, cv2.MORPH_OPEN, self.open_kernel)
+            count, _, stats, _ = cv2.connectedComponentsWithStats(part, connectivity=8)
+            for index in range(1, count):
+                x, y, w, h, area = stats[index]
+                if (
+                    area >= min_area
+                    and w >= min_side
+                    and h >= min_side
+                    and area >= self.config.split_min_fraction * blob.sum()
+                ):
+                    parts.append((int(x), int(y), int(w), int(h), int(area)))
+        return parts if len(parts) >= 2 else []
+
+
+def chromaticity(image: np.ndarray) -> np.ndarray:
+    """(h, w, 2) float32 rg chromaticity x 100 of a BGR image: R / (R + G + B), G / (R + G + B), shading-invariant."""
+    pixels = image.astype(np.float32) + 1.0
+    total = pixels.sum(axis=2, keepdims=True)
+    return np.ascontiguousarray(pixels[:, :, [2, 1]] / total * 100.0)
 
 
 def crop_boxes(frame: np.ndarray, boxes: np.ndarray, size: int) -> np.ndarray:

@@ -75,6 +75,21 @@ def _image_record(message: Any, msgtype: str, topic: str) -> tuple[bytes, str, i
     return data.tobytes(), encoding, width, height
 
 
+def compressed_size(payload: bytes, encoding: str, topic: str) -> tuple[int, int]:
+    """(width, height) of a JPEG/PNG payload from its header (Pillow reads no pixels); a broken image is an error."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(payload)) as image:
+            return int(image.size[0]), int(image.size[1])
+    except (UnidentifiedImageError, OSError) as error:
+        raise InputError(
+            f"topic {topic}: an image message is not a readable {encoding} ({error}); the bag may be corrupt"
+        ) from error
+
+
 def extract_bag(
     bag: Path, out_dir: Path, config: ExtractConfig, progress: Progress | None = None
 ) -> dict[str, Any]:
@@ -154,8 +169,7 @@ def extract_bag(
                         continue
                     payload, encoding, width, height = _image_record(message, topics.image_type, topics.image)
                     if width == 0:
-                        decoded = decode_image(payload, encoding)
-                        height, width = decoded.shape[:2]
+                        width, height = compressed_size(payload, encoding, topics.image)
                     image_stream.write(payload)
                     for frame in frames:
                         image_slot[frame] = (image_position, len(payload), encoding, width, height)
