@@ -90,7 +90,7 @@ class BackgroundModel:
         import cv2
 
         mask, normalized = self._foreground(frame)
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         scale = self.config.scale
         boxes, scores = [], []
         size_factor = self.full_size[0] / 1920.0  # size limits are stated for a 1920 px wide image
@@ -191,10 +191,10 @@ class BackgroundModel:
         nearest = np.linalg.norm(pixels[:, None, :] - centers[None, :, :], axis=2).argmin(axis=1)
         parts = []
         for cluster in (0, 1):
-            part = np.zeros(blob.shape, np.uint8)
-            part[blob] = (nearest == cluster).astype(np.uint8) * 255
-            part = cv2.morphologyEx(part, cv2.MORPH_OPEN, self.open_kernel)
-            count, _, stats, _ = cv2.connectedComponentsWithStats(part, connectivity=8)
+            region = np.zeros(blob.shape, np.uint8)
+            region[blob] = (nearest == cluster).astype(np.uint8) * 255
+            opened = cv2.morphologyEx(region, cv2.MORPH_OPEN, self.open_kernel)
+            count, _, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
             for index in range(1, count):
                 x, y, w, h, area = stats[index]
                 if (
