@@ -30,6 +30,18 @@ def projective_depth(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return xy @ H[2, :2] + H[2, 2]
 
 
+def oriented(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """H scaled so that |H[2, 2]| = 1 and the LiDAR points xy (N, 2) in view have positive projective depth.
+
+    A homography and its negative map points alike; the sign says which side of the horizon is "in
+    front". Every H this tool produces is oriented on the pairs it was fitted to, so `projective_depth > 0`
+    means "in front of the camera" (H[2, 2] is -1 when the LiDAR origin's ground point lies behind it).
+    """
+    scale = H[2, 2] if abs(H[2, 2]) > 1e-12 else np.linalg.norm(H)
+    out = H / abs(scale)
+    return -out if len(xy) and np.median(projective_depth(out, xy)) < 0 else out
+
+
 def normalized(H: np.ndarray) -> np.ndarray:
     """H scaled so that ||H||_F = 1 and H[2, 2] >= 0 (a canonical representative)."""
     scaled = H / np.linalg.norm(H)
@@ -146,7 +158,7 @@ def check_mapping(H: np.ndarray, xy: np.ndarray) -> None:
 
 @dataclass(frozen=True)
 class HomographyFit:
-    H: np.ndarray  # (3, 3) LiDAR ground (x, y, 1) -> pixels (u, v, 1), H[2, 2] = 1
+    H: np.ndarray  # (3, 3) LiDAR ground (x, y, 1) -> pixels (u, v, 1), oriented: |H[2, 2]| = 1, in-view w > 0
     inliers: np.ndarray  # (N,) bool
     errors: np.ndarray  # (N,) pixels, for every input pair
 
@@ -208,11 +220,12 @@ def fit_homography(
             H, inliers = refined, kept
         except DegenerateError:
             pass  # keep the RANSAC solution
+    H = oriented(H, xy[inliers])
     return HomographyFit(H, inliers, reprojection_errors(H, xy, uv))
 
 
 def _robust_refinement(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: float) -> np.ndarray:
-    """H minimizing the soft-L1 robust sum of reprojection errors over all pairs, from a start H (H[2, 2] = 1)."""
+    """H minimizing the soft-L1 robust sum of reprojection errors over all pairs, from a start H; oriented on xy."""
     from scipy.optimize import least_squares
 
     def residuals(parameters: np.ndarray) -> np.ndarray:
@@ -221,7 +234,8 @@ def _robust_refinement(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: 
         w = np.where(np.abs(w) < 1e-12, 1e-12, w)
         return (homogeneous[:, :2] / w - uv).ravel()
 
+    start = H / H[2, 2]
     solution = least_squares(
-        residuals, H.ravel()[:8], loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
+        residuals, start.ravel()[:8], loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
     )
-    return np.append(solution.x, 1.0).reshape(3, 3)
+    return oriented(np.append(solution.x, 1.0).reshape(3, 3), xy)

@@ -258,6 +258,8 @@ def bootstrap(
         uv = np.concatenate([uv_samples[a], uv_samples[b]], axis=1)
         with np.errstate(all="ignore"):
             H = batched_dlt(xy, uv)
+            _, depth = batched_project(H, xy)
+            H *= np.where(np.median(depth, axis=1) < 0, -1.0, 1.0)[:, None, None]  # in-view points in front
             keep = _batched_plausible(H, xy, uv, fit_px=gate_px / 2)
         for start_index in range(0, int(keep.sum()), _SCORE_CHUNK):
             survivors = H[keep][start_index : start_index + _SCORE_CHUNK]

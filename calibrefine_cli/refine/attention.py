@@ -340,7 +340,7 @@ def predict_homographies(
     device: str = "cpu",
     batch_size: int = 32,
 ) -> np.ndarray:
-    """(R, 3, 3) frame-wise H* for `rows` (default all), each scaled so H*[2, 2] = 1."""
+    """(R, 3, 3) frame-wise H* for `rows` (default all), each scaled so |H*[2, 2]| = 1 (orientation kept)."""
     rows = np.arange(len(data)) if rows is None else rows
     torch_device = _device(device)
     model = model.to(torch_device).eval()
@@ -356,7 +356,7 @@ def predict_homographies(
             .numpy()
         )
     stacked = np.concatenate(out) if out else np.zeros((0, 3, 3))
-    return stacked / stacked[:, 2:3, 2:3]
+    return stacked / np.abs(stacked[:, 2:3, 2:3])
 
 
 def save_attention(

@@ -191,7 +191,7 @@ def refine_with_attention(
     theta = np.linalg.inv(H) @ predicted  # H_delta per frame
     mean_delta = theta[usable].mean(axis=0) if usable.any() else np.eye(3)
     global_H = H @ mean_delta
-    global_H /= global_H[2, 2]
+    global_H /= abs(global_H[2, 2])
     heldout_rows = np.flatnonzero(heldout)
     base_errors = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
     frame_errors = pair_errors(data, heldout_rows, framewise[heldout_rows])

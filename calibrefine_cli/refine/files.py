@@ -22,7 +22,7 @@ def calibration_document(
     metrics: dict[str, Any],
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    H = np.asarray(H, float) / float(H[2, 2])
+    H = np.asarray(H, float) / abs(float(H[2, 2]))  # keeps the orientation: in-view points have w > 0
     document = {
         "calibrefine_version": __version__,
         "stage": stage,
@@ -30,7 +30,7 @@ def calibration_document(
         "source_frame": "lidar (x, y on the ground plane, metres; z dropped)",
         "target_frame": "camera image (u right, v down, pixels; raw, undistorted not required)",
         "H_pixel_from_lidar_ground": H.tolist(),
-        "H_lidar_ground_from_pixel": (np.linalg.inv(H) / np.linalg.inv(H)[2, 2]).tolist(),
+        "H_lidar_ground_from_pixel": (np.linalg.inv(H) / abs(np.linalg.inv(H)[2, 2])).tolist(),
         "image_width": int(image_size[0]),
         "image_height": int(image_size[1]),
         "metrics": metrics,

@@ -137,7 +137,7 @@ def iterative_refinement(
             )
             translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
             H_best = translation @ H_best
-            H_best /= H_best[2, 2]
+            H_best /= abs(H_best[2, 2])
             adopted_frame = frame + 1
             accumulated = []
             start_frame = frame + 1
