@@ -1,4 +1,4 @@
-"""Detection speed (ms per frame, camera and LiDAR) and quality against simulator truth, 1080p / 32 channels.
+"""Detection speed (ms per frame, camera and LiDAR, beside the extract floor) and quality against truth, 1080p / 32 ch.
 
 Usage: python benchmarks/detect.py [--frames 300] [--bags DIR]
 """
@@ -27,6 +27,9 @@ def main() -> None:
         bag = site_bag(bags, 301, args.frames)
         work = Path(temporary) / "work"
         config = Config()
+        from extract import floor
+
+        floor_fps = floor(bag)
         run_extract(bag, work, config)
         result = run_detect(work, config, force=True)
         timings = result.manifest["counts"]["timings_s"]
@@ -35,6 +38,7 @@ def main() -> None:
         print(
             f"detect at 1080p / 32 channels, {frames} frames: {1000 * total / frames:.1f} ms/frame -> {frames / total:.1f} frames/s"
         )
+        print(f"  extract floor (read + decode) in this run: {floor_fps:.1f} frames/s")
         for name, seconds in timings.items():
             print(f"  {name:14s} {1000 * seconds / frames:6.1f} ms/frame")
         quality = evaluate_work(work)["detection"]

@@ -45,6 +45,9 @@ def main() -> None:
         help="Mean moving objects (about 15 x 15 candidates per frame at 24).",
     )
     parser.add_argument("--bags", type=Path, default=None)
+    parser.add_argument(
+        "--save-model", type=Path, default=None, help="Write the truth-trained checkpoint here."
+    )
     args = parser.parse_args()
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as temporary:
@@ -61,7 +64,7 @@ def main() -> None:
         test_data = training_data(test_work)
         truth_labels(test_work, test_data)
         settings = TrainSettings(epochs=args.epochs, time_budget_s=1e9)
-        model, training = train_cfd(train_data, settings)
+        model, training = train_cfd(train_data, settings, args.save_model)
         per_epoch = training["seconds"] / max(1, len(training["history"]))
         frames = list(range(test_data.detections.frames))
         table = evaluate_cfd(model, test_data, frames, torch.device("cpu"))
