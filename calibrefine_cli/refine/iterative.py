@@ -172,7 +172,9 @@ def iterative_refinement(
             if winner == "before_flag":
                 # a false alarm: the old matrix still explains the new frames best; restore its state
                 result.flags[-1]["dismissed"] = True
-                H_best, start_frame, adopted_frame = prior_H, prior_start, prior_adopted
+                H_best, start_frame = prior_H, prior_start
+                adopted_frame = max(prior_adopted, frame + 1 - 10 * config.monitor_window)
+                residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
                 accumulated = prior_accumulated + accumulated
             else:
                 result.flags[-1]["dismissed"] = False
@@ -185,7 +187,9 @@ def iterative_refinement(
                             config.gate_px / 2,
                         ).H
                 H_best = candidates[winner]
-                adopted_frame = frame + 1
+                # the monitor's baseline: the frames since the flag, re-matched under the new matrix
+                adopted_frame = start_frame
+                residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
         elif (
             result.flags
             and not result.flags[-1].get("dismissed")
@@ -211,7 +215,9 @@ def iterative_refinement(
             previous = H_best
             H_best = _recalibrate(det, H_best, accumulated, start_frame, frame, config, result)
             if H_best is not previous:
-                adopted_frame = frame + 1
+                # re-match the recent frames under the new matrix so the monitor keeps a baseline (no blind warm-up)
+                adopted_frame = max(start_frame, frame + 1 - 10 * config.monitor_window)
+                residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
         if callable(progress):
             progress(frame + 1, det.frames)
     result.H = H_best
@@ -221,6 +227,22 @@ def iterative_refinement(
         uv = det.camera_uv[[p[1] for p in accumulated]]
         result.final_errors = reprojection_errors(H_best, xy, uv)
     return result
+
+
+def _residual_entries(
+    H: np.ndarray, det: DetectionSet, frames: range, gate: float
+) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(frame, matched camera points (K, 2), residuals (K, 2) px) of `frames` under H, for the monitor's log."""
+    entries = []
+    for frame in frames:
+        uv = det.camera_uv[det.camera_rows[frame]]
+        xy = det.lidar_xy[det.lidar_rows[frame]]
+        lidar_index, camera_index = frame_matches(H, xy, uv, gate)
+        if len(lidar_index):
+            entries.append((frame, uv[camera_index], uv[camera_index] - project(H, xy[lidar_index])))
+        else:
+            entries.append((frame, np.zeros((0, 2)), np.zeros((0, 2))))
+    return entries
 
 
 def _monitor(
