@@ -17,9 +17,8 @@ import numpy as np
 
 from calibrefine_cli.config import MatchConfig, scaled_pixels
 from calibrefine_cli.errors import InputError
-from calibrefine_cli.geometry.homography import project, projective_depth
 from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
-from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.bootstrap import bootstrap, project_in_front
 from calibrefine_cli.match.frames import DetectionSet, load_detections
 from calibrefine_cli.match.train import (
     TrainingData,
@@ -62,11 +61,8 @@ def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -
     width, height = det.image_size
     out = []
     for rows in det.lidar_rows:
-        xy = det.lidar_xy[rows]
-        uv = project(H, xy) if len(rows) else np.zeros((0, 2))
-        inside = (
-            (projective_depth(H, xy) > 0) & (uv[:, 0] > -margin * width) & (uv[:, 0] < (1 + margin) * width)
-        )
+        uv = project_in_front(H, det.lidar_xy[rows])  # NaN behind the camera: every comparison below is False
+        inside = (uv[:, 0] > -margin * width) & (uv[:, 0] < (1 + margin) * width)
         inside &= (uv[:, 1] > -margin * height) & (uv[:, 1] < (1 + margin) * height)
         out.append(rows[inside])
     return out
@@ -74,8 +70,7 @@ def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -
 
 def prior_mask(H: np.ndarray, uv: np.ndarray, xy: np.ndarray, gate_px: float) -> np.ndarray:
     """(C, L) 1.0 where H projects LiDAR center xy (L, 2) within `gate_px` of camera center uv (C, 2), else 0.0."""
-    projected = project(H, xy)
-    projected[projective_depth(H, xy) <= 0] = np.nan
+    projected = project_in_front(H, xy)
     distance = np.linalg.norm(uv[:, None, :] - projected[None, :, :], axis=2)
     return np.where(distance < gate_px, 1.0, 0.0)
 

@@ -22,6 +22,7 @@ from torch import nn
 
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
+from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator, position_features
 
@@ -51,12 +52,6 @@ class TrainSettings:
     device: str = "cpu"
     time_budget_s: float = 240.0
     validation_every: int = 10  # every k-th frame is validation
-
-
-def _device(name: str) -> torch.device:
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ModelError("--device cuda was asked for but no CUDA device is available; use --device cpu")
-    return torch.device(name)
 
 
 def _crops_tensor(crops: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -107,7 +102,7 @@ def train_cfd(
     """Train (or resume from `checkpoint`) and return the EMA model and its validation metrics."""
     torch.manual_seed(settings.seed)
     np.random.seed(settings.seed)
-    device = _device(settings.device)
+    device = torch_device(settings.device)
     det = data.detections
     config = config or CFDConfig(
         crop_px=data.crops.shape[1] if len(data.crops) else 48,
@@ -158,16 +153,13 @@ def train_cfd(
         epoch_loss = 0.0
         for batch_start in range(0, len(order), settings.batch_frames):
             frames = order[batch_start : batch_start + settings.batch_frames]
-            scale = (
-                min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total_steps)))
-            )
             for group in optimizer.param_groups:
-                group["lr"] = settings.learning_rate * max(scale, 0.01)
+                group["lr"] = settings.learning_rate * learning_rate_scale(step, warmup, total_steps)
             loss = _batch_loss(model, data, frames, device, det.image_size, pos_weight)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            _ema_update(ema, model, settings.ema_decay, step)
+            ema_update(ema, model, settings.ema_decay, step)
             epoch_loss += float(loss.detach()) * len(frames)
             step += 1
         metrics = evaluate_cfd(ema, data, validation, device)
@@ -254,15 +246,6 @@ def _batch_loss(
 
 
 @torch.no_grad()
-def _ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int) -> None:
-    effective = min(decay, (1 + step) / (10 + step))
-    for target, source in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
-        if target.dtype.is_floating_point:
-            target.mul_(effective).add_(source.detach(), alpha=1 - effective)
-        else:
-            target.copy_(source)
-
-
 @torch.no_grad()
 def score_frames(
     model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device
@@ -420,4 +403,4 @@ def load_model(path: Path, device: str = "cpu") -> tuple[CommonFeatureDiscrimina
         raise ModelError(
             f"{path}: checkpoint weights do not fit its configuration ({str(error).splitlines()[0][:160]}); retrain it"
         ) from error
-    return model.to(_device(device)).eval(), state
+    return model.to(torch_device(device)).eval(), state

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from calibrefine_cli.errors import DegenerateError, ModelError
+from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
 
 Progress = Callable[[int, int], None]
 FORMAT = "calibrefine-attention-1"
@@ -238,12 +239,6 @@ def _pair_errors(H_star: torch.Tensor, batch: _Batch) -> torch.Tensor:
     return torch.where(batch.pair_mask, distance, torch.zeros_like(distance))
 
 
-def _device(name: str) -> torch.device:
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ModelError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
-    return torch.device(name)
-
-
 def train_attention(
     data: AttentionData,
     H: np.ndarray,
@@ -266,7 +261,7 @@ def train_attention(
             "record more frames or widen --gate"
         )
     torch.manual_seed(settings.seed)
-    device = _device(settings.device)
+    device = torch_device(settings.device)
     model = copy.deepcopy(start) if start is not None else AttentionRefiner(config)
     model = model.to(device).train()
     ema = copy.deepcopy(model).eval()
@@ -295,9 +290,8 @@ def train_attention(
             count = int(batch.pair_mask.sum())
             if count == 0:
                 continue
-            scale = min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, step / total)))
             for group in optimizer.param_groups:
-                group["lr"] = settings.learning_rate * max(scale, 0.01)
+                group["lr"] = settings.learning_rate * learning_rate_scale(step, warmup, total)
             theta = _theta(model, batch).double()
             H_star = corrected_homographies(H_tensor, normalization, theta, config.correction_scale)
             loss = (_pair_errors(H_star, batch) ** 2).sum() / count / gate_px**2
@@ -305,15 +299,7 @@ def train_attention(
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
-            with torch.no_grad():
-                decay = min(settings.ema_decay, (1 + step) / (10 + step))
-                for target, source in zip(
-                    ema.state_dict().values(), model.state_dict().values(), strict=True
-                ):
-                    if target.dtype.is_floating_point:
-                        target.mul_(decay).add_(source, alpha=1 - decay)
-                    else:
-                        target.copy_(source)
+            ema_update(ema, model, settings.ema_decay, step)
             epoch_loss += float(loss.detach()) * count
             epoch_pairs += count
             step += 1
@@ -342,13 +328,13 @@ def predict_homographies(
 ) -> np.ndarray:
     """(R, 3, 3) frame-wise H* for `rows` (default all), each scaled so |H*[2, 2]| = 1 (orientation kept)."""
     rows = np.arange(len(data)) if rows is None else rows
-    torch_device = _device(device)
-    model = model.to(torch_device).eval()
-    H_tensor = torch.as_tensor(H, dtype=torch.float64, device=torch_device)[None]
-    normalization = torch.as_tensor(data.normalization, dtype=torch.float64, device=torch_device)
+    target_device = torch_device(device)
+    model = model.to(target_device).eval()
+    H_tensor = torch.as_tensor(H, dtype=torch.float64, device=target_device)[None]
+    normalization = torch.as_tensor(data.normalization, dtype=torch.float64, device=target_device)
     out = []
     for begin in range(0, len(rows), batch_size):
-        batch = _Batch(data, rows[begin : begin + batch_size], H, torch_device)
+        batch = _Batch(data, rows[begin : begin + batch_size], H, target_device)
         theta = _theta(model, batch).double()
         out.append(
             corrected_homographies(H_tensor, normalization, theta, model.config.correction_scale)

@@ -1,0 +1,35 @@
+"""Training helpers shared by the learned stages (the CFD matcher and the attention refinement)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from calibrefine_cli.errors import ModelError
+
+
+def torch_device(name: str) -> torch.device:
+    """The torch device for `--device NAME`; asking for CUDA without one is a ModelError (exit 2)."""
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ModelError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
+    return torch.device(name)
+
+
+def learning_rate_scale(step: int, warmup_steps: int, total_steps: int) -> float:
+    """Linear warm-up then cosine decay (paper "Training Details"), floored at 1 % of the base rate."""
+    warm = min(1.0, (step + 1) / max(1, warmup_steps))
+    cosine = 0.5 * (1 + math.cos(math.pi * min(1.0, step / max(1, total_steps))))
+    return max(warm * cosine, 0.01)
+
+
+@torch.no_grad()
+def ema_update(ema: nn.Module, model: nn.Module, decay: float, step: int) -> None:
+    """Exponential moving average of the weights; the decay ramps up over the first steps."""
+    effective = min(decay, (1 + step) / (10 + step))
+    for target, source in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
+        if target.dtype.is_floating_point:
+            target.mul_(effective).add_(source.detach(), alpha=1 - effective)
+        else:
+            target.copy_(source)
