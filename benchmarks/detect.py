@@ -6,6 +6,7 @@ Usage: python benchmarks/detect.py [--frames 300] [--bags DIR]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -32,15 +33,29 @@ def main() -> None:
         floor_fps = floor(bag)
         run_extract(bag, work, config)
         result = run_detect(work, config, force=True)
-        timings = result.manifest["counts"]["timings_s"]
-        frames = result.manifest["counts"]["frames"]
-        total = sum(timings.values())
+        counts = result.manifest["counts"]
+        timings, wall = counts["timings_s"], counts["wall_s"]
+        frames = counts["frames"]
+        total = wall["background_s"] + wall["frames_s"]
         print(
-            f"detect at 1080p / 32 channels, {frames} frames: {1000 * total / frames:.1f} ms/frame -> {frames / total:.1f} frames/s"
+            f"detect (camera + LiDAR) at 1080p / 32 channels, {frames} frames, wall time including the background "
+            f"models: {1000 * total / frames:.1f} ms/frame -> {frames / total:.1f} frames/s"
         )
         print(f"  extract floor (read + decode) in this run: {floor_fps:.1f} frames/s")
+        print(
+            f"  background models {wall['background_s']:.2f} s; frame loop {1000 * wall['frames_s'] / frames:.1f} ms/frame wall"
+        )
+        print("  busy time per part (they overlap: LiDAR in a worker process, decoding on a thread):")
         for name, seconds in timings.items():
-            print(f"  {name:14s} {1000 * seconds / frames:6.1f} ms/frame")
+            if name != "background_s":
+                print(f"    {name:12s} {1000 * seconds / frames:6.1f} ms/frame")
+        serial = Config(lidar=dataclasses.replace(config.lidar, parallel_min_frames=-1))
+        counts = run_detect(work, serial, force=True).manifest["counts"]
+        serial_total = counts["wall_s"]["background_s"] + counts["wall_s"]["frames_s"]
+        print(
+            f"  the same in one process (lidar.parallel_min_frames = -1): {frames / serial_total:.1f} frames/s; "
+            f"worker process speed-up x{serial_total / total:.2f}"
+        )
         quality = evaluate_work(work)["detection"]
         print(
             "quality against truth: "

@@ -56,9 +56,13 @@ class LidarDetectConfig:
     eps_m: float = 1.5  # m: DBSCAN neighbourhood radius (in x, y; z is compressed)
     min_points: int = 6  # DBSCAN core-point neighbours
     z_scale: float = 0.1  # z is multiplied by this before DBSCAN (ring gaps are vertical)
+    voxel_m: float = (
+        0.2  # m (z after z_scale): DBSCAN runs on weighted voxel centroids of this size (0: on points)
+    )
     min_cluster_points: int = 8  # smallest cluster kept
     max_cluster_extent_m: float = 16.0  # m: clusters larger than this are structure, not objects
     sample_points: int = 128  # fixed-size point sample per cluster for the matcher
+    parallel_min_frames: int = 100  # bags with this many frames detect LiDAR in a worker process (-1: never)
 
 
 @dataclass(frozen=True)

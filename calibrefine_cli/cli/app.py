@@ -42,18 +42,29 @@ def root(
         bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")
     ] = False,
     debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks for errors.")] = False,
+    config: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="YAML file of parameters, shaped like `calib config dump` (any subset); options override it.",
+        ),
+    ] = None,
 ) -> None:
     """calibrefine: calibrate a LiDAR to a camera from recorded logs, fully automatically."""
+    from calibrefine_cli.cli.options import CONFIG_FILE
+
+    CONFIG_FILE[:] = [config] if config is not None else []
 
 
 @config_app.command("dump")
 def config_dump() -> None:
-    """Print every parameter with its default (YAML)."""
+    """Print every parameter (YAML): the defaults, or the values after `calib --config FILE`."""
     import yaml
 
-    from calibrefine_cli.config import Config, to_dict
+    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.config import to_dict
 
-    sys.stdout.write(yaml.safe_dump(to_dict(Config()), sort_keys=False))
+    sys.stdout.write(yaml.safe_dump(to_dict(build_config()), sort_keys=False))
 
 
 @app.command()

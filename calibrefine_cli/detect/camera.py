@@ -31,13 +31,18 @@ class CameraDetections:
 class BackgroundModel:
     """Median background of sampled frames at the processing scale."""
 
-    def __init__(self, frames: list[np.ndarray], config: CameraDetectConfig) -> None:
+    def __init__(
+        self, frames: list[np.ndarray], config: CameraDetectConfig, full_size: tuple[int, int] | None = None
+    ) -> None:
+        """frames: BGR images at full resolution or already reduced (e.g. decoded at half size);
+        full_size: (width, height) of the full-resolution image, pixels (default: the first frame's)."""
         import cv2
 
         if not frames:
             raise ValueError("a background needs at least one frame")
         self.config = config
-        self.full_size = (frames[0].shape[1], frames[0].shape[0])
+        self.full_size = full_size or (frames[0].shape[1], frames[0].shape[0])
+        self.size = (round(self.full_size[0] * config.scale), round(self.full_size[1] * config.scale))
         small = [self._shrink(frame) for frame in frames]
         self.background = np.median(np.stack(small), axis=0).astype(np.uint8)
         grey = cv2.cvtColor(self.background, cv2.COLOR_BGR2GRAY)
@@ -47,15 +52,12 @@ class BackgroundModel:
         self.close_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * kernel + 1, 2 * kernel + 1))
 
     def _shrink(self, frame: np.ndarray) -> np.ndarray:
+        """The frame at the processing scale (a frame already at that size is returned as is)."""
         import cv2
 
-        if self.config.scale == 1.0:
+        if (frame.shape[1], frame.shape[0]) == self.size:
             return frame
-        size = (
-            round(frame.shape[1] * self.config.scale),
-            round(frame.shape[0] * self.config.scale),
-        )
-        return cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+        return cv2.resize(frame, self.size, interpolation=cv2.INTER_AREA)
 
     def foreground(self, frame: np.ndarray) -> np.ndarray:
         """(h, w) uint8 mask at the processing scale (255 = foreground)."""
@@ -70,17 +72,20 @@ class BackgroundModel:
         gain = float(np.median(grey / self.background_grey_sample))
         normalized = cv2.convertScaleAbs(small, alpha=1.0 / max(gain, 1e-3))
         difference = cv2.absdiff(normalized, self.background)
-        moving = difference.max(axis=2) > self.config.diff_threshold
-        rows, cols = np.nonzero(moving)
-        if len(rows):
+        blue, green, red = cv2.split(difference)
+        channel_max = cv2.max(cv2.max(blue, green), red)  # numpy's max over axis 2 is ~10x slower
+        _, mask = cv2.threshold(channel_max, self.config.diff_threshold, 255, cv2.THRESH_BINARY)
+        moving = cv2.findNonZero(mask)  # int32 x, y of the moving pixels; faster than np.nonzero
+        if moving is not None:
+            cols, rows = moving.reshape(-1, 2).T
             # shadow: darker by a similar factor in every channel (chroma kept) -> not foreground
             ratio = (normalized[rows, cols].astype(np.float32) + 1.0) / (
                 self.background[rows, cols].astype(np.float32) + 1.0
             )
-            high, low = ratio.max(axis=1), ratio.min(axis=1)
+            high = np.maximum(np.maximum(ratio[:, 0], ratio[:, 1]), ratio[:, 2])
+            low = np.minimum(np.minimum(ratio[:, 0], ratio[:, 1]), ratio[:, 2])
             shadow = (high < 0.92) & (low > 0.45) & (high - low < 0.06)
-            moving[rows[shadow], cols[shadow]] = False
-        mask = moving.astype(np.uint8) * 255
+            mask[rows[shadow], cols[shadow]] = 0
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self.open_kernel)
         return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, self.close_kernel), normalized
 
@@ -112,7 +117,8 @@ class BackgroundModel:
                 continue
             parts: list[tuple[int, int, int, int, int]] = []
             if chroma is not None and area >= 4 * min_area:
-                blob = np.isin(labels[y0:y1, x0:x1], members)
+                window = labels[y0:y1, x0:x1]
+                blob = window == members[0] if len(members) == 1 else np.isin(window, members)
                 parts = self._split(blob, chromaticity(chroma[y0:y1, x0:x1]), min_area, min_side)
             for px, py, pw, ph, part_area in parts or [(0, 0, w, h, area)]:
                 fill = part_area / float(pw * ph)
@@ -185,14 +191,16 @@ class BackgroundModel:
             return []
         criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
         sample = np.ascontiguousarray(pixels[:: max(1, len(pixels) // 2000)])
+        cv2.setRNGSeed(0)  # k-means++ seeding draws from OpenCV's RNG: same boxes in any run or thread
         _, _, centers = cv2.kmeans(sample, 2, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
         if float(np.linalg.norm(centers[0] - centers[1])) < self.config.split_chroma:
             return []
-        nearest = np.linalg.norm(pixels[:, None, :] - centers[None, :, :], axis=2).argmin(axis=1)
+        nearest = _squared_distance(pixels, centers[1]) < _squared_distance(pixels, centers[0])
+        blob_pixels = len(pixels)
         parts = []
         for cluster in (0, 1):
             region = np.zeros(blob.shape, np.uint8)
-            region[blob] = (nearest == cluster).astype(np.uint8) * 255
+            region[blob] = (nearest == cluster).astype(np.uint8) * 255  # False/True = cluster 0/1
             opened = cv2.morphologyEx(region, cv2.MORPH_OPEN, self.open_kernel)
             count, _, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
             for index in range(1, count):
@@ -201,26 +209,37 @@ class BackgroundModel:
                     area >= min_area
                     and w >= min_side
                     and h >= min_side
-                    and area >= self.config.split_min_fraction * blob.sum()
+                    and area >= self.config.split_min_fraction * blob_pixels
                 ):
                     parts.append((int(x), int(y), int(w), int(h), int(area)))
         return parts if len(parts) >= 2 else []
 
 
+def _squared_distance(points: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """(N,) squared distance of (N, 2) points to a (2,) center."""
+    return (points[:, 0] - center[0]) ** 2 + (points[:, 1] - center[1]) ** 2
+
+
 def chromaticity(image: np.ndarray) -> np.ndarray:
     """(h, w, 2) float32 rg chromaticity x 100 of a BGR image: R / (R + G + B), G / (R + G + B), shading-invariant."""
     pixels = image.astype(np.float32) + 1.0
-    total = pixels.sum(axis=2, keepdims=True)
-    return np.ascontiguousarray(pixels[:, :, [2, 1]] / total * 100.0)
+    scale = 100.0 / (pixels[:, :, 0] + pixels[:, :, 1] + pixels[:, :, 2])  # not sum(axis=2): 5x slower
+    out = np.empty((*image.shape[:2], 2), np.float32)
+    out[:, :, 0] = pixels[:, :, 2] * scale
+    out[:, :, 1] = pixels[:, :, 1] * scale
+    return out
 
 
-def crop_boxes(frame: np.ndarray, boxes: np.ndarray, size: int) -> np.ndarray:
-    """(N, size, size, 3) uint8 crops of `boxes` (padded by 10%) from a BGR frame."""
+def crop_boxes(frame: np.ndarray, boxes: np.ndarray, size: int, frame_scale: float = 1.0) -> np.ndarray:
+    """(N, size, size, 3) uint8 crops of `boxes` (padded by 10%) from a BGR frame.
+
+    boxes: (N, 4) u0, v0, u1, v1 in full-resolution pixels; frame_scale: the frame's size relative to
+    full resolution (0.5 for an image decoded at half size)."""
     import cv2
 
     height, width = frame.shape[:2]
     crops = np.zeros((len(boxes), size, size, 3), np.uint8)
-    for index, (u0, v0, u1, v1) in enumerate(boxes):
+    for index, (u0, v0, u1, v1) in enumerate(np.asarray(boxes, float) * frame_scale):
         pad_u, pad_v = 0.1 * (u1 - u0), 0.1 * (v1 - v0)
         a, b = int(max(0, u0 - pad_u)), int(max(0, v0 - pad_v))
         c, d = int(min(width, np.ceil(u1 + pad_u))), int(min(height, np.ceil(v1 + pad_v)))

@@ -80,6 +80,22 @@ def fit_ground(
     return np.asarray(plane, float)
 
 
+def nan_percentile(stack: np.ndarray, percent: float) -> np.ndarray:
+    """Percentile over axis 0 ignoring NaN, linear interpolation (as np.nanpercentile, which loops
+    in Python per cell and is ~50x slower on a range-image stack); NaN where a cell has no value.
+
+    stack: (S, ...) float; returns (...) float of the same dtype."""
+    ordered = np.sort(stack, axis=0)  # NaN sorts last
+    valid = np.isfinite(ordered).sum(axis=0)
+    position = percent / 100.0 * np.maximum(valid - 1, 0)
+    lower = np.floor(position).astype(np.int64)
+    upper = np.minimum(lower + 1, np.maximum(valid - 1, 0))
+    low_value = np.take_along_axis(ordered, lower[None], axis=0)[0]
+    high_value = np.take_along_axis(ordered, upper[None], axis=0)[0]
+    result = low_value + (high_value - low_value) * (position - lower)
+    return np.where(valid > 0, result, np.nan).astype(stack.dtype)
+
+
 class RangeBackground:
     """Per-cell background range from sampled sweeps, plus the ground plane."""
 
@@ -94,12 +110,7 @@ class RangeBackground:
         for index, sweep in enumerate(nonempty):
             ring, column = ring_and_azimuth(sweep, config.azimuth_bins, self.rings)
             stack[index, ring, column] = np.linalg.norm(sweep[:, :3], axis=1)
-        with np.errstate(all="ignore"):
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                background = np.nanpercentile(stack, 90, axis=0)
+        background = nan_percentile(stack, 90.0)
         background = np.where(np.isfinite(background), background, np.inf).astype(np.float32)
         # the nearest background over +-1 azimuth bins absorbs azimuth jitter at bin edges
         self.background = np.minimum(
@@ -133,16 +144,33 @@ class RangeBackground:
 
 
 def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random.Generator) -> Clusters:
-    """DBSCAN (scikit-learn) over foreground points, then per-cluster summaries."""
+    """DBSCAN (scikit-learn) over foreground points (or their voxel centroids, weighted by point
+    count, when `config.voxel_m` > 0), then per-cluster summaries."""
     from sklearn.cluster import DBSCAN
 
     if len(points) < config.min_cluster_points:
         return Clusters.empty(config.sample_points)
     # z is compressed so that the vertical gap between rings at long range does not split an object
-    scaled = points[:, :3] * np.array([1.0, 1.0, config.z_scale])
-    labels = DBSCAN(eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree").fit_predict(
-        scaled
-    )
+    scaled = points[:, :3].astype(np.float64) * np.array([1.0, 1.0, config.z_scale])
+    if config.voxel_m > 0:
+        # DBSCAN over voxel centroids weighted by their point counts: the same clusters (to within a
+        # voxel at a cluster's rim) at a fraction of the neighbour queries of a dense car's points
+        keys = np.floor(scaled / config.voxel_m).astype(np.int64)
+        keys -= keys.min(axis=0)
+        span = keys.max(axis=0) + 1
+        flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+        _, voxel_of_point, weights = np.unique(flat, return_inverse=True, return_counts=True)
+        centroids = np.zeros((len(weights), 3))
+        np.add.at(centroids, voxel_of_point, scaled)
+        centroids /= weights[:, None]
+        voxel_labels = DBSCAN(
+            eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree"
+        ).fit_predict(centroids, sample_weight=weights)
+        labels = voxel_labels[voxel_of_point]
+    else:
+        labels = DBSCAN(eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree").fit_predict(
+            scaled
+        )
     groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
     return summarize_clusters(points, groups, config, rng)
 

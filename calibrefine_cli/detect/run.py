@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +25,91 @@ def _sample_indices(count: int, wanted: int) -> list[int]:
     return sorted(set(np.linspace(0, count - 1, min(wanted, count)).round().astype(int).tolist()))
 
 
+ImportedBoxes = dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]]
+
+
+class LidarPipeline:
+    """LiDAR detection over a frame store: the range-image background, then clusters per sweep.
+
+    Lives in the detecting process, or in a worker process beside the camera (`calibrefine_cli.detect.worker`)."""
+
+    def __init__(self, extract_dir: Path, config: LidarDetectConfig, imported: ImportedBoxes | None) -> None:
+        import time
+
+        tick = time.perf_counter()
+        self.store = FrameStore(extract_dir)
+        self.config = config
+        self.imported = imported
+        count = len(self.store)
+        self.background = RangeBackground(
+            [np.array(self.store.cloud(i)) for i in _sample_indices(count, config.background_frames)],
+            config,
+        )
+        self.background_s = time.perf_counter() - tick
+
+    def frames(self, frames: list[int]) -> tuple[list[Clusters], float, float]:
+        """Clusters of each frame, with the (read, detect) seconds they took."""
+        import time
+
+        read_s = detect_s = 0.0
+        out = []
+        for frame in frames:
+            tick = time.perf_counter()
+            cloud = np.array(self.store.cloud(frame))
+            read = time.perf_counter()
+            rng = np.random.default_rng((0, frame))  # per frame: the same samples in any process
+            if self.imported is not None:
+                boxes = self.imported.get(frame, [])
+                groups = [points_in_box(cloud, center, size, yaw) for center, size, yaw, _, _ in boxes]
+                out.append(
+                    summarize_clusters(
+                        cloud, groups, self.config, rng, [b[3] for b in boxes], [b[4] for b in boxes]
+                    )
+                )
+            else:
+                out.append(self.background.detect(cloud, rng))
+            read_s += read - tick
+            detect_s += time.perf_counter() - read
+        return out, read_s, detect_s
+
+
+class _LidarRunner:
+    """The LiDAR pipeline in this process, or in a worker process beside the camera (replies in order)."""
+
+    def __init__(
+        self, extract_dir: Path, config: LidarDetectConfig, imported: ImportedBoxes | None, in_worker: bool
+    ) -> None:
+        from calibrefine_cli.detect.worker import WorkerClient
+
+        self.local: LidarPipeline | None = None
+        self.worker: WorkerClient | None = None
+        self.results: deque[Any] = deque()
+        if in_worker:
+            self.worker = WorkerClient()
+            self.worker.send("start", extract_dir, config, imported)
+        else:
+            self.local = LidarPipeline(extract_dir, config, imported)
+            self.results.append((self.local.background.ground, self.local.background_s))
+
+    def request(self, frames: list[int]) -> None:
+        """Queue the clusters of `frames`; `result` returns them in request order."""
+        if self.worker is not None:
+            self.worker.send("frames", frames)
+        else:
+            assert self.local is not None
+            self.results.append(self.local.frames(frames))
+
+    def result(self) -> Any:
+        """The next reply: (ground, background seconds) first, then one per `request`."""
+        if self.worker is not None:
+            return self.worker.receive()
+        return self.results.popleft()
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+
+
 def detect_frames(
     store: FrameStore,
     out_dir: Path,
@@ -30,32 +117,18 @@ def detect_frames(
     lidar: LidarDetectConfig,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
-    """Detect objects in every frame and write camera/lidar tables, crops, point samples, ground."""
+    """Detect objects in every frame and write camera/lidar tables, crops, point samples, ground.
+
+    Bags of at least `lidar.parallel_min_frames` frames detect LiDAR objects in a second (spawned)
+    process while this one detects camera objects, with the next image decoded on a thread; on 2 cores
+    the two detectors then take about the time of the slower one. The results are the same either way
+    (each frame's point samples come from a generator seeded by the frame index)."""
     import time
 
     count = len(store)
-    rng = np.random.default_rng(0)
-    timings = {"camera_s": 0.0, "lidar_s": 0.0, "decode_s": 0.0, "background_s": 0.0}
+    timings = {"camera_s": 0.0, "lidar_s": 0.0, "decode_s": 0.0}
     started = time.perf_counter()
-    imported_camera: dict[int, CameraDetections] | None = None
-    unmatched_camera_rows = 0
-    camera_model: Any = None
-    if camera.detector == "import":
-        if camera.detections_file is None:
-            raise InputError("--camera-detector import needs --camera-detections FILE")
-        imported_camera, unmatched_camera_rows = _import_camera(Path(camera.detections_file), store)
-    elif camera.detector == "yolo":
-        camera_model = YoloDetector(camera.weights)
-    elif camera.detector == "background":
-        camera_model = BackgroundModel(
-            [store.image(i) for i in _sample_indices(count, camera.background_frames)], camera
-        )
-    else:
-        raise InputError(f"unknown camera detector '{camera.detector}'; choose background, yolo or import")
-    background = RangeBackground(
-        [np.array(store.cloud(i)) for i in _sample_indices(count, lidar.background_frames)], lidar
-    )
-    imported_lidar: dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]] | None = None
+    imported_lidar: ImportedBoxes | None = None
     unmatched_lidar_rows = 0
     if lidar.detector == "import":
         if lidar.detections_file is None:
@@ -63,71 +136,90 @@ def detect_frames(
         imported_lidar, unmatched_lidar_rows = _import_lidar(Path(lidar.detections_file), store)
     elif lidar.detector != "background":
         raise InputError(f"unknown LiDAR detector '{lidar.detector}'; choose background or import")
-    timings["background_s"] = time.perf_counter() - started
+    imported_camera: dict[int, CameraDetections] | None = None
+    unmatched_camera_rows = 0
+    if camera.detector == "import":
+        if camera.detections_file is None:
+            raise InputError("--camera-detector import needs --camera-detections FILE")
+        imported_camera, unmatched_camera_rows = _import_camera(Path(camera.detections_file), store)
+    elif camera.detector not in ("yolo", "background"):
+        raise InputError(f"unknown camera detector '{camera.detector}'; choose background, yolo or import")
+    in_worker = 0 <= lidar.parallel_min_frames <= count
+    # the background detector works at half size or less: decode large JPEGs at half size (DCT scaling,
+    # ~2x cheaper). Crops then come from the half-size image too, which costs matching accuracy below
+    # ~1600 px width (measured on 640x360: truth-pair AED 6.25 -> 6.44 px), so smaller images decode whole.
+    reduction = (
+        2 if camera.detector == "background" and camera.scale <= 0.5 and store.image_size[0] >= 1600 else 1
+    )
+    runner = _LidarRunner(store.directory, lidar, imported_lidar, in_worker)
+    try:
+        camera_model: Any = None
+        if camera.detector == "yolo":
+            camera_model = YoloDetector(camera.weights)
+        elif camera.detector == "background":
+            with ThreadPoolExecutor(2) as decoders:  # JPEG decoding releases the GIL
+                sampled = list(
+                    decoders.map(
+                        lambda frame: store.image(frame, reduction),
+                        _sample_indices(count, camera.background_frames),
+                    )
+                )
+            camera_model = BackgroundModel(sampled, camera, store.image_size)
+        ground, lidar_background_s = runner.result()
+        background_s = time.perf_counter() - started
 
-    camera_rows: dict[str, list[Any]] = {
-        k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
-    }
-    lidar_rows: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "frame",
-            "det",
-            "x",
-            "y",
-            "z",
-            "fx",
-            "fy",
-            "sx",
-            "sy",
-            "sz",
-            "points",
-            "intensity_mean",
-            "intensity_std",
-            "label",
-            "score",
-        )
-    }
-    crops: list[np.ndarray] = []
-    samples: list[np.ndarray] = []
-    for frame in range(count):
-        tick = time.perf_counter()
-        image = store.image(frame)
-        cloud = np.array(store.cloud(frame))
-        timings["decode_s"] += time.perf_counter() - tick
-        tick = time.perf_counter()
-        if imported_camera is not None:
-            detections = imported_camera.get(frame, CameraDetections.empty())
-        else:
-            detections = camera_model.detect(image)
-        crops.append(crop_boxes(image, detections.boxes, camera.crop_px))
-        for index, (box, score, label) in enumerate(
-            zip(detections.boxes, detections.scores, detections.labels, strict=True)
-        ):
-            for key, value in zip(("u0", "v0", "u1", "v1"), box, strict=True):
-                camera_rows[key].append(float(value))
-            camera_rows["frame"].append(frame)
-            camera_rows["det"].append(index)
-            camera_rows["u"].append(float((box[0] + box[2]) / 2))
-            camera_rows["v"].append(float((box[1] + box[3]) / 2))
-            camera_rows["label"].append(str(label))
-            camera_rows["score"].append(float(score))
-        timings["camera_s"] += time.perf_counter() - tick
-        tick = time.perf_counter()
-        if imported_lidar is not None:
-            boxes = imported_lidar.get(frame, [])
-            groups = [points_in_box(cloud, center, size, yaw) for center, size, yaw, _, _ in boxes]
-            clusters = summarize_clusters(
-                cloud, groups, lidar, rng, [b[3] for b in boxes], [b[4] for b in boxes]
-            )
-        else:
-            clusters = background.detect(cloud, rng)
-        samples.append(clusters.samples)
-        _append_clusters(lidar_rows, frame, clusters)
-        timings["lidar_s"] += time.perf_counter() - tick
-        if progress:
-            progress(frame + 1, count)
-    sample_shape = (0, lidar.sample_points, 4)
+        camera_rows: dict[str, list[Any]] = {
+            k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
+        }
+        lidar_rows: dict[str, list[Any]] = {k: [] for k in LIDAR_ROW_COLUMNS}
+        crops: list[np.ndarray] = []
+        samples: list[np.ndarray] = []
+        chunk = 16  # sweeps per request to the LiDAR worker; two requests are kept in flight
+        requests = [list(range(start, min(start + chunk, count))) for start in range(0, count, chunk)]
+        for frames in requests[:2]:
+            runner.request(frames)
+        next_request = min(2, len(requests))
+        ready: deque[Clusters] = deque()
+
+        def decode(frame: int) -> tuple[np.ndarray, float]:
+            tick = time.perf_counter()
+            return store.image(frame, reduction), time.perf_counter() - tick
+
+        loop_started = time.perf_counter()
+        with ThreadPoolExecutor(1) as decoder:
+            next_image = decoder.submit(decode, 0) if count else None
+            for frame in range(count):
+                assert next_image is not None
+                image, seconds = next_image.result()
+                timings["decode_s"] += seconds
+                if frame + 1 < count:
+                    next_image = decoder.submit(decode, frame + 1)
+                tick = time.perf_counter()
+                if imported_camera is not None:
+                    detections = imported_camera.get(frame, CameraDetections.empty())
+                else:
+                    detections = camera_model.detect(image)
+                crops.append(
+                    crop_boxes(image, detections.boxes, camera.crop_px, image.shape[1] / store.image_size[0])
+                )
+                _append_boxes(camera_rows, frame, detections)
+                timings["camera_s"] += time.perf_counter() - tick
+                if not ready:
+                    clusters_of_frames, read_s, detect_s = runner.result()
+                    ready.extend(clusters_of_frames)
+                    timings["decode_s"] += read_s
+                    timings["lidar_s"] += detect_s
+                    if next_request < len(requests):
+                        runner.request(requests[next_request])
+                        next_request += 1
+                clusters = ready.popleft()
+                samples.append(clusters.samples)
+                _append_clusters(lidar_rows, frame, clusters)
+                if progress:
+                    progress(frame + 1, count)
+        frames_wall_s = time.perf_counter() - loop_started
+    finally:
+        runner.close()
     write_table(out_dir / "camera.parquet", {k: np.array(v) for k, v in camera_rows.items()})
     write_table(out_dir / "lidar.parquet", {k: np.array(v) for k, v in lidar_rows.items()})
     write_npz(
@@ -140,24 +232,60 @@ def detect_frames(
     )
     write_npz(
         out_dir / "points.npz",
-        {"points": np.concatenate(samples) if samples else np.zeros(sample_shape, np.float32)},
+        {"points": np.concatenate(samples) if samples else np.zeros((0, lidar.sample_points, 4), np.float32)},
     )
     write_json(
         out_dir / "ground.json",
-        {
-            "equation": "z = a*x + b*y + c (LiDAR frame, m)",
-            "a": background.ground[0],
-            "b": background.ground[1],
-            "c": background.ground[2],
-        },
+        {"equation": "z = a*x + b*y + c (LiDAR frame, m)", "a": ground[0], "b": ground[1], "c": ground[2]},
     )
     return {
         "frames": count,
         "camera_detections": len(camera_rows["frame"]),
         "lidar_detections": len(lidar_rows["frame"]),
         "imported_rows_without_frame": {"camera": unmatched_camera_rows, "lidar": unmatched_lidar_rows},
+        "lidar_worker_process": in_worker,
+        # busy seconds of each part (they overlap: LiDAR in the worker, decoding on a thread) ...
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        # ... and the wall time of the background models (built side by side) and of the frame loop
+        "wall_s": {
+            "background_s": round(background_s, 3),
+            "lidar_background_s": round(lidar_background_s, 3),
+            "frames_s": round(frames_wall_s, 3),
+        },
     }
+
+
+LIDAR_ROW_COLUMNS = (
+    "frame",
+    "det",
+    "x",
+    "y",
+    "z",
+    "fx",
+    "fy",
+    "sx",
+    "sy",
+    "sz",
+    "points",
+    "intensity_mean",
+    "intensity_std",
+    "label",
+    "score",
+)
+
+
+def _append_boxes(rows: dict[str, list[Any]], frame: int, detections: CameraDetections) -> None:
+    for index, (box, score, label) in enumerate(
+        zip(detections.boxes, detections.scores, detections.labels, strict=True)
+    ):
+        for key, value in zip(("u0", "v0", "u1", "v1"), box, strict=True):
+            rows[key].append(float(value))
+        rows["frame"].append(frame)
+        rows["det"].append(index)
+        rows["u"].append(float((box[0] + box[2]) / 2))
+        rows["v"].append(float((box[1] + box[3]) / 2))
+        rows["label"].append(str(label))
+        rows["score"].append(float(score))
 
 
 def _append_clusters(rows: dict[str, list[Any]], frame: int, clusters: Clusters) -> None:

@@ -238,13 +238,14 @@ class FrameStore:
         start = int(self.table["image_offset"][frame])
         return bytes(self._images[start : start + int(self.table["image_size"][frame])])
 
-    def image(self, frame: int) -> np.ndarray:
-        """(H, W, 3) uint8 BGR."""
+    def image(self, frame: int, reduction: int = 1) -> np.ndarray:
+        """(H, W, 3) uint8 BGR; with `reduction` 2, 4 or 8, about that many times smaller per side."""
         return decode_image(
             self.image_bytes(frame),
             str(self.table["image_encoding"][frame]),
             int(self.table["image_width"][frame]),
             int(self.table["image_height"][frame]),
+            reduction,
         )
 
     def cloud(self, frame: int) -> np.ndarray:

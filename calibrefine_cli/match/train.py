@@ -247,16 +247,59 @@ def _batch_loss(
 
 @torch.no_grad()
 @torch.no_grad()
+@torch.no_grad()
+def encode_rows(
+    model: CommonFeatureDiscriminator,
+    data: TrainingData,
+    frames: list[int],
+    device: torch.device,
+    batch_size: int = 256,
+) -> dict[str, torch.Tensor]:
+    """Branch outputs of every camera and LiDAR row of `frames`, encoded in large batches.
+
+    Returns z_c, c_c over all camera rows and z_l, c_l over all LiDAR rows (rows outside `frames`
+    stay zero), the `cache` that `frame_logits` indexes by row."""
+    det = data.detections
+    camera = np.unique(np.concatenate([det.camera_rows[f] for f in frames] or [np.zeros(0, np.int64)]))
+    lidar = np.unique(np.concatenate([_lidar_rows(data, f) for f in frames] or [np.zeros(0, np.int64)]))
+    out: dict[str, torch.Tensor] = {}
+    for rows, total, encode, names in (
+        (
+            camera,
+            len(data.crops),
+            lambda r: model.encode_images(_crops_tensor(data.crops[r], device)),
+            ("z_c", "c_c"),
+        ),
+        (
+            lidar,
+            len(data.points),
+            lambda r: model.encode_points(torch.from_numpy(data.points[r]).to(device)),
+            ("z_l", "c_l"),
+        ),
+    ):
+        for start in range(0, len(rows), batch_size):
+            chunk = rows[start : start + batch_size]
+            for name, value in zip(names, encode(chunk), strict=True):
+                if name not in out:
+                    out[name] = torch.zeros((total, value.shape[1]), dtype=value.dtype, device=device)
+                out[name][torch.from_numpy(chunk).to(device)] = value
+    return out
+
+
+@torch.no_grad()
 def score_frames(
     model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device
 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Same-probabilities (C, L) per frame with the camera and LiDAR rows, batched per frame."""
+    """Same-probabilities (C, L) per frame with the camera and LiDAR rows: all crops and point sets
+    encoded in large batches first, then every pair of each frame scored at once."""
     model.eval()
+    scored = [f for f in frames if len(data.detections.camera_rows[f]) and len(_lidar_rows(data, f))]
+    cache = encode_rows(model, data, scored, device)
     out = {}
-    for frame in frames:
-        if len(data.detections.camera_rows[frame]) == 0 or len(_lidar_rows(data, frame)) == 0:
-            continue
-        logits, rows_c, rows_l, _ = frame_logits(model, data, frame, device, data.detections.image_size)
+    for frame in scored:
+        logits, rows_c, rows_l, _ = frame_logits(
+            model, data, frame, device, data.detections.image_size, cache
+        )
         out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
     return out
 

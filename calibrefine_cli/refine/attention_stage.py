@@ -49,8 +49,10 @@ def build_attention_data(
     pair_lidar = np.zeros((frames, slots_camera), np.int64)
     pair_uv = np.zeros((frames, slots_camera, 2))
     pair_mask = np.zeros((frames, slots_camera), bool)
+    # decode JPEGs directly at the smallest power-of-two reduction that still covers size x size
+    reduction = max([r for r in (1, 2, 4, 8) if min(width, height) // r >= size] or [1])
     for frame in range(frames):
-        resized = cv2.resize(store.image(frame), (size, size), interpolation=cv2.INTER_AREA)
+        resized = cv2.resize(store.image(frame, reduction), (size, size), interpolation=cv2.INTER_AREA)
         images[frame] = resized[:, :, ::-1].transpose(2, 0, 1)
         camera_rows = det.camera_rows[frame][:slots_camera]
         lidar_rows = det.lidar_rows[frame][:slots_lidar]

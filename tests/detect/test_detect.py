@@ -84,3 +84,63 @@ def test_bad_import_file_exits_2(small_bag: Path, tmp_path: Path) -> None:
         timeout=300,
     )
     assert result.returncode == 2 and "missing column" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_lidar_worker_process_gives_the_same_tables_as_one_process(small_bag: Path, tmp_path: Path) -> None:
+    import dataclasses
+
+    run_extract(small_bag, tmp_path, Config())
+    tables = []
+    for parallel_min_frames in (-1, 0):  # one process; LiDAR in the worker process
+        config = Config(
+            lidar=dataclasses.replace(LidarDetectConfig(), parallel_min_frames=parallel_min_frames)
+        )
+        result = run_detect(tmp_path, config, force=True)
+        assert result.manifest["counts"]["lidar_worker_process"] == (parallel_min_frames == 0)
+        lidar = read_table(tmp_path / "detect" / "lidar.parquet")
+        points = np.load(tmp_path / "detect" / "points.npz")["points"]
+        tables.append((lidar, points))
+    (one, one_points), (two, two_points) = tables
+    assert len(one["frame"]) > 0
+    for column in ("frame", "x", "y", "fx", "fy", "points"):
+        np.testing.assert_array_equal(one[column], two[column])
+    np.testing.assert_array_equal(one_points, two_points)
+
+
+def test_lidar_worker_error_reaches_the_user_as_one_line(small_bag: Path, tmp_path: Path) -> None:
+    run_extract(small_bag, tmp_path, Config())
+    config = tmp_path / "site.yaml"
+    config.write_text("lidar:\n  parallel_min_frames: 0\n  background_frames: 0\n")
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "calibrefine_cli.cli.app",
+            "--config",
+            str(config),
+            "detect",
+            "--work",
+            str(tmp_path),
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "LiDAR sweep" in result.stderr
+
+
+def test_nan_percentile_matches_numpy() -> None:
+    import warnings
+
+    from calibrefine_cli.detect.lidar import nan_percentile
+
+    rng = np.random.default_rng(3)
+    stack = rng.random((17, 4, 50)).astype(np.float32)
+    stack[rng.random(stack.shape) < 0.4] = np.nan
+    stack[:, 0, 0] = np.nan  # a cell with no value at all
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        expected = np.nanpercentile(stack, 90, axis=0)
+    np.testing.assert_allclose(nan_percentile(stack, 90.0), expected, rtol=1e-6, equal_nan=True)
