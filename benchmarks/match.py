@@ -21,7 +21,7 @@ from common import site_bag
 
 from calibrefine_cli.config import Config
 from calibrefine_cli.evaluation import detection_truth_ids, locate_truth, score_matches
-from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.io.artifacts import read_table
 from calibrefine_cli.match.run import training_data, truth_labels
 from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, train_cfd
 from calibrefine_cli.pipeline import run_detect, run_extract, run_match
@@ -82,20 +82,19 @@ def main() -> None:
             f"speed: training {per_epoch:.2f} s/epoch ({training['train_frames']} frames); matching {len(frames) / scoring:.1f} frames/s "
             f"({candidates:.0f} candidate pairs per frame, about {np.sqrt(candidates):.0f} x {np.sqrt(candidates):.0f})"
         )
-        # label-free on the held-out bag
-        factor = det.image_size[0] / 1920.0
-        result = bootstrap(det, gate_px=40.0 * factor, camera_track_gate_px=90.0 * factor)
+        # label-free on the held-out bag: the match stage as `calib refine BAG` runs it, no labels or truth
+        run_match(test_work, Config())
         _, objects = locate_truth(test_work)
         camera_ids, lidar_ids = detection_truth_ids(test_work, objects)
-        correct = sum(
-            1
-            for _, c, lidar_row in result.pairs
-            if camera_ids[c] >= 0 and camera_ids[c] == lidar_ids[lidar_row]
+        pseudo = read_table(test_work / "match" / "pseudo_labels.parquet")
+        true = (camera_ids[pseudo["camera_row"]] >= 0) & (
+            camera_ids[pseudo["camera_row"]] == lidar_ids[pseudo["lidar_row"]]
         )
+        positive = pseudo["positive"].astype(bool)
         print(
-            f"label-free on seed 202: pseudo-label precision {100 * correct / max(1, len(result.pairs)):.2f} % of {len(result.pairs)} pairs"
+            f"label-free on seed 202: pseudo-label precision {100 * true[positive].mean():.2f} % of "
+            f"{int(positive.sum())} pseudo-positive pairs (all {len(true)} bootstrap-gated pairs: {100 * true.mean():.2f} %)"
         )
-        run_match(test_work, Config())
         final = score_matches(test_work, objects)
         print(
             f"  final matches: top-1 {100 * final['top1']:.2f} %, precision {100 * final['precision']:.2f} % "

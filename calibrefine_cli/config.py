@@ -83,6 +83,8 @@ class MatchConfig:
     bootstrap_gate_px: float = 40.0  # pixels: a candidate pair is consistent with a hypothesis within this
     bootstrap_hypotheses: int = 300000  # most track-pair hypotheses tried (all pairs when fewer)
     time_budget_s: float = 240.0  # CPU seconds allowed for CFD training
+    pseudo_positive_px: float = 20.0  # pixels: bootstrap pairs this close are pseudo-positives; farther ones
+    # (up to bootstrap_gate_px) are left out of the training loss, neither same nor differ
     prior_gate_px: float = 120.0  # pixels: label-free mode only matches pairs the bootstrap H puts this close
 
 
@@ -123,6 +125,7 @@ class AttentionConfig:
     learning_rate: float = 5e-4
     gate_px: float = 40.0  # pixels: pairs used by the self-supervised loss
     holdout_every: int = 5  # every k-th frame is held out to decide whether H* is kept
+    keep_margin: float = 0.01  # H* is kept only if it lowers the held-out AED by at least this fraction
     every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)
     time_budget_s: float = 240.0  # CPU seconds allowed per training update
     seed: int = 0
@@ -152,7 +155,7 @@ def with_updates(section: Any, **updates: Any) -> Any:
 
 
 PIXEL_FIELDS = {
-    "MatchConfig": ("bootstrap_gate_px", "prior_gate_px"),
+    "MatchConfig": ("bootstrap_gate_px", "pseudo_positive_px", "prior_gate_px"),
     "CoarseConfig": ("ransac_threshold_px", "block_px"),
     "RefineConfig": ("gate_px", "score_cap_px", "block_px", "monitor_min_shift_px"),
     "AttentionConfig": ("gate_px",),

@@ -131,10 +131,12 @@ def run_match(
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "match", True)
     run = begin_stage(stage_dir, "match", params, inputs)
+    label_free = ("bootstrap.json", "pseudo_labels.parquet")
+    if params["model"] or params["labels"]:
+        for name in label_free:  # a label-free run's leftovers would describe another run
+            (stage_dir / name).unlink(missing_ok=True)
     counts = match_stage(work, stage_dir, config.match, progress("match"))
-    outputs = ["pairs.parquet"] + [
-        name for name in ("model.pt", "bootstrap.json") if (stage_dir / name).exists()
-    ]
+    outputs = ["pairs.parquet"] + [name for name in ("model.pt", *label_free) if (stage_dir / name).exists()]
     run.finish(outputs, counts)
     return _finished(stage_dir, "match", False)
 

@@ -156,45 +156,68 @@ def _batched_plausible(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, fit_px: fl
 
 
 class _QuickScorer:
-    """Batched quick score over a fixed frame subset: camera (F, C, 2), lidar (F, L, 2), NaN-padded."""
+    """Batched quick score over a fixed frame subset: camera (F, C, 2), lidar (F, L, 2), NaN-padded.
+
+    Only real (camera, LiDAR) pairs of the same frame are evaluated: a flat pair list sorted by camera
+    point, reduced per camera point with `np.minimum.reduceat`, in float32. (A padded S x F x C x L x 2
+    broadcast with a norm over its last axis was ~50x slower on 36-slot frames.)"""
 
     def __init__(
         self, camera: np.ndarray, lidar: np.ndarray, gate: float, block_px: float, cap: float = 3.0
     ) -> None:
-        self.frames, self.camera_slots = camera.shape[:2]
-        self.lidar_slots = lidar.shape[1]
-        self.camera = camera
-        self.lidar = lidar.reshape(-1, 2)
-        self.lidar_valid = np.isfinite(self.lidar[:, 0])
-        self.lidar_filled = np.where(self.lidar_valid[:, None], self.lidar, 0.0)
+        camera_slots = camera.shape[1]
+        lidar_slots = lidar.shape[1]
         self.gate, self.cap = gate, cap
-        flat = camera.reshape(-1, 2)
-        valid = np.isfinite(flat[:, 0])
-        blocks = np.floor(np.where(valid[:, None], flat, 0.0) / block_px).astype(np.int64)
+        flat_camera = camera.reshape(-1, 2)
+        flat_lidar = lidar.reshape(-1, 2)
+        camera_valid = np.isfinite(flat_camera[:, 0])
+        lidar_valid = np.isfinite(flat_lidar[:, 0])
+        self.camera_points = np.flatnonzero(camera_valid)  # flat camera slots that hold a point
+        self.lidar_points = np.flatnonzero(lidar_valid)
+        self.lidar_xy = flat_lidar[self.lidar_points]
+        lidar_index = np.full(len(flat_lidar), -1)
+        lidar_index[self.lidar_points] = np.arange(len(self.lidar_points))
+        pair_camera, pair_lidar = [], []
+        for position, slot in enumerate(self.camera_points):
+            frame = slot // camera_slots
+            others = lidar_index[frame * lidar_slots : (frame + 1) * lidar_slots]
+            others = others[others >= 0]
+            pair_camera.append(np.full(len(others), position))
+            pair_lidar.append(others)
+        camera_of_pair = np.concatenate(pair_camera) if pair_camera else np.zeros(0, np.int64)
+        self.pair_lidar = np.concatenate(pair_lidar) if pair_lidar else np.zeros(0, np.int64)
+        counts = np.bincount(camera_of_pair, minlength=len(self.camera_points))
+        self.has_pairs = counts > 0  # camera points of frames with no LiDAR point score nothing
+        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[self.has_pairs]
+        points = flat_camera[self.camera_points]
+        self.pair_u = points[camera_of_pair, 0].astype(np.float32)
+        self.pair_v = points[camera_of_pair, 1].astype(np.float32)
+        blocks = np.floor(points / block_px).astype(np.int64)
         keys = blocks[:, 0] * 1_000_003 + blocks[:, 1]
-        _, inverse = np.unique(keys, return_inverse=True)
-        self.block_of = np.where(valid, inverse, -1)
-        self.blocks = int(inverse.max()) + 1 if len(inverse) else 0
-        self.columns = np.flatnonzero(self.block_of >= 0)
-        self.one_hot = np.zeros((len(self.columns), max(self.blocks, 1)))
-        self.one_hot[np.arange(len(self.columns)), self.block_of[self.columns]] = 1.0
+        _, block_of = np.unique(keys, return_inverse=True)
+        block_of = block_of.ravel()[self.has_pairs]
+        self.one_hot = np.zeros((len(block_of), int(block_of.max()) + 1 if len(block_of) else 1), np.float32)
+        self.one_hot[np.arange(len(block_of)), block_of] = 1.0
 
     def __call__(self, H: np.ndarray) -> np.ndarray:
         """(S,) block-coverage scores of S homographies (S, 3, 3)."""
         count = len(H)
-        pixels, depth = batched_project(
-            H, np.broadcast_to(self.lidar_filled, (count, *self.lidar_filled.shape))
-        )
-        usable = self.lidar_valid[None, :] & (depth > 0)
-        pixels = np.where(usable[:, :, None], pixels, np.nan).reshape(
-            count, self.frames, 1, self.lidar_slots, 2
-        )
-        distance = np.linalg.norm(self.camera[None, :, :, None, :] - pixels, axis=4)
-        nearest = np.min(np.where(np.isfinite(distance), distance, np.inf), axis=3).reshape(count, -1)
-        weights = np.clip(1.0 - nearest / self.gate, 0.0, 1.0)
-        weights[:, self.block_of < 0] = 0.0
-        per_block = weights[:, self.columns] @ self.one_hot
-        return np.minimum(per_block, self.cap).sum(axis=1)
+        if len(self.pair_lidar) == 0:
+            return np.zeros(count)
+        pixels, depth = batched_project(H, np.broadcast_to(self.lidar_xy, (count, *self.lidar_xy.shape)))
+        usable = (depth > 0) & np.isfinite(pixels).all(axis=2)
+        far = np.float32(1e9)  # a LiDAR point behind the camera or at infinity matches nothing
+        u = np.where(usable, pixels[:, :, 0], far).astype(np.float32)[:, self.pair_lidar]
+        v = np.where(usable, pixels[:, :, 1], far).astype(np.float32)[:, self.pair_lidar]
+        u -= self.pair_u
+        v -= self.pair_v
+        u *= u
+        v *= v
+        u += v  # squared pixel distance of every same-frame pair, (S, pairs)
+        nearest = np.sqrt(np.minimum.reduceat(u, self.starts, axis=1))  # per camera point
+        weights = np.clip(1.0 - nearest / np.float32(self.gate), 0.0, 1.0)
+        per_block = weights @ self.one_hot
+        return np.minimum(per_block, self.cap).sum(axis=1).astype(float)
 
 
 def bootstrap(

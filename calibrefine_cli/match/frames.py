@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,9 @@ class DetectionSet:
     )  # (Nl, 2) footprint centers fx, fy (minimum-area rectangle of the cluster on the ground), m
     lidar_xyz: np.ndarray  # (Nl, 3)
     image_size: tuple[int, int]
+    lidar_shape: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, 4))
+    )  # (Nl, 4) sx, sy, sz [m], points
 
 
 def load_detections(work: Path) -> DetectionSet:
@@ -54,4 +57,7 @@ def load_detections(work: Path) -> DetectionSet:
         if len(lidar_frame)
         else np.zeros((0, 3)),
         image_size=(int(frames["image_width"][0]), int(frames["image_height"][0])),
+        lidar_shape=np.column_stack([lidar[k] for k in ("sx", "sy", "sz", "points")]).astype(float)
+        if len(lidar_frame)
+        else np.zeros((0, 4)),
     )

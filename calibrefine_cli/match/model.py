@@ -5,7 +5,10 @@ LiDAR branch: a PointNet++-style encoder (two set-abstraction levels: farthest p
 query, shared MLP, max pool; then a global level) -> 128-d embedding + class logits.
 Pair head: [position features; z_L; z_C; softmax(c_L); softmax(c_C)] -> FFN -> sigmoid (same/differ).
 Position features are the paper's relative position delta_p = (u - x, v - y) computed on normalized
-centers (u / W, v / H, x / R, y / R, R = range scale), plus those normalized centers themselves.
+centers (u / W, v / H, x / R, y / R, R = range scale), plus those normalized centers themselves, and the
+same relative position taken in one frame: the camera center minus the LiDAR center projected by the
+model's reference homography (fitted to its training pairs and stored with the weights), which turns
+"is this LiDAR object where this camera object is?" into a small residual the FFN reads directly.
 """
 
 from __future__ import annotations
@@ -17,7 +20,9 @@ import torch
 from torch import nn
 
 NUM_CLASSES = 5
-POSITION_FEATURES = 6 + 4 * 2 * 3
+POSITION_FEATURES = 6 + 4 * 2 * 3 + 4 + 7
+RESIDUAL_UNIT = 0.02  # of the image width: the reference residual is measured in these (38 px at 1920)
+RESIDUAL_CLIP = 10.0  # units: farther residuals all read the same
 
 
 @dataclass(frozen=True)
@@ -137,6 +142,9 @@ class PointEncoder(nn.Module):
 
 
 class CommonFeatureDiscriminator(nn.Module):
+    reference_homography: torch.Tensor  # (3, 3) float64 buffer
+    has_reference: torch.Tensor  # () float64 buffer, 1.0 when reference_homography is set
+
     def __init__(self, config: CFDConfig) -> None:
         super().__init__()
         self.config = config
@@ -145,6 +153,38 @@ class CommonFeatureDiscriminator(nn.Module):
         inputs = POSITION_FEATURES + 2 * config.embedding + 2 * NUM_CLASSES
         self.head = nn.Sequential(
             nn.Linear(inputs, 128), nn.ReLU(), nn.Linear(128, 64), nn.ReLU(), nn.Linear(64, 1)
+        )
+        # reference homography LiDAR ground (x, y, 1) -> pixels, and whether there is one (saved with the weights)
+        self.register_buffer("reference_homography", torch.eye(3, dtype=torch.float64))
+        self.register_buffer("has_reference", torch.zeros((), dtype=torch.float64))
+
+    def set_reference(self, H: np.ndarray | None) -> None:
+        """Use H (3x3, LiDAR ground -> pixels) for the residual position features; None: no reference."""
+        with torch.no_grad():
+            self.reference_homography.copy_(
+                torch.as_tensor(np.eye(3) if H is None else H, dtype=torch.float64)
+            )
+            self.has_reference.fill_(0.0 if H is None else 1.0)
+
+    def position(
+        self,
+        uv: torch.Tensor,
+        xy: torch.Tensor,
+        image_size: tuple[int, int],
+        boxes: torch.Tensor | None = None,
+        shapes: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(P, POSITION_FEATURES) features of P pairs: camera centers (P, 2) px, LiDAR centers (P, 2) m,
+        optionally camera boxes (P, 4) px and LiDAR shapes (P, 4) sx, sy, sz [m], points."""
+        return position_features(
+            uv,
+            xy,
+            image_size,
+            self.config.range_scale_m,
+            self.reference_homography,
+            self.has_reference,
+            boxes,
+            shapes,
         )
 
     def encode_images(self, crops: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,14 +216,57 @@ class CommonFeatureDiscriminator(nn.Module):
 
 
 def position_features(
-    uv: torch.Tensor, xy: torch.Tensor, image_size: tuple[int, int], range_scale: float
+    uv: torch.Tensor,
+    xy: torch.Tensor,
+    image_size: tuple[int, int],
+    range_scale: float,
+    reference_homography: torch.Tensor | None = None,
+    has_reference: torch.Tensor | None = None,
+    boxes: torch.Tensor | None = None,
+    shapes: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """(P, 30): normalized camera center, LiDAR center, their difference delta_p, and Fourier features
-    (sin, cos at 3 frequencies) of both centers, which let a small FFN learn the site's mapping."""
+    """(P, POSITION_FEATURES) pair features:
+    - normalized camera center, LiDAR center, their difference delta_p, and Fourier features (sin, cos
+      at 3 frequencies) of both centers (30);
+    - the residual to the reference homography: (u, v) minus H (x, y) in units of RESIDUAL_UNIT x width,
+      clipped (2), its closeness exp(-|r|^2 / 2) and the has-reference flag (4; zero without a reference);
+    - sizes: box width and height / image width, LiDAR extent sx / 10 m, sy / 10 m, sz / 5 m,
+      log(1 + points) / 6, and the residual in box heights (clipped at 5, / 5) (7; zero where unknown),
+      so that the FFN can allow the larger center offsets of large or partly seen objects.
+    """
     camera = torch.stack([uv[:, 0] / image_size[0], uv[:, 1] / image_size[1]], dim=-1) * 2 - 1
     lidar = xy / range_scale
     centers = torch.cat([camera, lidar], dim=-1)
     waves = [torch.sin(centers * (np.pi * 2**k)) for k in range(3)] + [
         torch.cos(centers * (np.pi * 2**k)) for k in range(3)
     ]
-    return torch.cat([camera, lidar, camera - lidar, *waves], dim=-1)
+    residual = torch.zeros((len(uv), 4), dtype=uv.dtype, device=uv.device)
+    sizes = torch.zeros((len(uv), 7), dtype=uv.dtype, device=uv.device)
+    offset_px: torch.Tensor | None = None
+    if reference_homography is not None and has_reference is not None and float(has_reference) > 0:
+        ground = torch.cat([xy.double(), torch.ones((len(xy), 1), dtype=torch.float64, device=xy.device)], 1)
+        projected = ground @ reference_homography.T
+        depth = projected[:, 2:3]
+        in_front = depth > 1e-9
+        pixels = projected[:, :2] / torch.where(in_front, depth, torch.ones_like(depth))
+        unit = RESIDUAL_UNIT * image_size[0]
+        offset = torch.where(in_front, (uv.double() - pixels) / unit, torch.full_like(pixels, RESIDUAL_CLIP))
+        offset = offset.clamp(-RESIDUAL_CLIP, RESIDUAL_CLIP)
+        offset_px = offset.norm(dim=-1) * unit
+        residual[:, :2] = (offset / RESIDUAL_CLIP).to(uv.dtype)
+        residual[:, 2] = torch.exp(-0.5 * (offset**2).sum(-1)).to(uv.dtype)
+        residual[:, 3] = 1.0
+    if boxes is not None and len(boxes) == len(uv):
+        width = (boxes[:, 2] - boxes[:, 0]).clamp(min=0)
+        height = (boxes[:, 3] - boxes[:, 1]).clamp(min=0)
+        sizes[:, 0] = width / image_size[0]
+        sizes[:, 1] = height / image_size[0]
+        if offset_px is not None:
+            in_heights = offset_px / height.double().clamp(min=0.01 * image_size[0])
+            sizes[:, 6] = (in_heights.clamp(max=5.0) / 5.0).to(uv.dtype)
+    if shapes is not None and len(shapes) == len(uv):
+        sizes[:, 2] = shapes[:, 0] / 10.0
+        sizes[:, 3] = shapes[:, 1] / 10.0
+        sizes[:, 4] = shapes[:, 2] / 5.0
+        sizes[:, 5] = torch.log1p(shapes[:, 3].clamp(min=0)) / 6.0
+    return torch.cat([camera, lidar, camera - lidar, *waves, residual, sizes], dim=-1)

@@ -24,7 +24,7 @@ from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
 from calibrefine_cli.match.frames import DetectionSet
-from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator, position_features
+from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
 
 Progress = Callable[[int, int], None]
 
@@ -38,6 +38,9 @@ class TrainingData:
     camera_class: np.ndarray  # (Nc,) class index or -1
     lidar_class: np.ndarray  # (Nl,) class index or -1
     lidar_candidates: list[np.ndarray] = field(default_factory=list)  # per frame lidar rows considered
+    ignored: set[tuple[int, int]] = field(
+        default_factory=set
+    )  # pairs left out of the loss (uncertain labels)
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,23 @@ class TrainSettings:
 
 def _crops_tensor(crops: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(crops[..., ::-1].copy()).to(device).permute(0, 3, 1, 2).float() / 255.0
+
+
+def pair_geometry(
+    det: DetectionSet, camera_rows: np.ndarray, lidar_rows: np.ndarray, device: torch.device
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Camera boxes (C, 4) px and LiDAR shapes (L, 4) of the rows, or None where the set has none."""
+    boxes = (
+        torch.from_numpy(det.camera_boxes[camera_rows]).float().to(device)
+        if len(det.camera_boxes) == len(det.camera_uv)
+        else None
+    )
+    shapes = (
+        torch.from_numpy(det.lidar_shape[lidar_rows]).float().to(device)
+        if len(det.lidar_shape) == len(det.lidar_xy)
+        else None
+    )
+    return boxes, shapes
 
 
 def frame_logits(
@@ -79,8 +99,13 @@ def frame_logits(
     count_c, count_l = len(camera_rows), len(lidar_rows)
     uv = torch.from_numpy(det.camera_uv[camera_rows]).float().to(device)
     xy = torch.from_numpy(det.lidar_xy[lidar_rows]).float().to(device)
-    position = position_features(
-        uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m
+    boxes, shapes = pair_geometry(det, camera_rows, lidar_rows, device)
+    position = model.position(
+        uv.repeat_interleave(count_l, 0),
+        xy.repeat(count_c, 1),
+        image_size,
+        boxes.repeat_interleave(count_l, 0) if boxes is not None else None,
+        shapes.repeat(count_c, 1) if shapes is not None else None,
     )
     logits = model.pair_logits(
         position,
@@ -108,7 +133,12 @@ def train_cfd(
         crop_px=data.crops.shape[1] if len(data.crops) else 48,
         sample_points=data.points.shape[1] if len(data.points) else 128,
     )
-    model = CommonFeatureDiscriminator(config).to(device)
+    model = CommonFeatureDiscriminator(config)
+    usable = [f for f in range(det.frames) if len(det.camera_rows[f]) and len(_lidar_rows(data, f))]
+    validation = [f for f in usable if f % settings.validation_every == settings.validation_every // 2]
+    training = [f for f in usable if f not in set(validation)]
+    model.set_reference(reference_homography(data, training))
+    model = model.to(device)
     ema = copy.deepcopy(model).eval()
     optimizer = torch.optim.Adam(
         model.parameters(),
@@ -116,9 +146,6 @@ def train_cfd(
         betas=(0.937, 0.999),
         weight_decay=settings.weight_decay,
     )
-    usable = [f for f in range(det.frames) if len(det.camera_rows[f]) and len(_lidar_rows(data, f))]
-    validation = [f for f in usable if f % settings.validation_every == settings.validation_every // 2]
-    training = [f for f in usable if f not in set(validation)]
     if not training:
         raise ModelError("no frame has both camera and LiDAR detections to train on")
     batches_per_epoch = math.ceil(len(training) / settings.batch_frames)
@@ -184,6 +211,28 @@ def train_cfd(
     }
 
 
+def reference_homography(data: TrainingData, frames: list[int]) -> np.ndarray | None:
+    """The CFD's reference H: a robust fit to the positive pairs of `frames` (None below 8 pairs or
+    when they cannot determine a homography; the residual features are then off)."""
+    from calibrefine_cli.errors import DegenerateError
+    from calibrefine_cli.geometry.homography import fit_homography
+
+    det = data.detections
+    chosen = {int(c) for f in frames for c in det.camera_rows[f]}
+    pairs = [(c, lidar_row) for c, lidar_row in sorted(data.positives) if c in chosen]
+    if len(pairs) < 8:
+        return None
+    camera = np.array([c for c, _ in pairs])
+    lidar = np.array([lidar_row for _, lidar_row in pairs])
+    try:
+        fit = fit_homography(
+            det.lidar_xy[lidar], det.camera_uv[camera], threshold_px=25.0 * det.image_size[0] / 1920.0
+        )
+    except DegenerateError:
+        return None
+    return np.asarray(fit.H, float)
+
+
 def _lidar_rows(data: TrainingData, frame: int) -> np.ndarray:
     return data.lidar_candidates[frame] if data.lidar_candidates else data.detections.lidar_rows[frame]
 
@@ -211,8 +260,13 @@ def _batch_loss(
         uv = torch.from_numpy(det.camera_uv[rows_c]).float().to(device)
         xy = torch.from_numpy(det.lidar_xy[rows_l]).float().to(device)
         count_c, count_l = len(rows_c), len(rows_l)
-        position = position_features(
-            uv.repeat_interleave(count_l, 0), xy.repeat(count_c, 1), image_size, model.config.range_scale_m
+        boxes, shapes = pair_geometry(det, rows_c, rows_l, device)
+        position = model.position(
+            uv.repeat_interleave(count_l, 0),
+            xy.repeat(count_c, 1),
+            image_size,
+            boxes.repeat_interleave(count_l, 0) if boxes is not None else None,
+            shapes.repeat(count_c, 1) if shapes is not None else None,
         )
         zc, zl = z_c[index_c], z_l[index_l]
         logits = model.pair_logits(
@@ -229,13 +283,25 @@ def _batch_loss(
             ],
             device=device,
         ).reshape(-1)
-        losses.append(nn.functional.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight))
+        weight = torch.tensor(
+            [
+                [0.0 if (int(c), int(lidar_row)) in data.ignored else 1.0 for lidar_row in rows_l]
+                for c in rows_c
+            ],
+            device=device,
+        ).reshape(-1)
+        if float(weight.sum()) == 0:
+            continue
+        bce = nn.functional.binary_cross_entropy_with_logits(
+            logits, labels, pos_weight=pos_weight, reduction="none"
+        )
+        losses.append((bce * weight).sum() / weight.sum())
         distance = torch.cdist(
             nn.functional.normalize(zc, dim=-1), nn.functional.normalize(zl, dim=-1)
         ).reshape(-1)
         contrastive = labels * distance**2 + (1 - labels) * torch.clamp(0.8 - distance, min=0) ** 2
-        losses.append(0.5 * contrastive.mean())
-    loss = torch.stack(losses).mean()
+        losses.append(0.5 * (contrastive * weight).sum() / weight.sum())
+    loss = torch.stack(losses).mean() if losses else torch.zeros((), device=device)
     known_c = torch.from_numpy(data.camera_class[camera_rows]).to(device)
     known_l = torch.from_numpy(data.lidar_class[lidar_rows]).to(device)
     if (known_c >= 0).any():
@@ -310,7 +376,9 @@ def select_matches(probabilities: np.ndarray, threshold: float) -> list[tuple[in
 
 
 def tune_threshold(
-    scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], positives: set[tuple[int, int]]
+    scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    positives: set[tuple[int, int]],
+    ignored: set[tuple[int, int]] | None = None,
 ) -> tuple[float, float]:
     """The same-probability threshold whose one-to-one matches best agree with the labels (F1), and that F1.
 
@@ -322,7 +390,11 @@ def tune_threshold(
         for probabilities, rows_c, rows_l in scores.values():
             labels = np.array([[(int(c), int(r)) in positives for r in rows_l] for c in rows_c])
             wanted += int(labels.sum())
-            matches = select_matches(probabilities, float(threshold))
+            matches = [
+                (i, j)
+                for i, j in select_matches(probabilities, float(threshold))
+                if not ignored or (int(rows_c[i]), int(rows_l[j])) not in ignored
+            ]
             predicted += len(matches)
             found += sum(int(labels[i, j]) for i, j in matches)
         f1 = 2 * found / (predicted + wanted) if predicted + wanted else 0.0
@@ -396,7 +468,7 @@ def save_checkpoint(
     from calibrefine_cli.io.artifacts import atomic_path
 
     payload = {
-        "format": "calibrefine-cfd-1",
+        "format": CHECKPOINT_FORMAT,
         "config": config.to_dict(),
         "image_size": list(image_size),
         "ema_state": ema.state_dict(),
@@ -410,6 +482,7 @@ def save_checkpoint(
         torch.save(payload, temporary)
 
 
+CHECKPOINT_FORMAT = "calibrefine-cfd-2"  # 2: the model holds its reference homography
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "cfd_sim_default.pt"
 
 
@@ -428,10 +501,14 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise ModelError(
             f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it"
         ) from error
-    if not isinstance(state, dict) or state.get("format") != "calibrefine-cfd-1":
+    found = state.get("format") if isinstance(state, dict) else None
+    if found == "calibrefine-cfd-1":
         raise ModelError(
-            f"{path}: not a calibrefine CFD checkpoint (format {state.get('format') if isinstance(state, dict) else '?'})"
+            f"{path}: a CFD checkpoint of an older calibrefine (format calibrefine-cfd-1, no reference "
+            "homography); retrain it with `calib match train`"
         )
+    if found != CHECKPOINT_FORMAT:
+        raise ModelError(f"{path}: not a calibrefine CFD checkpoint (format {found or '?'})")
     return state
 
 

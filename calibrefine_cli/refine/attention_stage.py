@@ -3,7 +3,8 @@
 Frames are split: every `holdout_every`-th frame is held out. The model trains on the others; the
 frame-wise H*_f (the paper's online use) and one global H* (H times the mean normalized correction)
 are each compared with the iterative H on the held-out frames' matched pairs. Each is kept only if it
-lowers the held-out AED; otherwise the iterative H stands (frame-wise: identity corrections).
+lowers the held-out AED by at least `keep_margin` (1 %); otherwise the iterative H stands (frame-wise:
+identity corrections).
 
 Scheduling (`every_k_frames` > 0, or decalibration flags from the refine stage): the model is
 (re)trained at each update frame t on the training frames before t, warm-started from the previous
@@ -198,8 +199,11 @@ def refine_with_attention(
     base_errors = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
     frame_errors = pair_errors(data, heldout_rows, framewise[heldout_rows])
     global_errors = pair_errors(data, heldout_rows, np.repeat(global_H[None], len(heldout_rows), axis=0))
-    keep_framewise = aed(frame_errors) < aed(base_errors)
-    keep_global = aed(global_errors) < aed(base_errors)
+    # a gain within noise is no gain: H* must beat H on held-out frames by keep_margin (a 0.07 % "gain" on
+    # 50 held-out pairs of a small bag was 3.6 % worse against truth)
+    bar = (1.0 - config.keep_margin) * aed(base_errors)
+    keep_framewise = aed(frame_errors) < bar
+    keep_global = aed(global_errors) < bar
     if not keep_framewise:
         framewise = np.repeat(H[None], frames, axis=0)
     return {

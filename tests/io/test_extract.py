@@ -96,3 +96,21 @@ def test_unwritable_work_dir(small_bag: Path, tmp_path: Path) -> None:
     blocker.write_text("x")
     result = calib("extract", str(small_bag), "--work", str(blocker / "sub"), "-q")
     assert result.returncode == 2 and "Traceback" not in result.stderr
+
+
+def test_reduced_decode_matches_a_resized_full_decode() -> None:
+    import cv2
+
+    from calibrefine_cli.io.images import decode_image
+
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (361, 641, 3), dtype=np.uint8), (9, 9), 3)
+    encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    for encoding, payload in (("jpeg", encoded), ("bgr8", image.tobytes())):
+        full = decode_image(payload, encoding, 641, 361)
+        half = decode_image(payload, encoding, 641, 361, reduction=2)
+        assert half.shape == (181, 321, 3)  # ceil(size / 2)
+        resized = cv2.resize(full, (321, 181), interpolation=cv2.INTER_AREA)
+        assert np.abs(half.astype(int) - resized.astype(int)).mean() < 3.0
+    with pytest.raises(ValueError):
+        decode_image(encoded, "jpeg", reduction=3)

@@ -94,6 +94,12 @@ def test_tiny_cfd_trains_and_its_checkpoint_round_trips(tmp_path: Path) -> None:
         np.testing.assert_allclose(a[frame][0], b[frame][0], atol=1e-6)
 
 
+def test_cfd_without_enough_positives_trains_without_a_reference(tmp_path: Path) -> None:
+    data = tiny_data(2)  # 8 positive pairs, fewer once validation frames are set aside
+    model, _ = train_cfd(data, TrainSettings(epochs=1, batch_frames=12), tmp_path / "cfd.pt")
+    assert float(model.has_reference) == 0.0
+
+
 def test_checkpoint_that_does_not_fit_its_config_is_a_model_error(tmp_path: Path) -> None:
     data = tiny_data(1)
     train_cfd(data, TrainSettings(epochs=1, batch_frames=12), tmp_path / "cfd.pt")
@@ -105,3 +111,64 @@ def test_checkpoint_that_does_not_fit_its_config_is_a_model_error(tmp_path: Path
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ModelError):
         load_model(tmp_path / "junk.pt")
+
+
+def test_trained_cfd_holds_the_reference_homography_of_its_positives(tmp_path: Path) -> None:
+    data = tiny_data(4)  # 155 positive pairs
+    model, _ = train_cfd(data, TrainSettings(epochs=1, batch_frames=12), tmp_path / "cfd.pt")
+    assert float(model.has_reference) == 1.0
+    loaded, _ = load_model(tmp_path / "cfd.pt")
+    reference = loaded.reference_homography.numpy()
+    xy = data.detections.lidar_xy
+    visible = np.isin(np.arange(len(xy)), [lidar_row for _, lidar_row in data.positives])
+    # the positives carry 3 px camera noise and 0.1 m LiDAR noise: the fit maps them within a few pixels
+    errors = reprojection_errors(reference, xy[visible], project(H_TRUE, xy[visible]))
+    assert np.median(errors) < 8.0, np.median(errors)
+
+
+def test_residual_position_features_read_the_distance_to_the_reference() -> None:
+    from calibrefine_cli.match.model import POSITION_FEATURES, position_features
+
+    xy = torch.tensor([[10.0, 2.0], [10.0, 2.0], [-30.0, 0.0]])
+    on_reference = torch.from_numpy(project(H_TRUE, xy.numpy().astype(float))).float()
+    uv = on_reference + torch.tensor([[0.0, 0.0], [400.0, 0.0], [0.0, 0.0]])
+    boxes = torch.cat([uv - 30, uv + 30], dim=1)
+    features = position_features(
+        uv, xy, (1920, 1080), 60.0, torch.from_numpy(H_TRUE), torch.tensor(1.0, dtype=torch.float64), boxes
+    )
+    assert features.shape == (3, POSITION_FEATURES)
+    closeness, flag, in_heights = features[:, 32], features[:, 33], features[:, 40]
+    assert closeness[0] > 0.99 and closeness[1] < 1e-3  # on the reference vs 400 px off
+    assert torch.all(flag == 1.0) and in_heights[1] == 1.0  # 400 px (clipped to 384) > 5 box heights of 60 px
+    without = position_features(uv, xy, (1920, 1080), 60.0)
+    assert torch.all(without[:, 30:34] == 0)  # no reference: the residual features are off
+
+
+def test_quick_scorer_equals_a_brute_force_nearest_distance_score() -> None:
+    from calibrefine_cli.match.bootstrap import _QuickScorer
+
+    rng = np.random.default_rng(4)
+    frames, slots = 5, 6
+    camera = rng.uniform(0, 1920, (frames, slots, 2))
+    lidar = rng.uniform(-40, 40, (frames, slots, 2))
+    camera[rng.random((frames, slots)) < 0.3] = np.nan  # padding
+    lidar[rng.random((frames, slots)) < 0.3] = np.nan
+    lidar[2] = np.nan  # a frame with no LiDAR point
+    H = np.stack([H_TRUE, H_TRUE * (1 + rng.normal(0, 0.05, (3, 3)))])
+    gate, block, cap = 300.0, 400.0, 3.0
+    scores = _QuickScorer(camera, lidar, gate, block, cap)(H)
+    for matrix, score in zip(H, scores, strict=True):
+        per_block: dict[tuple[int, int], float] = {}
+        for frame in range(frames):
+            points = lidar[frame][np.isfinite(lidar[frame, :, 0])]
+            if len(points) == 0:
+                continue
+            ground = np.column_stack([points, np.ones(len(points))]) @ matrix.T
+            in_front = ground[:, 2] > 0
+            pixels = ground[in_front, :2] / ground[in_front, 2:]
+            for uv in camera[frame][np.isfinite(camera[frame, :, 0])]:
+                nearest = np.min(np.linalg.norm(pixels - uv, axis=1)) if len(pixels) else np.inf
+                key = (int(uv[0] // block), int(uv[1] // block))
+                per_block[key] = per_block.get(key, 0.0) + max(0.0, 1.0 - nearest / gate)
+        expected = sum(min(value, cap) for value in per_block.values())
+        assert score == pytest.approx(expected, rel=1e-4, abs=1e-4)
