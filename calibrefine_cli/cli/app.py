@@ -606,7 +606,13 @@ def main() -> None:
 
     debug = "--debug" in sys.argv[1:]
     try:
-        app(standalone_mode=False)
+        # with standalone_mode=False Typer returns an exit code instead of exiting: Ctrl-C becomes a
+        # returned 130 (not a KeyboardInterrupt), typer.Exit(n) a returned n
+        returned = app(standalone_mode=False)
+        if returned == 130:
+            raise KeyboardInterrupt
+        if isinstance(returned, int) and not isinstance(returned, bool) and returned != 0:
+            sys.exit(returned)
     except QualityGateError as error:
         console.print(f"[red]gate failed:[/red] {error}")
         sys.exit(1)

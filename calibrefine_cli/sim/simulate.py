@@ -319,6 +319,7 @@ def simulate(
     lidar_rows: list[dict[str, Any]] = []
     nearest_image = np.abs(image_times[None, :] - sweep_times[:, None]).argmin(axis=1)
     done = 0
+    finished = False
     try:
         sink.camera_info(base_ns, base_ns, K, D, camera.width, camera.height)
         for time, kind, index in events:
@@ -399,8 +400,11 @@ def simulate(
                 sink.image(log_ns, stamp, frame.image, config.jpeg_quality)
                 if index in set(nearest_image.tolist()):
                     rendered[index] = (stamp, frame.boxes, frame.visible_boxes, frame.visibility)
+        finished = True
     finally:
         sink.close()
+        if not finished and out.exists():  # interrupted or failed: a partial bag must not look valid
+            shutil.rmtree(out) if out.is_dir() else out.unlink()
     rows = []
     for row in lidar_rows:
         stamp, boxes_2d, visible_boxes, visibility = rendered[row["image"]]

@@ -35,3 +35,27 @@ def test_bad_config_files_exit_2_naming_the_key(tmp_path: Path) -> None:
         result = calib("--config", str(config), "config", "dump")
         assert result.returncode == 2, (text, result.stderr)
         assert named in result.stderr and "Traceback" not in result.stderr, result.stderr
+
+
+def test_ctrl_c_exits_130_with_one_line_and_leaves_no_partial_bag(tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "bag"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "calibrefine_cli.cli.app", "simulate", "--out", str(out), "--frames", "2000"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not out.exists() and time.time() < deadline:  # the bag is being written: the loop has started
+        time.sleep(0.05)
+    assert out.exists(), "simulate never started writing"
+    time.sleep(0.5)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    assert not out.exists() and not os.path.exists(str(out) + ".truth.json")
