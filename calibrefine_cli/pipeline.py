@@ -194,7 +194,7 @@ def run_refine(
 
     from calibrefine_cli.evaluation import truth_errors
     from calibrefine_cli.geometry.homography import aed, rmse
-    from calibrefine_cli.io.artifacts import read_json, write_table
+    from calibrefine_cli.io.artifacts import read_json, read_table, write_table
     from calibrefine_cli.match.frames import load_detections
     from calibrefine_cli.refine.files import calibration_document, write_calibration
     from calibrefine_cli.refine.iterative import iterative_refinement
@@ -210,8 +210,18 @@ def run_refine(
     det = load_detections(work)
     from calibrefine_cli.config import scaled_pixels
 
+    # the paper's initial accumulated set A: the pairs the coarse fit used (block-sampled CFD matches)
+    matched = read_table(work / "match" / "pairs.parquet")
+    used = read_table(work / "coarse" / "residuals.parquet")["sampled"].astype(bool)
+    initial = [
+        (int(f), int(c), int(lidar_row))
+        for f, c, lidar_row, keep in zip(
+            matched["frame"], matched["camera_row"], matched["lidar_row"], used, strict=True
+        )
+        if keep
+    ]
     result = iterative_refinement(
-        det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine")
+        det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
     metrics = {
         "aed_px": aed(result.final_errors),

@@ -1,7 +1,8 @@
 """Iterative refinement (paper Algorithm 1) with a fair acceptance rule and a decalibration monitor.
 
-Per frame: project the LiDAR centers with H_best, greedy-match them to the camera centers within a
-gate, block-sample, accumulate. Every N frames: recalibrate from the accumulated pairs (RANSAC).
+The accumulated set A starts with the coarse calibration's pairs (as in the paper). Per frame: project
+the LiDAR centers with H_best, greedy-match them to the camera centers within a gate, block-sample,
+accumulate. Every N frames: recalibrate from the accumulated pairs (RANSAC).
 
 Acceptance (fair): the paper's public code scores old and new on pairs matched with the old matrix,
 which favours the old. Here each matrix is scored on the accumulated frames' detections with its
@@ -85,11 +86,18 @@ class RefineResult:
 
 
 def iterative_refinement(
-    det: DetectionSet, H0: np.ndarray, config: RefineConfig, progress: object = None
+    det: DetectionSet,
+    H0: np.ndarray,
+    config: RefineConfig,
+    progress: object = None,
+    initial_pairs: list[tuple[int, int, int]] | None = None,
 ) -> RefineResult:
-    """Algorithm 1 over the frames in order, from H0 = H_coarse (see module doc)."""
+    """Algorithm 1 over the frames in order, from H0 = H_coarse (see module doc).
+
+    initial_pairs: (frame, camera row, lidar row) of the coarse calibration, the paper's initial
+    accumulated set A (dropped, like every accumulated pair, when a decalibration is flagged)."""
     H_best = H0.copy()
-    accumulated: list[tuple[int, int, int]] = []
+    accumulated: list[tuple[int, int, int]] = list(initial_pairs or [])
     residual_log: list[
         tuple[int, np.ndarray, np.ndarray]
     ] = []  # (frame, camera points, residual vectors) under the H in force
