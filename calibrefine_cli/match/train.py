@@ -78,6 +78,38 @@ def pair_geometry(
     return boxes, shapes
 
 
+def all_pair_logits(
+    model: CommonFeatureDiscriminator,
+    det: DetectionSet,
+    camera_rows: np.ndarray,
+    lidar_rows: np.ndarray,
+    branches: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    image_size: tuple[int, int],
+    device: torch.device,
+) -> torch.Tensor:
+    """(C, L) logits of every camera x LiDAR pair of one frame from the branch outputs
+    (z_camera, c_camera, z_lidar, c_lidar) of its C camera and L LiDAR rows."""
+    z_c, c_c, z_l, c_l = branches
+    count_c, count_l = len(camera_rows), len(lidar_rows)
+    uv = torch.from_numpy(det.camera_uv[camera_rows]).float().to(device)
+    xy = torch.from_numpy(det.lidar_xy[lidar_rows]).float().to(device)
+    boxes, shapes = pair_geometry(det, camera_rows, lidar_rows, device)
+    position = model.position(
+        uv.repeat_interleave(count_l, 0),
+        xy.repeat(count_c, 1),
+        image_size,
+        boxes.repeat_interleave(count_l, 0) if boxes is not None else None,
+        shapes.repeat(count_c, 1) if shapes is not None else None,
+    )
+    return model.pair_logits(
+        position,
+        z_l.repeat(count_c, 1),
+        z_c.repeat_interleave(count_l, 0),
+        c_l.repeat(count_c, 1),
+        c_c.repeat_interleave(count_l, 0),
+    ).reshape(count_c, count_l)
+
+
 def frame_logits(
     model: CommonFeatureDiscriminator,
     data: TrainingData,
@@ -96,24 +128,7 @@ def frame_logits(
     else:
         z_c, c_c = model.encode_images(_crops_tensor(data.crops[camera_rows], device))
         z_l, c_l = model.encode_points(torch.from_numpy(data.points[lidar_rows]).to(device))
-    count_c, count_l = len(camera_rows), len(lidar_rows)
-    uv = torch.from_numpy(det.camera_uv[camera_rows]).float().to(device)
-    xy = torch.from_numpy(det.lidar_xy[lidar_rows]).float().to(device)
-    boxes, shapes = pair_geometry(det, camera_rows, lidar_rows, device)
-    position = model.position(
-        uv.repeat_interleave(count_l, 0),
-        xy.repeat(count_c, 1),
-        image_size,
-        boxes.repeat_interleave(count_l, 0) if boxes is not None else None,
-        shapes.repeat(count_c, 1) if shapes is not None else None,
-    )
-    logits = model.pair_logits(
-        position,
-        z_l.repeat(count_c, 1),
-        z_c.repeat_interleave(count_l, 0),
-        c_l.repeat(count_c, 1),
-        c_c.repeat_interleave(count_l, 0),
-    ).reshape(count_c, count_l)
+    logits = all_pair_logits(model, det, camera_rows, lidar_rows, (z_c, c_c, z_l, c_l), image_size, device)
     return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
 
 
@@ -257,25 +272,10 @@ def _batch_loss(
         rows_c, rows_l = det.camera_rows[frame], _lidar_rows(data, frame)
         index_c = torch.tensor([cache_c[int(r)] for r in rows_c], device=device)
         index_l = torch.tensor([cache_l[int(r)] for r in rows_l], device=device)
-        uv = torch.from_numpy(det.camera_uv[rows_c]).float().to(device)
-        xy = torch.from_numpy(det.lidar_xy[rows_l]).float().to(device)
-        count_c, count_l = len(rows_c), len(rows_l)
-        boxes, shapes = pair_geometry(det, rows_c, rows_l, device)
-        position = model.position(
-            uv.repeat_interleave(count_l, 0),
-            xy.repeat(count_c, 1),
-            image_size,
-            boxes.repeat_interleave(count_l, 0) if boxes is not None else None,
-            shapes.repeat(count_c, 1) if shapes is not None else None,
-        )
         zc, zl = z_c[index_c], z_l[index_l]
-        logits = model.pair_logits(
-            position,
-            zl.repeat(count_c, 1),
-            zc.repeat_interleave(count_l, 0),
-            c_l[index_l].repeat(count_c, 1),
-            c_c[index_c].repeat_interleave(count_l, 0),
-        )
+        logits = all_pair_logits(
+            model, det, rows_c, rows_l, (zc, c_c[index_c], zl, c_l[index_l]), image_size, device
+        ).reshape(-1)
         labels = torch.tensor(
             [
                 [1.0 if (int(c), int(lidar_row)) in data.positives else 0.0 for lidar_row in rows_l]

@@ -10,6 +10,7 @@ the azimuth fraction of the sweep period.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -314,13 +315,14 @@ def simulate(
         [(t, 0, i) for i, t in enumerate(sweep_times)] + [(t, 1, j) for j, t in enumerate(image_times)]
     )
     base_ns = 1_700_000_000_000_000_000
-    sink = _BagSink(out, config.bag_format, config.image_format, config.compress)
     rendered: dict[int, Any] = {}
     lidar_rows: list[dict[str, Any]] = []
     nearest_image = np.abs(image_times[None, :] - sweep_times[:, None]).argmin(axis=1)
     done = 0
     finished = False
+    sink: _BagSink | None = None
     try:
+        sink = _BagSink(out, config.bag_format, config.image_format, config.compress)
         sink.camera_info(base_ns, base_ns, K, D, camera.width, camera.height)
         for time, kind, index in events:
             log_ns = base_ns + round(time * 1e9)
@@ -402,8 +404,14 @@ def simulate(
                     rendered[index] = (stamp, frame.boxes, frame.visible_boxes, frame.visibility)
         finished = True
     finally:
-        sink.close()
-        if not finished and out.exists():  # interrupted or failed: a partial bag must not look valid
+        # interrupted or failed (even while the writer was opening): a partial bag must not look valid
+        if sink is not None:
+            if finished:
+                sink.close()
+            else:
+                with contextlib.suppress(Exception):
+                    sink.close()
+        if not finished and out.exists():
             shutil.rmtree(out) if out.is_dir() else out.unlink()
     rows = []
     for row in lidar_rows:

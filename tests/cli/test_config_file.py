@@ -4,21 +4,17 @@ from pathlib import Path
 
 import yaml
 
-
-def calib(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True, timeout=120
-    )
+from tests.conftest import run_calib
 
 
 def test_config_file_values_reach_the_effective_config(tmp_path: Path) -> None:
     config = tmp_path / "site.yaml"
     config.write_text("lidar:\n  eps_m: 0.9\nrefine:\n  interval_frames: 50\n")
-    result = calib("--config", str(config), "config", "dump")
+    result = run_calib("--config", str(config), "config", "dump")
     assert result.returncode == 0, result.stderr
     effective = yaml.safe_load(result.stdout)
     assert effective["lidar"]["eps_m"] == 0.9 and effective["refine"]["interval_frames"] == 50
-    defaults = yaml.safe_load(calib("config", "dump").stdout)
+    defaults = yaml.safe_load(run_calib("config", "dump").stdout)
     assert effective["lidar"]["min_points"] == defaults["lidar"]["min_points"]  # untouched keys keep defaults
 
 
@@ -32,7 +28,7 @@ def test_bad_config_files_exit_2_naming_the_key(tmp_path: Path) -> None:
     for text, named in cases.items():
         config = tmp_path / "bad.yaml"
         config.write_text(text)
-        result = calib("--config", str(config), "config", "dump")
+        result = run_calib("--config", str(config), "config", "dump")
         assert result.returncode == 2, (text, result.stderr)
         assert named in result.stderr and "Traceback" not in result.stderr, result.stderr
 

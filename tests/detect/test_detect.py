@@ -10,6 +10,7 @@ from calibrefine_cli.detect.lidar import cluster_points
 from calibrefine_cli.evaluation import truth_frames
 from calibrefine_cli.io.artifacts import read_table
 from calibrefine_cli.pipeline import run_detect, run_extract
+from tests.conftest import run_calib
 
 
 def test_background_detection_finds_moving_objects_not_structures(small_bag: Path, tmp_path: Path) -> None:
@@ -111,22 +112,7 @@ def test_lidar_worker_error_reaches_the_user_as_one_line(small_bag: Path, tmp_pa
     run_extract(small_bag, tmp_path, Config())
     config = tmp_path / "site.yaml"
     config.write_text("lidar:\n  parallel_min_frames: 0\n  background_frames: 0\n")
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "calibrefine_cli.cli.app",
-            "--config",
-            str(config),
-            "detect",
-            "--work",
-            str(tmp_path),
-            "-q",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = run_calib("--config", str(config), "detect", "--work", str(tmp_path), "-q")
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "LiDAR sweep" in result.stderr
 
