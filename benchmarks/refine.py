@@ -1,9 +1,9 @@
 """End-to-end throughput of `calib refine BAG` (attention off) at 1080p / 32 channels, beside the extract floor.
 
-Usage: python benchmarks/refine.py [--frames 300] [--bags DIR]
+Usage: python benchmarks/refine.py [--frames 300] [--bags DIR] [--repeats 3]
 1. Site bag A, first run on a new site: label-free bootstrap + CFD training included (wall time; target < 5 min).
 2. Site bag B (same site, other traffic) with A's trained matcher (`--model`): frames/s of all stages
-   (target >= 25 frames/s on 2 cores), beside the bare read+decode floor of B measured in the same run.
+   (target >= 25 frames/s on 2 cores; the median of --repeats runs), beside the bare read+decode floor of B measured in the same run.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--bags", type=Path, default=None, help="Folder to cache the simulated bags in.")
+    parser.add_argument("--repeats", type=int, default=3, help="Runs of site B (the median is reported).")
     args = parser.parse_args()
     from extract import floor
 
@@ -34,11 +35,15 @@ def main() -> None:
         first_s = time.perf_counter() - started
         model = work_a / "match" / "model.pt"
         floor_fps = floor(bag_b)
-        started = time.perf_counter()
-        second = json.loads(
-            calib("refine", str(bag_b), "--work", str(work_b), "--model", str(model), "--json", "-q").stdout
-        )
-        second_s = time.perf_counter() - started
+        runs: list[tuple[float, dict]] = []
+        for repeat in range(args.repeats):  # fresh work dirs: every stage runs each time
+            started = time.perf_counter()
+            output = calib(
+                "refine", str(bag_b), "--work", f"{work_b}{repeat}", "--model", str(model), "--json", "-q"
+            ).stdout
+            runs.append((time.perf_counter() - started, json.loads(output)))
+        runs.sort(key=lambda run: run[0])
+        second_s, second = runs[len(runs) // 2]
         frames = args.frames
         print(
             f"site A, new site (label-free matcher training included): {first_s:.1f} s for {frames} frames; stages {first['seconds']}"
@@ -50,7 +55,10 @@ def main() -> None:
             )
         )
         print(
-            f"site B, trained matcher: {second_s:.1f} s -> {frames / second_s:.1f} frames/s end to end (process start included)"
+            f"site B, trained matcher: {second_s:.1f} s -> {frames / second_s:.1f} frames/s end to end "
+            f"(process start included; median of {len(runs)} runs: "
+            + ", ".join(f"{frames / seconds:.1f}" for seconds, _ in runs)
+            + " frames/s)"
         )
         stage_sum = sum(v for v in second["seconds"].values() if v)
         print(f"  stages only: {frames / stage_sum:.1f} frames/s; stages {second['seconds']}")

@@ -7,6 +7,9 @@ stage, and otherwise reruns it; a rerun changes its run id, so every downstream 
 
 from __future__ import annotations
 
+import importlib
+import os
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,11 +86,14 @@ def bag_path_of(work: Path) -> Path | None:
 
 
 def run_detect(
-    work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
+    work: Path,
+    config: Config,
+    force: bool = False,
+    progress: ProgressFactory = _no_progress,
+    preload: list[threading.Thread] | None = None,
 ) -> StageResult:
-    from calibrefine_cli.detect.run import detect_frames
-    from calibrefine_cli.io.extract import FrameStore
-
+    """preload: when given and the stage runs, the later stages' imports start on a thread beside it
+    (appended to the list, for the caller to join)."""
     stage_dir = work / "detect"
     params = {"camera": to_dict(config.camera), "lidar": to_dict(config.lidar)}
     inputs = upstream(work, "extract")
@@ -97,6 +103,11 @@ def run_detect(
             inputs[f"{key}_detections"] = file_fingerprint(Path(file_option))
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "detect", True)
+    from calibrefine_cli.detect.run import detect_frames
+    from calibrefine_cli.io.extract import FrameStore
+
+    if preload is not None:
+        preload.extend(filter(None, [preload_in_background()]))
     run = begin_stage(stage_dir, "detect", params, inputs)
     counts = detect_frames(
         FrameStore(work / "extract"), stage_dir, config.camera, config.lidar, progress("detect")
@@ -108,12 +119,11 @@ def run_detect(
 def run_match(
     work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
 ) -> StageResult:
-    from calibrefine_cli.match.run import match_stage
+    from calibrefine_cli.match.checkpoint_paths import resolve_model
 
     stage_dir = work / "match"
     params = to_dict(config.match)
     inputs = upstream(work, "detect")
-    from calibrefine_cli.match.train import resolve_model
 
     if params["model"]:
         model_path = resolve_model(params["model"])
@@ -130,6 +140,8 @@ def run_match(
         inputs["labels"] = file_fingerprint(Path(params["labels"]))
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "match", True)
+    from calibrefine_cli.match.run import match_stage  # imports torch: only when the stage runs
+
     run = begin_stage(stage_dir, "match", params, inputs)
     label_free = ("bootstrap.json", "pseudo_labels.parquet")
     if params["model"] or params["labels"]:
@@ -272,6 +284,32 @@ def run_refine(
     return _finished(stage_dir, "refine", False)
 
 
+# modules the stages after detection import (torch: the matcher; scipy.optimize: the homography refinement)
+LATER_STAGE_MODULES = ("torch", "scipy.optimize")
+
+
+def _import_quietly(modules: tuple[str, ...]) -> None:
+    for module in modules:
+        try:
+            importlib.import_module(module)
+        except Exception:
+            return
+
+
+def preload_in_background(modules: tuple[str, ...] = LATER_STAGE_MODULES) -> threading.Thread | None:
+    """Import `modules` on a daemon thread, so their ~1.5 s import overlaps detection instead of following it.
+
+    A stage that imports one of them meanwhile waits for the same import (the import lock), so the
+    result is the same as importing in order. CALIBREFINE_NO_PRELOAD=1 turns it off."""
+    if os.environ.get("CALIBREFINE_NO_PRELOAD") == "1":
+        return None
+    thread = threading.Thread(
+        target=_import_quietly, args=(modules,), name="calibrefine-preload", daemon=True
+    )
+    thread.start()
+    return thread
+
+
 def run_pipeline(
     bag: Path | None,
     work: Path,
@@ -290,12 +328,17 @@ def run_pipeline(
         if on_stage:
             on_stage(result)
 
-    if bag is not None:
-        record(run_extract(bag, work, config, force, progress))
-        record(run_detect(work, config, False, progress))
-        record(run_match(work, config, False, progress))
-        record(run_coarse(work, config, False, progress))
-    record(run_refine(work, config, force if bag is None else False, progress))
+    preloads: list[threading.Thread] = []
+    try:
+        if bag is not None:
+            record(run_extract(bag, work, config, force, progress))
+            record(run_detect(work, config, False, progress, preloads))
+            record(run_match(work, config, False, progress))
+            record(run_coarse(work, config, False, progress))
+        record(run_refine(work, config, force if bag is None else False, progress))
+    finally:
+        for thread in preloads:  # never leave the interpreter with an import half done
+            thread.join(timeout=10.0)
     final_dir = work / "refine"
     if config.attention.enabled:
         from calibrefine_cli.refine.attention_stage import run_attention

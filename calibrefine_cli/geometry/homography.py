@@ -224,18 +224,41 @@ def fit_homography(
     return HomographyFit(H, inliers, reprojection_errors(H, xy, uv))
 
 
+def _projected(parameters: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels and (N, 1) w of LiDAR points (N, 2) m under H = [h0..h7, 1] (8 parameters)."""
+    homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ np.append(parameters, 1.0).reshape(3, 3).T
+    w = homogeneous[:, 2:3]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return homogeneous[:, :2] / w, w
+
+
+def projection_jacobian(parameters: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(2N, 8) derivative of the projected (u0, v0, u1, v1, ...) pixels by h0..h7 (h8 = 1), analytic:
+    u = (h0 x + h1 y + h2) / w, v = (h3 x + h4 y + h5) / w, w = h6 x + h7 y + 1."""
+    image, w = _projected(parameters, xy)
+    scaled = np.column_stack([xy, np.ones(len(xy))]) / w  # (N, 3): x/w, y/w, 1/w
+    matrix = np.zeros((len(xy), 2, 8))
+    matrix[:, 0, 0:3] = scaled
+    matrix[:, 1, 3:6] = scaled
+    matrix[:, :, 6:8] = -image[:, :, None] * scaled[:, None, :2]
+    return matrix.reshape(-1, 8)
+
+
 def _robust_refinement(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: float) -> np.ndarray:
     """H minimizing the soft-L1 robust sum of reprojection errors over all pairs, from a start H; oriented on xy."""
     from scipy.optimize import least_squares
 
     def residuals(parameters: np.ndarray) -> np.ndarray:
-        homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ np.append(parameters, 1.0).reshape(3, 3).T
-        w = homogeneous[:, 2:3]
-        w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-        return (homogeneous[:, :2] / w - uv).ravel()
+        return (_projected(parameters, xy)[0] - uv).ravel()
 
     start = H / H[2, 2]
     solution = least_squares(
-        residuals, start.ravel()[:8], loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
+        residuals,
+        start.ravel()[:8],
+        jac=lambda parameters: projection_jacobian(parameters, xy),
+        loss="soft_l1",
+        f_scale=scale_px,
+        x_scale="jac",
+        max_nfev=200,
     )
     return oriented(np.append(solution.x, 1.0).reshape(3, 3), xy)

@@ -23,6 +23,7 @@ from torch import nn
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
+from calibrefine_cli.match.checkpoint_paths import resolve_model
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
 
@@ -483,12 +484,6 @@ def save_checkpoint(
 
 
 CHECKPOINT_FORMAT = "calibrefine-cfd-2"  # 2: the model holds its reference homography
-DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "cfd_sim_default.pt"
-
-
-def resolve_model(name: str | Path) -> Path:
-    """A checkpoint path; the name `default` is the checkpoint shipped in the package (see docs/models.md)."""
-    return DEFAULT_MODEL if str(name) == "default" else Path(name)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:

@@ -281,8 +281,13 @@ def _monitor(
     if len(current) < 10 or len(reference) < 10:
         return 0.0, 0.0, np.zeros(2)
     neighbours = min(7, len(reference))
-    distance = np.linalg.norm(current_points[:, None, :] - reference_points[None, :, :], axis=2)
-    nearest = np.argpartition(distance, neighbours - 1, axis=1)[:, :neighbours]
+    # squared distances by one matrix product (the nearest neighbours are the same as by distance)
+    squared = (
+        (current_points**2).sum(1)[:, None]
+        + (reference_points**2).sum(1)[None, :]
+        - 2.0 * current_points @ reference_points.T
+    )
+    nearest = np.argpartition(squared, neighbours - 1, axis=1)[:, :neighbours]
     expected = np.median(reference[nearest], axis=1)
     difference = current - expected
     offset = np.median(difference, axis=0)

@@ -130,3 +130,12 @@ def test_nan_percentile_matches_numpy() -> None:
         warnings.simplefilter("ignore", RuntimeWarning)
         expected = np.nanpercentile(stack, 90, axis=0)
     np.testing.assert_allclose(nan_percentile(stack, 90.0), expected, rtol=1e-6, equal_nan=True)
+
+
+def test_temporal_median_matches_numpy() -> None:
+    from calibrefine_cli.detect.camera import temporal_median
+
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 256, (12, 37, 23, 3), dtype=np.uint8)  # 37 rows: bands of unequal height
+    np.testing.assert_array_equal(temporal_median(frames), np.median(frames, axis=0))
+    np.testing.assert_array_equal(temporal_median(frames[:, :1]), np.median(frames[:, :1], axis=0))

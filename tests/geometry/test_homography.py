@@ -76,3 +76,19 @@ def test_greedy_matching_leaves_unmatchable_objects_unmatched() -> None:
     assert sorted(pairs) == [(0, 0), (1, 1)]
     cost = np.array([[1.0, 2.0], [1.5, 50.0]])
     assert greedy_match(cost, gate=10.0) == [(0, 0)]  # greedy, not Hungarian: row 1 stays unmatched
+
+
+def test_projection_jacobian_matches_finite_differences() -> None:
+    from calibrefine_cli.geometry.homography import _projected, projection_jacobian
+
+    xy, _ = plausible_pairs(np.random.default_rng(4), 25)
+    parameters = (H_TRUE / H_TRUE[2, 2]).ravel()[:8]
+    analytic = projection_jacobian(parameters, xy)
+    numeric = np.zeros_like(analytic)
+    for k in range(8):
+        step = 1e-6 * max(1.0, abs(parameters[k]))
+        high, low = parameters.copy(), parameters.copy()
+        high[k] += step
+        low[k] -= step
+        numeric[:, k] = ((_projected(high, xy)[0] - _projected(low, xy)[0]) / (2 * step)).ravel()
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
