@@ -102,9 +102,10 @@ class RefineConfig:
     interval_frames: int = 100  # N: recalibrate every N frames
     gate_px: float = 40.0  # pixels: greedy-match distance gate
     score_cap_px: float = 40.0  # pixels: truncation of the fair selection score
-    block_px: int = 80
+    block_px: int = 40  # pixels: blocks of the block-based sampling (per frame and of the accumulated set)
     block_stride: int = 0
     monitor_window: int = 20  # frames in the decalibration monitor's window
+    monitor_cell_px: int = 80  # pixels: image cells that count as independent samples for the monitor's z
     monitor_z: float = 8.0  # z-score of the residual shift that flags a decalibration
     monitor_min_shift_px: float = 7.5  # pixels: smallest mean residual shift that can flag
     monitor_persist: int = 5  # frames with matches in a row that must show the shift before it flags
@@ -157,7 +158,7 @@ def with_updates(section: Any, **updates: Any) -> Any:
 PIXEL_FIELDS = {
     "MatchConfig": ("bootstrap_gate_px", "pseudo_positive_px", "prior_gate_px"),
     "CoarseConfig": ("ransac_threshold_px", "block_px"),
-    "RefineConfig": ("gate_px", "score_cap_px", "block_px", "monitor_min_shift_px"),
+    "RefineConfig": ("gate_px", "score_cap_px", "block_px", "monitor_cell_px", "monitor_min_shift_px"),
     "AttentionConfig": ("gate_px",),
 }
 
