@@ -32,6 +32,19 @@ def block_sample(
     return np.sort(kept[on_grid])
 
 
+def block_balance_weights(pixels: np.ndarray, image_size: tuple[int, int], block_px: int) -> np.ndarray:
+    """(N,) weights 1 / (pairs in the same block_px block) of camera points (N, 2) px: every occupied
+    block weighs the same in total, as block-based sampling does, without dropping pairs."""
+    if len(pixels) == 0 or block_px <= 0:
+        return np.ones(len(pixels))
+    columns = max(1, int(np.ceil(image_size[0] / block_px)))
+    rows = max(1, int(np.ceil(image_size[1] / block_px)))
+    block_x = np.clip((pixels[:, 0] // block_px).astype(np.int64), 0, columns - 1)
+    block_y = np.clip((pixels[:, 1] // block_px).astype(np.int64), 0, rows - 1)
+    _, inverse, counts = np.unique(block_y * columns + block_x, return_inverse=True, return_counts=True)
+    return 1.0 / counts[inverse]
+
+
 def greedy_match(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:
     """Greedy bipartite matching: lowest-cost pairs first, each row/column once, cost <= gate.
 

@@ -12,7 +12,8 @@ where N normalizes LiDAR ground coordinates (centre and scale of the bag's LiDAR
 fixed step (`correction_scale`); the head starts at zero, so an untrained model gives H_delta = I.
 
 Training is self-supervised: the loss is the mean squared reprojection error between H*-projected
-LiDAR centers and the image points they are matched to under H (greedy, within a gate), with no labels.
+LiDAR centers and the image points they are matched to under H (greedy, within a gate), with no labels,
+each pair weighted so that every image block counts alike (busy lanes would otherwise pull H* their way).
 """
 
 from __future__ import annotations
@@ -160,6 +161,12 @@ class AttentionData:
     pair_mask: np.ndarray  # (F, P) bool
     image_size: tuple[int, int]  # (width, height) of the original images, pixels
     normalization: np.ndarray = field(default_factory=lambda: np.eye(3))  # (3, 3) N over LiDAR ground points
+    pair_weight: np.ndarray | None = None  # (F, P) float64 weight of each pair in loss and judge (None: 1)
+
+    def weights(self) -> np.ndarray:
+        """(F, P) pair weights (ones when none were given), 0 on empty slots."""
+        weight = np.ones(self.pair_mask.shape) if self.pair_weight is None else self.pair_weight
+        return np.where(self.pair_mask, weight, 0.0)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -178,6 +185,7 @@ class AttentionData:
             self.pair_mask[rows],
             self.image_size,
             self.normalization,
+            None if self.pair_weight is None else self.pair_weight[rows],
         )
 
 
@@ -223,6 +231,7 @@ class _Batch:
         self.pair_xy = tensor(np.take_along_axis(xy, data.pair_lidar[rows][..., None], axis=1), torch.float64)
         self.pair_uv = tensor(data.pair_uv[rows], torch.float64)
         self.pair_mask = tensor(data.pair_mask[rows], torch.bool)
+        self.pair_weight = tensor(data.weights()[rows], torch.float64)
         # a frame with no LiDAR key would make attention undefined: give it one masked-in dummy key
         empty = ~self.key_mask.any(dim=1)
         if bool(empty.any()):
@@ -251,8 +260,9 @@ def train_attention(
 ) -> tuple[AttentionRefiner, list[dict[str, float]]]:
     """Self-supervised training on `train_rows`; returns the EMA model and the per-epoch loss history.
 
-    `start` warm-starts from an earlier model (periodic updates). The loss is the squared pixel error
-    divided by gate_px^2, so its scale does not depend on the image size.
+    `start` warm-starts from an earlier model (periodic updates). The loss is the weighted mean squared
+    pixel error (`AttentionData.pair_weight`) divided by gate_px^2, so its scale does not depend on the
+    image size.
     """
     pairs = int(data.pair_mask[train_rows].sum())
     if pairs < settings.min_pairs:
@@ -288,13 +298,14 @@ def train_attention(
             rows = order[begin : begin + settings.batch_size]
             batch = _Batch(data, rows, H, device)
             count = int(batch.pair_mask.sum())
-            if count == 0:
+            total_weight = batch.pair_weight.sum()
+            if count == 0 or float(total_weight) <= 0:
                 continue
             for group in optimizer.param_groups:
                 group["lr"] = settings.learning_rate * learning_rate_scale(step, warmup, total)
             theta = _theta(model, batch).double()
             H_star = corrected_homographies(H_tensor, normalization, theta, config.correction_scale)
-            loss = (_pair_errors(H_star, batch) ** 2).sum() / count / gate_px**2
+            loss = (batch.pair_weight * _pair_errors(H_star, batch) ** 2).sum() / total_weight / gate_px**2
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)

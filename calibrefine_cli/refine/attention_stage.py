@@ -22,6 +22,7 @@ import numpy as np
 from calibrefine_cli.config import AttentionConfig, Config, scaled_pixels, to_dict
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
+from calibrefine_cli.geometry.sampling import block_balance_weights
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.refine.iterative import frame_matches
 
@@ -29,7 +30,8 @@ from calibrefine_cli.refine.iterative import frame_matches
 def build_attention_data(
     work: Path, det: DetectionSet, H: np.ndarray, config: AttentionConfig, gate_px: float
 ) -> Any:
-    """AttentionData for every frame: resized image, camera points, LiDAR points and pairs matched under H."""
+    """AttentionData for every frame: resized image, camera points, LiDAR points and pairs matched under H,
+    with block-balance weights over the whole bag (`config.balance_block_px`, pixels at this image size)."""
     import cv2
 
     from calibrefine_cli.io.extract import FrameStore
@@ -71,6 +73,10 @@ def build_attention_data(
         pair_lidar[frame, : len(lidar_index)] = lidar_index
         pair_uv[frame, : len(lidar_index)] = uv[camera_index]
         pair_mask[frame, : len(lidar_index)] = True
+    pair_weight = np.zeros(pair_mask.shape)
+    pair_weight[pair_mask] = block_balance_weights(
+        pair_uv[pair_mask], det.image_size, config.balance_block_px
+    )
     all_xy = det.lidar_xy if len(det.lidar_xy) else np.zeros((1, 2))
     return AttentionData(
         np.arange(frames),
@@ -85,18 +91,30 @@ def build_attention_data(
         pair_mask,
         det.image_size,
         lidar_normalization(all_xy),
+        pair_weight,
     )
 
 
-def pair_errors(data: Any, rows: np.ndarray, H_by_row: np.ndarray) -> np.ndarray:
-    """Pixel errors of the matched pairs of `rows`, each frame under its own H (R, 3, 3)."""
-    errors = []
+def pair_errors(data: Any, rows: np.ndarray, H_by_row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel errors (K,) of the matched pairs of `rows`, each frame under its own H (R, 3, 3), and the
+    pairs' weights (K,)."""
+    errors, weights = [], []
+    all_weights = data.weights()
     for row, H in zip(rows, H_by_row, strict=True):
         mask = data.pair_mask[row]
         if mask.any():
             xy = data.lidar_xy[row][data.pair_lidar[row][mask]]
             errors.append(reprojection_errors(H, xy, data.pair_uv[row][mask]))
-    return np.concatenate(errors) if errors else np.zeros(0)
+            weights.append(all_weights[row][mask])
+    if not errors:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(errors), np.concatenate(weights)
+
+
+def weighted_aed(errors: np.ndarray, weights: np.ndarray) -> float:
+    """Weighted mean of pixel errors (the block-balanced AED); nan without weight."""
+    total = float(weights.sum())
+    return float((errors * weights).sum() / total) if total > 0 else float("nan")
 
 
 def update_frames(frames: int, every_k: int, flags: list[int]) -> list[tuple[int, str]]:
@@ -196,14 +214,15 @@ def refine_with_attention(
     global_H = H @ mean_delta
     global_H /= abs(global_H[2, 2])
     heldout_rows = np.flatnonzero(heldout)
-    base_errors = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
-    frame_errors = pair_errors(data, heldout_rows, framewise[heldout_rows])
-    global_errors = pair_errors(data, heldout_rows, np.repeat(global_H[None], len(heldout_rows), axis=0))
-    # a gain within noise is no gain: H* must beat H on held-out frames by keep_margin (a 0.07 % "gain" on
-    # 50 held-out pairs of a small bag was 3.6 % worse against truth)
-    bar = (1.0 - config.keep_margin) * aed(base_errors)
-    keep_framewise = aed(frame_errors) < bar
-    keep_global = aed(global_errors) < bar
+    base_errors, weights = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
+    frame_errors, _ = pair_errors(data, heldout_rows, framewise[heldout_rows])
+    global_errors, _ = pair_errors(data, heldout_rows, np.repeat(global_H[None], len(heldout_rows), axis=0))
+    # the judge is the block-balanced held-out AED, the quantity the loss lowers; a gain within noise is no
+    # gain: H* must beat H by keep_margin (a 0.07 % "gain" on 50 held-out pairs of a small bag was 3.6 %
+    # worse against truth)
+    bar = (1.0 - config.keep_margin) * weighted_aed(base_errors, weights)
+    keep_framewise = weighted_aed(frame_errors, weights) < bar
+    keep_global = weighted_aed(global_errors, weights) < bar
     if not keep_framewise:
         framewise = np.repeat(H[None], frames, axis=0)
     return {
@@ -223,6 +242,9 @@ def refine_with_attention(
             "rmse_iterative_px": rmse(base_errors),
             "rmse_framewise_px": rmse(frame_errors),
             "rmse_global_px": rmse(global_errors),
+            "balanced_aed_iterative_px": weighted_aed(base_errors, weights),
+            "balanced_aed_framewise_px": weighted_aed(frame_errors, weights),
+            "balanced_aed_global_px": weighted_aed(global_errors, weights),
         },
         "inference_ms_per_frame": inference_ms,
     }
@@ -261,8 +283,8 @@ def run_attention(work: Path, config: Config, force: bool = False, progress: Any
         {"frame": np.arange(len(data)), "H_pixel_from_lidar_ground": outcome["framewise"]},
     )
     all_rows = np.arange(len(data))
-    final_errors = pair_errors(data, all_rows, np.repeat(outcome["global_H"][None], len(data), axis=0))
-    framewise_errors = pair_errors(data, all_rows, outcome["framewise"])
+    final_errors, _ = pair_errors(data, all_rows, np.repeat(outcome["global_H"][None], len(data), axis=0))
+    framewise_errors, _ = pair_errors(data, all_rows, outcome["framewise"])
     history = outcome["history"] or [{"epoch": 0, "loss": float("nan"), "rms_px": float("nan")}]
     write_table(stage_dir / "history.parquet", {k: np.array([h[k] for h in history]) for k in history[0]})
     metrics = {

@@ -92,3 +92,15 @@ def test_projection_jacobian_matches_finite_differences() -> None:
         low[k] -= step
         numeric[:, k] = ((_projected(high, xy)[0] - _projected(low, xy)[0]) / (2 * step)).ravel()
     np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-6 * np.abs(numeric).max())
+
+
+def test_block_balance_weights_give_every_occupied_block_the_same_total() -> None:
+    from calibrefine_cli.geometry.sampling import block_balance_weights
+
+    rng = np.random.default_rng(6)
+    busy = rng.uniform([0, 0], [40, 40], (30, 2))  # 30 pairs in one 40 px block (a busy lane)
+    quiet = np.array([[100.0, 100.0], [300.0, 20.0], [1919.0, 1079.0]])  # one pair each in three others
+    weights = block_balance_weights(np.vstack([busy, quiet]), (1920, 1080), 40)
+    np.testing.assert_allclose(weights[:30], 1 / 30)
+    np.testing.assert_allclose(weights[30:], 1.0)
+    np.testing.assert_allclose(block_balance_weights(quiet, (1920, 1080), 0), 1.0)  # 0: equal weights

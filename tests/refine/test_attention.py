@@ -63,10 +63,10 @@ def test_training_reduces_the_reprojection_error_of_a_distorted_mapping() -> Non
     H_data = H_TRUE @ np.array([[1.01, 0.004, 0.12], [-0.003, 0.99, 0.08], [0.0, 0.0, 1.0]])
     data = synthetic(48, rng, H_data)
     rows = np.arange(len(data))
-    before = pair_errors(data, rows, np.repeat(H_TRUE[None], len(rows), axis=0)).mean()
+    before = pair_errors(data, rows, np.repeat(H_TRUE[None], len(rows), axis=0))[0].mean()
     settings = AttentionSettings(epochs=25, batch_size=8, learning_rate=2e-3, min_pairs=10)
     model, history = train_attention(data, H_TRUE, SMALL, settings, rows, gate_px=40.0)
-    after = pair_errors(data, rows, predict_homographies(model, data, H_TRUE)).mean()
+    after = pair_errors(data, rows, predict_homographies(model, data, H_TRUE))[0].mean()
     assert before > 8.0
     assert after < 0.5 * before, (before, after)
     assert history[-1]["loss"] < history[0]["loss"]
