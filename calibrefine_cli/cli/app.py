@@ -595,7 +595,34 @@ def report(
 
 
 def main() -> None:
-    """Console-script entry: one line and exit 2 for CalibError, exit 1 for a failed gate."""
+    """Console-script entry: one line and exit 2 for CalibError, exit 1 for a failed gate.
+
+    Once the command is done and its output flushed, the process ends with os._exit: the interpreter's
+    teardown of torch, OpenCV and scipy adds ~0.5 s and has nothing left to do (every artifact is
+    written and renamed, the LiDAR worker and thread pools are closed). `--debug` exits normally."""
+    try:
+        _dispatch()
+    except SystemExit as exit_request:
+        code = exit_request.code
+        if code is None or isinstance(code, int):
+            _quick_exit(code or 0)
+        raise
+    _quick_exit(0)
+
+
+def _quick_exit(code: int) -> None:
+    import contextlib
+    import os
+
+    if "--debug" in sys.argv[1:]:
+        sys.exit(code)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(BrokenPipeError, ValueError):  # a reader that went away, a closed stream
+            stream.flush()
+    os._exit(code)
+
+
+def _dispatch() -> None:
     import importlib
 
     try:  # Typer >= 0.16 vendors click as typer._click; older ones use click itself
