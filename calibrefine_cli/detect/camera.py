@@ -157,13 +157,16 @@ class BackgroundModel:
 
         `chroma` is the brightness-normalized BGR frame (None: merge by geometry alone)."""
         kept = [i for i in range(1, len(stats)) if stats[i, 4] >= min_area]
-        means = {}
-        if chroma is not None:
-            for i in kept:
+        means: dict[int, np.ndarray] = {}
+
+        def mean_chroma(i: int) -> np.ndarray:  # only for components a neighbour could merge with
+            if i not in means:
+                assert chroma is not None
                 x, y, w, h = (int(v) for v in stats[i, :4])
-                means[i] = chromaticity(chroma[y : y + h, x : x + w])[labels[y : y + h, x : x + w] == i].mean(
-                    axis=0
-                )
+                inside = labels[y : y + h, x : x + w] == i
+                means[i] = chromaticity(chroma[y : y + h, x : x + w])[inside].mean(axis=0)
+            return means[i]
+
         parent = {i: i for i in kept}
 
         def root(i: int) -> int:
@@ -182,7 +185,7 @@ class BackgroundModel:
                     continue
                 if (
                     chroma is not None
-                    and float(np.linalg.norm(means[a] - means[b])) >= self.config.split_chroma
+                    and float(np.linalg.norm(mean_chroma(a) - mean_chroma(b))) >= self.config.split_chroma
                 ):
                     continue
                 parent[root(b)] = root(a)

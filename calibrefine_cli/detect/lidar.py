@@ -163,16 +163,39 @@ def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random
         centroids = np.zeros((len(weights), 3))
         np.add.at(centroids, voxel_of_point, scaled)
         centroids /= weights[:, None]
-        voxel_labels = DBSCAN(
-            eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree"
-        ).fit_predict(centroids, sample_weight=weights)
-        labels = voxel_labels[voxel_of_point]
+        labels = weighted_dbscan(centroids, weights, config.eps_m, config.min_points)[voxel_of_point]
     else:
         labels = DBSCAN(eps=config.eps_m, min_samples=config.min_points, algorithm="ball_tree").fit_predict(
             scaled
         )
     groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
     return summarize_clusters(points, groups, config, rng)
+
+
+def weighted_dbscan(points: np.ndarray, weights: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
+    """(N,) DBSCAN labels (-1 noise) of points (N, D) with sample weights (N,): the labels of
+    scikit-learn's DBSCAN(eps, min_samples, algorithm="ball_tree").fit_predict(points, sample_weight=weights).
+
+    scikit-learn sums the weights of each neighbourhood in a Python loop (half its run time on ~500
+    voxels); here the sums are one vectorized reduction and scikit-learn's own cluster expansion
+    (`dbscan_inner`) does the rest. Without that internal function, scikit-learn's DBSCAN is used."""
+    from sklearn.cluster import DBSCAN
+
+    try:
+        from sklearn.cluster._dbscan_inner import dbscan_inner
+        from sklearn.neighbors import BallTree
+    except ImportError:  # pragma: no cover - depends on the installed scikit-learn
+        return DBSCAN(eps=eps, min_samples=min_samples, algorithm="ball_tree").fit_predict(
+            points, sample_weight=weights
+        )
+    neighborhoods = BallTree(points).query_radius(points, r=eps)
+    sizes = np.fromiter(map(len, neighborhoods), dtype=np.int64, count=len(neighborhoods))
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])  # every point is its own neighbour: sizes >= 1
+    weighted = np.add.reduceat(np.asarray(weights, np.float64)[np.concatenate(neighborhoods)], starts)
+    core = np.asarray(weighted >= min_samples, dtype=np.uint8)
+    labels = np.full(len(points), -1, dtype=np.intp)
+    dbscan_inner(core, neighborhoods, labels)
+    return labels
 
 
 def summarize_clusters(

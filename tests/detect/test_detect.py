@@ -139,3 +139,19 @@ def test_temporal_median_matches_numpy() -> None:
     frames = rng.integers(0, 256, (12, 37, 23, 3), dtype=np.uint8)  # 37 rows: bands of unequal height
     np.testing.assert_array_equal(temporal_median(frames), np.median(frames, axis=0))
     np.testing.assert_array_equal(temporal_median(frames[:, :1]), np.median(frames[:, :1], axis=0))
+
+
+def test_weighted_dbscan_gives_scikit_learns_labels() -> None:
+    from sklearn.cluster import DBSCAN
+
+    from calibrefine_cli.detect.lidar import weighted_dbscan
+
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        centers = rng.uniform(-20, 20, (4, 3))
+        points = np.vstack([rng.normal(center, 0.5, (int(rng.integers(2, 150)), 3)) for center in centers])
+        weights = rng.integers(1, 30, len(points))
+        expected = DBSCAN(eps=0.7, min_samples=12, algorithm="ball_tree").fit_predict(
+            points, sample_weight=weights
+        )
+        np.testing.assert_array_equal(weighted_dbscan(points, weights, 0.7, 12), expected)
