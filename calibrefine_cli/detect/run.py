@@ -153,6 +153,13 @@ def detect_frames(
     )
     runner = _LidarRunner(store.directory, lidar, imported_lidar, in_worker)
     try:
+        # up to `ahead` requests stay in flight from the start: the worker detects sweeps while the camera
+        # background is still being built, and its queued replies stay bounded (~0.4 MB per request)
+        chunk, ahead = 16, 8  # sweeps per request, requests in flight
+        requests = [list(range(start, min(start + chunk, count))) for start in range(0, count, chunk)]
+        for frames in requests[:ahead]:
+            runner.request(frames)
+        next_request = min(ahead, len(requests))
         camera_model: Any = None
         if camera.detector == "yolo":
             camera_model = YoloDetector(camera.weights)
@@ -174,11 +181,6 @@ def detect_frames(
         lidar_rows: dict[str, list[Any]] = {k: [] for k in LIDAR_ROW_COLUMNS}
         crops: list[np.ndarray] = []
         samples: list[np.ndarray] = []
-        chunk = 16  # sweeps per request to the LiDAR worker; two requests are kept in flight
-        requests = [list(range(start, min(start + chunk, count))) for start in range(0, count, chunk)]
-        for frames in requests[:2]:
-            runner.request(frames)
-        next_request = min(2, len(requests))
         ready: deque[Clusters] = deque()
 
         def decode(frame: int) -> tuple[np.ndarray, float]:

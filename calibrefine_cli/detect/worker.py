@@ -85,30 +85,51 @@ class WorkerClient:
 
 
 def serve(requests: IO[bytes], replies: IO[bytes]) -> None:
-    """The worker's loop: answer requests until the parent closes the pipe."""
+    """The worker's loop: answer requests until the parent closes the pipe.
+
+    Replies are written by a thread, so the worker keeps detecting the frames it was asked for while
+    the parent is still busy (building its camera background) and not yet reading: a reply of 16
+    sweeps is ~0.4 MB, far more than a pipe holds."""
+    import queue
+    import threading
+
     from calibrefine_cli.detect.run import LidarPipeline
 
+    outbox: queue.Queue[bytes | None] = queue.Queue()
+    parent_gone = threading.Event()
+
+    def write_replies() -> None:
+        while (payload := outbox.get()) is not None:
+            try:
+                replies.write(payload)
+                replies.flush()
+            except (BrokenPipeError, OSError):  # the parent stopped (finished early, failed or interrupted)
+                parent_gone.set()
+                return
+
+    writer = threading.Thread(target=write_replies, name="replies", daemon=True)
+    writer.start()
     pipeline: LidarPipeline | None = None
-    while True:
-        try:
-            message = pickle.load(requests)
-        except EOFError:
-            return
-        try:
-            if message[0] == "start":
-                pipeline = LidarPipeline(*message[1:])
-                reply: tuple[str, Any] = ("ok", (pipeline.background.ground, pipeline.background_s))
-            elif message[0] == "frames" and pipeline is not None:
-                reply = ("ok", pipeline.frames(message[1]))
-            else:
-                reply = ("error", WorkerError(f"unexpected request {message[0]!r}"))
-        except Exception as error:  # sent to the parent, which raises it
-            reply = ("error", error)
-        try:
-            pickle.dump(reply, replies, protocol=pickle.HIGHEST_PROTOCOL)
-            replies.flush()
-        except BrokenPipeError:  # the parent stopped (finished early, failed or was interrupted)
-            return
+    try:
+        while not parent_gone.is_set():
+            try:
+                message = pickle.load(requests)
+            except EOFError:
+                return
+            try:
+                if message[0] == "start":
+                    pipeline = LidarPipeline(*message[1:])
+                    reply: tuple[str, Any] = ("ok", (pipeline.background.ground, pipeline.background_s))
+                elif message[0] == "frames" and pipeline is not None:
+                    reply = ("ok", pipeline.frames(message[1]))
+                else:
+                    reply = ("error", WorkerError(f"unexpected request {message[0]!r}"))
+            except Exception as error:  # sent to the parent, which raises it
+                reply = ("error", error)
+            outbox.put(pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
+    finally:
+        outbox.put(None)
+        writer.join()
 
 
 if __name__ == "__main__":
