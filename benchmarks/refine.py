@@ -17,6 +17,17 @@ from pathlib import Path
 from common import calib, site_bag
 
 
+def improvement(summary: dict) -> str:
+    """Coarse -> iterative change of the truth-pair AED, and the share of the coarse-to-floor gap it closes."""
+    truth = summary.get("truth") or {}
+    if not all(isinstance(truth.get(k), dict) for k in ("coarse", "iterative", "floor")):
+        return ""
+    coarse, iterative, floor = (truth[k]["aed_px"] for k in ("coarse", "iterative", "floor"))
+    gap = coarse - floor
+    closed = f", {100 * (coarse - iterative) / gap:.0f} % of the coarse-floor gap closed" if gap > 0 else ""
+    return f"; coarse -> iterative {100 * (iterative / coarse - 1):+.1f} %{closed}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=300)
@@ -53,6 +64,7 @@ def main() -> None:
             + ", ".join(
                 f"{k} {v['aed_px']:.2f}" for k, v in (first.get("truth") or {}).items() if isinstance(v, dict)
             )
+            + improvement(first)
         )
         print(
             f"site B, trained matcher: {second_s:.1f} s -> {frames / second_s:.1f} frames/s end to end "
@@ -72,6 +84,7 @@ def main() -> None:
                 for k, v in (second.get("truth") or {}).items()
                 if isinstance(v, dict)
             )
+            + improvement(second)
         )
 
 
