@@ -125,9 +125,7 @@ class AttentionConfig:
     batch_size: int = 8
     learning_rate: float = 5e-4
     gate_px: float = 40.0  # pixels: pairs used by the self-supervised loss
-    balance_block_px: int = (
-        40  # pixels: each pair weighs 1 / (pairs in its block) in loss and judge; 0: equal
-    )
+    balance_block_px: int = 40  # pixels: pairs weigh 1 / (pairs in their block) in loss and judge; 0: 1
     holdout_every: int = 5  # every k-th frame is held out to decide whether H* is kept
     keep_margin: float = 0.01  # H* is kept only if it lowers the held-out AED by at least this fraction
     every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)

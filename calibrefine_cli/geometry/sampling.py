@@ -16,13 +16,9 @@ def block_sample(
     """
     if len(pixels) == 0:
         return np.zeros(0, np.int64)
-    width, height = image_size
-    columns = max(1, int(np.ceil(width / block_px)))
-    block_x = np.clip((pixels[:, 0] // block_px).astype(np.int64), 0, columns - 1)
-    block_y = np.clip((pixels[:, 1] // block_px).astype(np.int64), 0, int(np.ceil(height / block_px)) - 1)
+    block_x, block_y, block = _blocks(pixels, image_size, block_px)
     centers = np.column_stack([(block_x + 0.5) * block_px, (block_y + 0.5) * block_px])
     distance = np.linalg.norm(pixels - centers, axis=1)
-    block = block_y * columns + block_x
     order = np.lexsort((distance, block))
     first = np.ones(len(order), bool)
     first[1:] = block[order][1:] != block[order][:-1]
@@ -37,12 +33,23 @@ def block_balance_weights(pixels: np.ndarray, image_size: tuple[int, int], block
     block weighs the same in total, as block-based sampling does, without dropping pairs."""
     if len(pixels) == 0 or block_px <= 0:
         return np.ones(len(pixels))
-    columns = max(1, int(np.ceil(image_size[0] / block_px)))
-    rows = max(1, int(np.ceil(image_size[1] / block_px)))
-    block_x = np.clip((pixels[:, 0] // block_px).astype(np.int64), 0, columns - 1)
-    block_y = np.clip((pixels[:, 1] // block_px).astype(np.int64), 0, rows - 1)
-    _, inverse, counts = np.unique(block_y * columns + block_x, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(
+        _blocks(pixels, image_size, block_px)[2], return_inverse=True, return_counts=True
+    )
     return 1.0 / counts[inverse]
+
+
+def _blocks(
+    pixels: np.ndarray, image_size: tuple[int, int], block_px: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block column, row and flat index (each (N,) int64) of points (N, 2) px in block_px blocks."""
+    width, height = image_size
+    columns = max(1, int(np.ceil(width / block_px)))
+    block_x = np.clip((pixels[:, 0] // block_px).astype(np.int64), 0, columns - 1)
+    block_y = np.clip(
+        (pixels[:, 1] // block_px).astype(np.int64), 0, max(1, int(np.ceil(height / block_px))) - 1
+    )
+    return block_x, block_y, block_y * columns + block_x
 
 
 def greedy_match(cost: np.ndarray, gate: float) -> list[tuple[int, int]]:

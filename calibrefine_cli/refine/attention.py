@@ -298,14 +298,14 @@ def train_attention(
             rows = order[begin : begin + settings.batch_size]
             batch = _Batch(data, rows, H, device)
             count = int(batch.pair_mask.sum())
-            total_weight = batch.pair_weight.sum()
-            if count == 0 or float(total_weight) <= 0:
+            if count == 0:
                 continue
             for group in optimizer.param_groups:
                 group["lr"] = settings.learning_rate * learning_rate_scale(step, warmup, total)
             theta = _theta(model, batch).double()
             H_star = corrected_homographies(H_tensor, normalization, theta, config.correction_scale)
-            loss = (batch.pair_weight * _pair_errors(H_star, batch) ** 2).sum() / total_weight / gate_px**2
+            weighted = batch.pair_weight * _pair_errors(H_star, batch) ** 2
+            loss = weighted.sum() / batch.pair_weight.sum() / gate_px**2
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -213,7 +213,7 @@ def iterative_refinement(
         )
         if (frame + 1) % config.interval_frames == 0 and recovering_since is None:
             previous = H_best
-            H_best = _recalibrate(det, H_best, accumulated, start_frame, frame, config, result)
+            H_best = _recalibration_step(det, H_best, accumulated, start_frame, frame, config, result)
             if H_best is not previous:
                 # re-match the recent frames under the new matrix so the monitor keeps a baseline (no blind warm-up)
                 adopted_frame = max(start_frame, frame + 1 - 10 * config.monitor_window)
@@ -304,9 +304,9 @@ def recalibrate(det: DetectionSet, pairs: list[tuple[int, int, int]], config: Re
     """Recalibrate(A): H (3, 3) fitted (RANSAC + robust refinement) to the block-sampled accumulated pairs.
 
     The paper keeps a new pair only where it falls in an unoccupied or more central grid block, so the
-    fit sees one pair per block of the whole accumulated set: the pair nearest the block center
-    (`block_px` blocks, every block). Busy lanes then do not outweigh the rest of the view, which on
-    simulated sites lowers the truth-pair AED by 2-6 % against fitting every accumulated pair.
+    fit sees the block-based sample of the whole accumulated set: per `block_px` block the pair nearest
+    its center. Busy lanes then do not outweigh the rest of the view; against fitting every accumulated
+    pair this lowered the truth-pair AED on 5 of 7 simulated bags (by up to 6 %).
 
     Raises:
         DegenerateError: too few or badly spread pairs (see `fit_homography`).
@@ -315,13 +315,13 @@ def recalibrate(det: DetectionSet, pairs: list[tuple[int, int, int]], config: Re
         raise DegenerateError("no accumulated pairs to recalibrate from")
     xy = det.lidar_xy[[p[2] for p in pairs]]
     uv = det.camera_uv[[p[1] for p in pairs]]
-    kept = block_sample(uv, det.image_size, config.block_px, 0)
+    kept = block_sample(uv, det.image_size, config.block_px, config.block_stride)
     if len(kept) < 8:
         kept = np.arange(len(pairs))
     return fit_homography(xy[kept], uv[kept], config.gate_px / 2).H
 
 
-def _recalibrate(
+def _recalibration_step(
     det: DetectionSet,
     H_best: np.ndarray,
     accumulated: list[tuple[int, int, int]],
