@@ -175,7 +175,13 @@ def run_coarse(
     uv = np.column_stack([pairs["u"], pairs["v"]]).astype(float) if len(pairs["frame"]) else np.zeros((0, 2))
     from calibrefine_cli.config import scaled_pixels
 
-    result = coarse_calibration(xy, uv, det.image_size, scaled_pixels(config.coarse, det.image_size[0]))
+    result = coarse_calibration(
+        xy,
+        uv,
+        det.image_size,
+        scaled_pixels(config.coarse, det.image_size[0]),
+        np.asarray(pairs["score"], float) if len(pairs["frame"]) else None,
+    )
     metrics = result.metrics()
     write_table(
         stage_dir / "residuals.parquet",

@@ -26,7 +26,7 @@ from calibrefine_cli.geometry.homography import (
     project,
     projective_depth,
 )
-from calibrefine_cli.geometry.sampling import match_points
+from calibrefine_cli.geometry.sampling import greedy_match, match_points
 from calibrefine_cli.match.frames import DetectionSet
 
 
@@ -117,15 +117,35 @@ def one_to_one_support(
     return coverage(np.array(points).reshape(-1, 2), np.array(weights), block_px, cap)
 
 
-def gated_matches(H: np.ndarray, det: DetectionSet, gate: float) -> list[tuple[int, int, int]]:
-    """Greedy matches of every frame under H: (frame, camera row, lidar row)."""
+def box_gates(det: DetectionSet, camera_rows: np.ndarray, gate: float, box_fraction: float) -> np.ndarray:
+    """(C,) pixels: per camera box, max(gate, box_fraction x box height).
+
+    The box center of a large or near object sits farther from the projected ground center (its height,
+    a partly seen cluster), so a fixed gate would exclude exactly the large objects."""
+    boxes = det.camera_boxes[camera_rows]
+    return np.maximum(gate, box_fraction * (boxes[:, 3] - boxes[:, 1]))
+
+
+def gated_matches(
+    H: np.ndarray, det: DetectionSet, gate: float, box_fraction: float = 0.0
+) -> list[tuple[int, int, int]]:
+    """Greedy matches of every frame under H: (frame, camera row, lidar row).
+
+    A pair is gated at `box_gates` of its camera box (a fixed `gate` when box_fraction is 0) and the
+    greedy order is by distance in units of that gate."""
     out = []
     for frame in range(det.frames):
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         if len(camera_rows) == 0 or len(lidar_rows) == 0:
             continue
         projected = project_in_front(H, det.lidar_xy[lidar_rows])
-        for lidar_index, camera_index in match_points(projected, det.camera_uv[camera_rows], gate):
+        if box_fraction <= 0:
+            matches = match_points(projected, det.camera_uv[camera_rows], gate)
+        else:
+            distance = np.linalg.norm(projected[:, None, :] - det.camera_uv[camera_rows][None, :, :], axis=2)
+            distance = np.where(np.isfinite(distance), distance, np.inf)
+            matches = greedy_match(distance / box_gates(det, camera_rows, gate, box_fraction)[None, :], 1.0)
+        for lidar_index, camera_index in matches:
             out.append((frame, int(camera_rows[camera_index]), int(lidar_rows[lidar_index])))
     return out
 

@@ -19,7 +19,7 @@ from calibrefine_cli.config import MatchConfig, scaled_pixels
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.geometry.homography import reprojection_errors
 from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
-from calibrefine_cli.match.bootstrap import bootstrap, project_in_front
+from calibrefine_cli.match.bootstrap import bootstrap, box_gates, gated_matches, project_in_front
 from calibrefine_cli.match.frames import DetectionSet, load_detections
 from calibrefine_cli.match.train import (
     TrainingData,
@@ -69,11 +69,13 @@ def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -
     return out
 
 
-def prior_mask(H: np.ndarray, uv: np.ndarray, xy: np.ndarray, gate_px: float) -> np.ndarray:
-    """(C, L) 1.0 where H projects LiDAR center xy (L, 2) within `gate_px` of camera center uv (C, 2), else 0.0."""
+def prior_mask(H: np.ndarray, uv: np.ndarray, xy: np.ndarray, gate_px: float | np.ndarray) -> np.ndarray:
+    """(C, L) 1.0 where H projects LiDAR center xy (L, 2) within the gate of camera center uv (C, 2), else 0.0.
+
+    gate_px: one gate, or (C,) per camera detection (pixels)."""
     projected = project_in_front(H, xy)
     distance = np.linalg.norm(uv[:, None, :] - projected[None, :, :], axis=2)
-    return np.where(distance < gate_px, 1.0, 0.0)
+    return np.where(distance < np.reshape(gate_px, (-1, 1)), 1.0, 0.0)
 
 
 def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
@@ -148,37 +150,42 @@ def match_stage(
                 seed=config.seed,
                 camera_track_gate_px=90.0 * factor,
             )
-            # confident pseudo-positives: pairs the bootstrap H puts within pseudo_positive_px; the rest
-            # of its gated pairs are uncertain and left out of the loss (measured on a held-out bag:
-            # 96.3 % of the pairs within 20 px are true, 91.6 % of all pairs within the 40 px gate)
+            # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
+            # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
+            # (measured on a held-out bag: with the fixed 20 px gate 96.3 % of the pseudo-positives were true
+            # and 71 % of the true pairs were found; the 0.2-box-height gate finds 79 % at 95.3 %)
+            positive_pairs = gated_matches(
+                result.H, det, pixels.pseudo_positive_px, config.pseudo_positive_box_fraction
+            )
+            data.positives = {(c, lidar_row) for _, c, lidar_row in positive_pairs}
+            uncertain_pairs = [
+                pair
+                for pair in gated_matches(
+                    result.H, det, pixels.bootstrap_gate_px, config.uncertain_box_fraction
+                )
+                if (pair[1], pair[2]) not in data.positives
+            ]
+            data.ignored = {(c, lidar_row) for _, c, lidar_row in uncertain_pairs}
+            labelled = positive_pairs + uncertain_pairs
             residual = (
                 reprojection_errors(
                     result.H,
-                    det.lidar_xy[[p[2] for p in result.pairs]],
-                    det.camera_uv[[p[1] for p in result.pairs]],
+                    det.lidar_xy[[p[2] for p in labelled]],
+                    det.camera_uv[[p[1] for p in labelled]],
                 )
-                if result.pairs
+                if labelled
                 else np.zeros(0)
             )
-            confident = residual < pixels.pseudo_positive_px
-            data.positives = {
-                (c, lidar_row) for (_, c, lidar_row), ok in zip(result.pairs, confident, strict=True) if ok
-            }
-            data.ignored = {
-                (c, lidar_row)
-                for (_, c, lidar_row), ok in zip(result.pairs, confident, strict=True)
-                if not ok
-            }
             data.lidar_candidates = in_view_candidates(det, result.H)
             prior_H = result.H
             write_table(
                 out_dir / "pseudo_labels.parquet",
                 {
-                    "frame": np.array([p[0] for p in result.pairs], np.int64),
-                    "camera_row": np.array([p[1] for p in result.pairs], np.int64),
-                    "lidar_row": np.array([p[2] for p in result.pairs], np.int64),
+                    "frame": np.array([p[0] for p in labelled], np.int64),
+                    "camera_row": np.array([p[1] for p in labelled], np.int64),
+                    "lidar_row": np.array([p[2] for p in labelled], np.int64),
                     "residual_px": np.asarray(residual, float),
-                    "positive": np.asarray(confident, bool),
+                    "positive": np.arange(len(labelled)) < len(positive_pairs),
                 },
             )
             write_json(
@@ -188,7 +195,7 @@ def match_stage(
                     "support": result.support,
                     "hypotheses": result.hypotheses,
                     "candidate_track_pairs": result.candidate_track_pairs,
-                    "gated_pairs": len(result.pairs),
+                    "gated_pairs": len(labelled),
                     "pseudo_positive_pairs": len(data.positives),
                     "ignored_pairs": len(data.ignored),
                 },
@@ -216,8 +223,9 @@ def match_stage(
     }
     for frame, (probabilities, rows_c, rows_l) in scores.items():
         if prior_H is not None:
+            gates = box_gates(det, rows_c, pixels.prior_gate_px, config.prior_gate_box_fraction)
             probabilities = probabilities * prior_mask(
-                prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], pixels.prior_gate_px
+                prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], gates
             )
         for i, j in select_matches(probabilities, threshold):
             c, lidar_row = int(rows_c[i]), int(rows_l[j])

@@ -30,15 +30,26 @@ class CoarseResult:
 
 
 def coarse_calibration(
-    xy: np.ndarray, uv: np.ndarray, image_size: tuple[int, int], config: CoarseConfig
+    xy: np.ndarray,
+    uv: np.ndarray,
+    image_size: tuple[int, int],
+    config: CoarseConfig,
+    scores: np.ndarray | None = None,
 ) -> CoarseResult:
     """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit.
 
-    Block sampling keeps one inlier per block on every (stride + 1)-th block; when that leaves fewer
-    than `min_sampled` pairs it keeps every block, and when even that is too few it uses all inliers.
+    Only pairs whose match score (N,) reaches `min_score` enter the fit (all pairs when fewer than
+    `min_sampled` do); errors and inliers cover every pair. Block sampling keeps one inlier per block on
+    every (stride + 1)-th block; when that leaves fewer than `min_sampled` pairs it keeps every block,
+    and when even that is too few it uses all inliers.
     """
-    first = fit_homography(xy, uv, config.ransac_threshold_px, config.ransac_iterations)
-    inlier_index = np.flatnonzero(first.inliers)
+    fit_index = np.arange(len(xy))
+    if scores is not None and config.min_score > 0:
+        confident = np.flatnonzero(np.asarray(scores) >= config.min_score)
+        if len(confident) >= config.min_sampled:
+            fit_index = confident
+    first = fit_homography(xy[fit_index], uv[fit_index], config.ransac_threshold_px, config.ransac_iterations)
+    inlier_index = fit_index[first.inliers]
     sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, config.block_stride)]
     if len(sampled) < config.min_sampled and config.block_stride > 0:
         # too few pairs after skipping blocks: keep every block instead (spread still evened out)

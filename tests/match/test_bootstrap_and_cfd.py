@@ -6,8 +6,9 @@ import torch
 
 from calibrefine_cli.errors import DegenerateError, ModelError
 from calibrefine_cli.geometry.homography import project, reprojection_errors
-from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.bootstrap import bootstrap, gated_matches
 from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.match.run import prior_mask
 from calibrefine_cli.match.train import TrainingData, TrainSettings, load_model, score_frames, train_cfd
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
@@ -60,6 +61,23 @@ def test_bootstrap_with_too_few_objects_is_a_clear_error() -> None:
     det = moving_scene(3, seed=1, objects=1, camera_only=0)
     with pytest.raises(DegenerateError, match=r"too few|track pairs"):
         bootstrap(det)
+
+
+def test_size_relative_gates_admit_large_boxes_far_from_their_ground_center() -> None:
+    """A 300 px tall box 70 px above its projected ground center is gated in at 0.3 box heights (90 px);
+    a 40 px box equally far off is not (its gate stays 40 px), and a fixed 40 px gate admits neither."""
+    xy = np.array([[20.0, -5.0], [30.0, 8.0]])
+    ground = project(H_TRUE, xy)
+    uv = ground - [[0.0, 70.0], [0.0, 70.0]]
+    heights = np.array([300.0, 40.0])
+    boxes = np.column_stack([uv[:, 0] - 20, uv[:, 1] - heights / 2, uv[:, 0] + 20, uv[:, 1] + heights / 2])
+    det = DetectionSet(
+        1, [np.arange(2)], [np.arange(2)], uv, boxes, xy, np.column_stack([xy, np.zeros(2)]), (1920, 1080)
+    )
+    assert gated_matches(H_TRUE, det, 40.0) == []
+    assert gated_matches(H_TRUE, det, 40.0, box_fraction=0.3) == [(0, 0, 0)]
+    gates = np.maximum(40.0, 0.3 * heights)
+    np.testing.assert_array_equal(prior_mask(H_TRUE, uv, xy, gates), [[1.0, 0.0], [0.0, 0.0]])
 
 
 def tiny_data(seed: int) -> TrainingData:

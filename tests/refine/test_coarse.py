@@ -1,0 +1,40 @@
+import numpy as np
+
+from calibrefine_cli.config import CoarseConfig
+from calibrefine_cli.geometry.homography import project, reprojection_errors
+from calibrefine_cli.refine.coarse import coarse_calibration
+
+H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
+H_WRONG = H_TRUE @ np.array([[1.0, 0.0, 3.0], [0.0, 1.0, -2.0], [0.0, 0.0, 1.0]])  # 3 m / 2 m off
+
+
+def pairs(rng: np.random.Generator, count: int, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    xy = rng.uniform([8, -20], [45, 20], (count, 2))
+    return xy, project(H, xy) + rng.normal(0, 2.0, (count, 2))
+
+
+def test_coarse_fit_uses_the_confident_matches() -> None:
+    """60 true pairs scored 0.99 beside 150 coherent wrong pairs scored 0.6: plain RANSAC follows the wrong
+    majority, the min_score fit recovers the true H within 3 px, and its errors still cover all 210 pairs."""
+    rng = np.random.default_rng(0)
+    good_xy, good_uv = pairs(rng, 60, H_TRUE)
+    bad_xy, bad_uv = pairs(rng, 150, H_WRONG)
+    xy, uv = np.vstack([good_xy, bad_xy]), np.vstack([good_uv, bad_uv])
+    scores = np.r_[np.full(60, 0.99), np.full(150, 0.6)]
+    grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
+    plain = coarse_calibration(xy, uv, (1920, 1080), CoarseConfig(block_px=40))
+    confident = coarse_calibration(xy, uv, (1920, 1080), CoarseConfig(block_px=40), scores)
+    assert reprojection_errors(plain.H, grid, project(H_TRUE, grid)).mean() > 20.0
+    assert reprojection_errors(confident.H, grid, project(H_TRUE, grid)).mean() < 3.0
+    assert len(confident.errors) == 210 and confident.inliers[:60].mean() > 0.95
+
+
+def test_too_few_confident_matches_fall_back_to_all_pairs() -> None:
+    rng = np.random.default_rng(1)
+    xy, uv = pairs(rng, 120, H_TRUE)
+    scores = np.full(120, 0.6)
+    scores[:10] = 0.99  # fewer than min_sampled (32) confident pairs
+    result = coarse_calibration(xy, uv, (1920, 1080), CoarseConfig(block_px=40), scores)
+    assert np.isin(result.sampled, np.arange(10, 120)).any()
+    grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
+    assert reprojection_errors(result.H, grid, project(H_TRUE, grid)).mean() < 3.0
