@@ -62,6 +62,10 @@ class LidarDetectConfig:
     min_cluster_points: int = 8  # smallest cluster kept
     max_cluster_extent_m: float = 16.0  # m: clusters larger than this are structure, not objects
     sample_points: int = 128  # fixed-size point sample per cluster for the matcher
+    footprint_completion: bool = (
+        True  # extend each cluster's footprint away from the sensor to its track's size
+    )
+    footprint_size_percentile: float = 75.0  # track size: this percentile of the visible lengths and widths
     parallel_min_frames: int = 100  # bags with this many frames detect LiDAR in a worker process (-1: never)
 
 
@@ -70,7 +74,11 @@ class MatchConfig:
     model: str | None = None  # CFD checkpoint; None: label-free bootstrap + train on the bag
     labels: str | None = None  # label table of (frame, camera_id, lidar_id) pairs for training
     threshold: float | None = (
-        None  # same-probability needed for a match; None: F1-best on validation frames (0.5 with --model)
+        None  # same-probability needed for a match; None: label_free_threshold in label-free mode,
+        # F1-best on validation frames with --labels, 0.5 with --model
+    )
+    label_free_threshold: float = (
+        0.3  # on 5 label-free bags vs 0.7: top-1 +1.6 to +8.9 points, precision -0.5 to -7.9
     )
     epochs: int = 12  # CFD training epochs
     batch_frames: int = 8  # frames per training batch

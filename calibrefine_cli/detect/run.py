@@ -12,6 +12,7 @@ import numpy as np
 
 from calibrefine_cli.config import CameraDetectConfig, LidarDetectConfig
 from calibrefine_cli.detect.camera import BackgroundModel, CameraDetections, YoloDetector, crop_boxes
+from calibrefine_cli.detect.footprint import complete_footprints
 from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign_frames, read_detection_table
 from calibrefine_cli.detect.lidar import Clusters, RangeBackground, points_in_box, summarize_clusters
 from calibrefine_cli.errors import InputError
@@ -223,7 +224,13 @@ def detect_frames(
     finally:
         runner.close()
     write_table(out_dir / "camera.parquet", {k: np.array(v) for k, v in camera_rows.items()})
-    write_table(out_dir / "lidar.parquet", {k: np.array(v) for k, v in lidar_rows.items()})
+    lidar_table = {k: np.array(v) for k, v in lidar_rows.items()}
+    lidar_table["rect_x"], lidar_table["rect_y"] = lidar_table["fx"].copy(), lidar_table["fy"].copy()
+    if lidar.detector == "background" and lidar.footprint_completion and len(lidar_table["frame"]):
+        lidar_table["fx"], lidar_table["fy"] = _completed_footprints(
+            lidar_table, np.concatenate(samples), count, lidar.footprint_size_percentile
+        ).T
+    write_table(out_dir / "lidar.parquet", lidar_table)
     write_npz(
         out_dir / "crops.npz",
         {
@@ -274,6 +281,20 @@ LIDAR_ROW_COLUMNS = (
     "label",
     "score",
 )
+
+
+def _completed_footprints(
+    table: dict[str, np.ndarray], samples: np.ndarray, frames: int, size_percentile: float
+) -> np.ndarray:
+    """(N, 2) completed footprint centers of the N clusters of `table` (see detect/footprint.py), m.
+
+    samples: (N, K, 4) point samples relative to each cluster's mean point (x, y, z, intensity)."""
+    points_xy = samples[:, :, :2].astype(np.float64) + np.column_stack([table["x"], table["y"]])[:, None, :]
+    order = np.argsort(table["frame"], kind="stable")
+    splits = np.searchsorted(table["frame"][order], np.arange(frames + 1))
+    frame_rows = [order[splits[i] : splits[i + 1]] for i in range(frames)]
+    rect = np.column_stack([table["fx"], table["fy"]]).astype(np.float64)
+    return complete_footprints(rect, points_xy, frame_rows, size_percentile=size_percentile)
 
 
 def _append_boxes(rows: dict[str, list[Any]], frame: int, detections: CameraDetections) -> None:

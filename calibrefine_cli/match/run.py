@@ -211,7 +211,12 @@ def match_stage(
         }
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
     threshold = config.threshold if config.threshold is not None else 0.5
-    if config.threshold is None and config.model is None:
+    if config.threshold is None and prior_H is not None:
+        # label-free: the pseudo-labels leave out many true pairs of large boxes, so an F1-best threshold on
+        # them is erratic (0.1 to 0.9 across bags); a fixed low threshold keeps those pairs, and the coarse
+        # fit uses only the confident matches anyway (coarse.min_score)
+        threshold = config.label_free_threshold
+    elif config.threshold is None and config.model is None:
         validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
         if validation:
             threshold, f1 = tune_threshold(validation, data.positives, data.ignored)
