@@ -96,7 +96,7 @@ class MatchConfig:
     prior_gate_px: float = 120.0  # pixels: label-free mode only matches pairs the bootstrap H puts this close
     # size-relative gates: each pixel gate above is widened to this many camera-box heights where that is
     # larger, since the box center of a large or near object sits farther from its projected ground center
-    pseudo_positive_box_fraction: float = 0.2
+    pseudo_positive_box_fraction: float = 0.15
     uncertain_box_fraction: float = 0.7  # bootstrap_gate_px widened: the uncertain (left out) zone
     prior_gate_box_fraction: float = 1.0
 

@@ -152,8 +152,8 @@ def match_stage(
             )
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
             # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
-            # (measured on a held-out bag: with the fixed 20 px gate 96.3 % of the pseudo-positives were true
-            # and 71 % of the true pairs were found; the 0.2-box-height gate finds 79 % at 95.3 %)
+            # (measured on the held-out Table I bag: the fixed 20 px gate finds 73.5 % of the true pairs at
+            # 95.7 % precision, the 0.15-box-height gate 77.2 % at 95.4 %, 0.2 box heights 80.4 % at 94.7 %)
             positive_pairs = gated_matches(
                 result.H, det, pixels.pseudo_positive_px, config.pseudo_positive_box_fraction
             )
