@@ -95,6 +95,8 @@ def box_gates(det: DetectionSet, camera_rows: np.ndarray, gate: float, box_fract
 
     The box center of a large or near object sits farther from the projected ground center (its height,
     a partly seen cluster), so a fixed gate would exclude exactly the large objects."""
+    if box_fraction <= 0:
+        return np.full(len(camera_rows), float(gate))
     boxes = det.camera_boxes[camera_rows]
     return np.maximum(gate, box_fraction * (boxes[:, 3] - boxes[:, 1]))
 
@@ -104,7 +106,7 @@ def gated_matches(
 ) -> list[tuple[int, int, int]]:
     """Greedy matches of every frame under H: (frame, camera row, lidar row).
 
-    A pair is gated at `box_gates` of its camera box (a fixed `gate` when box_fraction is 0) and the
+    A pair is gated at `box_gates` of its camera box (the fixed `gate` when box_fraction is 0), and the
     greedy order is by distance in units of that gate."""
     out = []
     for frame in range(det.frames):
@@ -112,13 +114,10 @@ def gated_matches(
         if len(camera_rows) == 0 or len(lidar_rows) == 0:
             continue
         projected = project_in_front(H, det.lidar_xy[lidar_rows])
-        if box_fraction <= 0:
-            matches = match_points(projected, det.camera_uv[camera_rows], gate)
-        else:
-            distance = np.linalg.norm(projected[:, None, :] - det.camera_uv[camera_rows][None, :, :], axis=2)
-            distance = np.where(np.isfinite(distance), distance, np.inf)
-            matches = greedy_match(distance / box_gates(det, camera_rows, gate, box_fraction)[None, :], 1.0)
-        for lidar_index, camera_index in matches:
+        distance = np.linalg.norm(projected[:, None, :] - det.camera_uv[camera_rows][None, :, :], axis=2)
+        distance = np.where(np.isfinite(distance), distance, np.inf)
+        gates = box_gates(det, camera_rows, gate, box_fraction)
+        for lidar_index, camera_index in greedy_match(distance / gates[None, :], 1.0):
             out.append((frame, int(camera_rows[camera_index]), int(lidar_rows[lidar_index])))
     return out
 
