@@ -60,6 +60,12 @@ class LidarDetectConfig:
         0.2  # m (z after z_scale): DBSCAN runs on weighted voxel centroids of this size (0: on points)
     )
     min_cluster_points: int = 8  # smallest cluster kept
+    fragment_merge: bool = True  # join the fragments (side, roof) of a far object; see docs/artifacts.md
+    fragment_gap_m: float = 3.0  # m: largest x, y gap between two fragments of one object
+    fragment_min_rise_m: float = 0.5  # m: the farther fragment lies at least this much higher (its top)
+    fragment_azimuth_overlap: float = 0.5  # share of the narrower fragment's azimuth span the other covers
+    fragment_max_width_m: float = 3.0  # m: the joined footprint is no wider than one vehicle
+    fragment_max_length_m: float = 13.0  # m: ... and no longer than a bus
     max_cluster_extent_m: float = 16.0  # m: clusters larger than this are structure, not objects
     sample_points: int = 128  # fixed-size point sample per cluster for the matcher
     footprint_completion: bool = (
@@ -78,7 +84,7 @@ class MatchConfig:
         # F1-best on validation frames with --labels, 0.5 with --model
     )
     label_free_threshold: float = (
-        0.3  # on 5 label-free bags vs 0.7: top-1 +1.6 to +8.9 points, precision -0.5 to -7.9
+        0.005  # best mean F1 over 4 label-free bags (benchmarks/match_threshold.py); 0.3: -1.9 points
     )
     epochs: int = 12  # CFD training epochs
     batch_frames: int = 8  # frames per training batch

@@ -148,7 +148,9 @@ def run_match(
         for name in label_free:  # a label-free run's leftovers would describe another run
             (stage_dir / name).unlink(missing_ok=True)
     counts = match_stage(work, stage_dir, config.match, progress("match"))
-    outputs = ["pairs.parquet"] + [name for name in ("model.pt", *label_free) if (stage_dir / name).exists()]
+    outputs = ["pairs.parquet", "candidates.parquet"] + [
+        name for name in ("model.pt", *label_free) if (stage_dir / name).exists()
+    ]
     run.finish(outputs, counts)
     return _finished(stage_dir, "match", False)
 

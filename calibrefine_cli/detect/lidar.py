@@ -169,7 +169,73 @@ def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random
             scaled
         )
     groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
+    if config.fragment_merge:
+        groups = merge_fragments(points, groups, config)
     return summarize_clusters(points, groups, config, rng)
+
+
+def merge_fragments(
+    points: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig
+) -> list[np.ndarray]:
+    """Join clusters that are two fragments of one far object: at long range a few rings hit an
+    object, the lower ones on its near side and the upper ones on its top, farther away, and the two
+    can lie more than the DBSCAN radius apart. Two clusters are joined when they overlap in azimuth
+    (`fragment_azimuth_overlap` of the narrower one's span), lie within `fragment_gap_m` in x, y, the
+    farther one's median height is at least `fragment_min_rise_m` above the nearer one's, and their
+    joined footprint fits one vehicle (`fragment_max_width_m` x `fragment_max_length_m`). Two objects
+    one behind the other rarely pass: the far one's visible part is not above the near one's.
+
+    points (N, >=3) m; groups: index arrays into points. Returns the joined groups (unions of groups)."""
+    import cv2
+    from scipy.spatial import cKDTree
+
+    if len(groups) < 2:
+        return groups
+    xy = [points[g, :2].astype(np.float64) for g in groups]
+    low = np.array([c.min(axis=0) for c in xy])
+    high = np.array([c.max(axis=0) for c in xy])
+    direction = np.array([c.mean(axis=0) for c in xy])
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
+    distance = np.array([np.median(np.hypot(c[:, 0], c[:, 1])) for c in xy])
+    height = np.array([np.median(points[g, 2]) for g in groups])
+    parent = list(range(len(groups)))
+
+    def root(index: int) -> int:
+        while parent[index] != index:
+            parent[index] = parent[parent[index]]
+            index = parent[index]
+        return index
+
+    gap_limit = config.fragment_gap_m
+    for i in range(len(groups)):
+        for j in range(i + 1, len(groups)):
+            if np.any(low[i] - high[j] > gap_limit) or np.any(low[j] - high[i] > gap_limit):
+                continue
+            near, far = (i, j) if distance[i] <= distance[j] else (j, i)
+            if height[far] - height[near] < config.fragment_min_rise_m:
+                continue
+            # azimuth spans measured from the near fragment's direction (no wrap-around)
+            reference = direction[near]
+            spans = []
+            for k in (near, far):
+                angle = np.arctan2(reference[0] * xy[k][:, 1] - reference[1] * xy[k][:, 0], xy[k] @ reference)
+                spans.append((angle.min(), angle.max()))
+            shared = min(spans[0][1], spans[1][1]) - max(spans[0][0], spans[1][0])
+            narrower = max(min(spans[0][1] - spans[0][0], spans[1][1] - spans[1][0]), 1e-4)
+            if shared / narrower < config.fragment_azimuth_overlap:
+                continue
+            gap, _ = cKDTree(xy[near]).query(xy[far], k=1)
+            if gap.min() >= gap_limit:
+                continue
+            members = np.concatenate([xy[near], xy[far]]).astype(np.float32)
+            _, (w, h), _ = cv2.minAreaRect(members)
+            if min(w, h) > config.fragment_max_width_m or max(w, h) > config.fragment_max_length_m:
+                continue
+            parent[root(i)] = root(j)
+    joined: dict[int, list[np.ndarray]] = {}
+    for index, group in enumerate(groups):
+        joined.setdefault(root(index), []).append(group)
+    return [np.sort(np.concatenate(parts)) for parts in joined.values()]
 
 
 def weighted_dbscan(points: np.ndarray, weights: np.ndarray, eps: float, min_samples: int) -> np.ndarray:

@@ -212,9 +212,11 @@ def match_stage(
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
     threshold = config.threshold if config.threshold is not None else 0.5
     if config.threshold is None and prior_H is not None:
-        # label-free: the pseudo-labels leave out many true pairs of large boxes, so an F1-best threshold on
-        # them is erratic (0.1 to 0.9 across bags); a fixed low threshold keeps those pairs, and the coarse
-        # fit uses only the confident matches anyway (coarse.min_score)
+        # label-free: the pseudo-labels leave out the true pairs with larger offsets (the uncertain gate), so
+        # the CFD scores those low and an F1-best threshold on pseudo-labels is erratic (0.1 to 0.9 across
+        # bags). A fixed low threshold keeps them: inside the prior gate the CFD's ranking decides and its
+        # score only vetoes pairs it is sure differ (best mean F1 against truth on 4 bags other than the Table I
+        # test bag, benchmarks/match_threshold.py); the coarse fit uses only confident matches (coarse.min_score)
         threshold = config.label_free_threshold
     elif config.threshold is None and config.model is None:
         validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
@@ -222,9 +224,8 @@ def match_stage(
             threshold, f1 = tune_threshold(validation, data.positives, data.ignored)
             counts["threshold_f1_on_validation"] = f1
     counts["threshold"] = threshold
-    rows: dict[str, list[Any]] = {
-        k: []
-        for k in ("frame", "camera_row", "lidar_row", "camera_det", "lidar_det", "u", "v", "x", "y", "score")
+    candidate_rows: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("frame", "camera_row", "lidar_row", "score")
     }
     for frame, (probabilities, rows_c, rows_l) in scores.items():
         if prior_H is not None:
@@ -232,25 +233,65 @@ def match_stage(
             probabilities = probabilities * prior_mask(
                 prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], gates
             )
-        for i, j in select_matches(probabilities, threshold):
-            c, lidar_row = int(rows_c[i]), int(rows_l[j])
-            rows["frame"].append(frame)
-            rows["camera_row"].append(c)
-            rows["lidar_row"].append(lidar_row)
-            rows["camera_det"].append(int(np.flatnonzero(det.camera_rows[frame] == c)[0]))
-            rows["lidar_det"].append(int(np.flatnonzero(det.lidar_rows[frame] == lidar_row)[0]))
-            rows["u"].append(float(det.camera_uv[c, 0]))
-            rows["v"].append(float(det.camera_uv[c, 1]))
-            rows["x"].append(float(det.lidar_xy[lidar_row, 0]))
-            rows["y"].append(float(det.lidar_xy[lidar_row, 1]))
-            rows["score"].append(float(probabilities[i, j]))
-    write_table(
-        out_dir / "pairs.parquet",
-        {
-            k: np.array(v, dtype=float if k in ("u", "v", "x", "y", "score") else np.int64)
-            for k, v in rows.items()
-        },
-    )
+        i, j = np.nonzero(probabilities > 0)
+        candidate_rows["frame"].append(np.full(len(i), frame, np.int64))
+        candidate_rows["camera_row"].append(np.asarray(rows_c, np.int64)[i])
+        candidate_rows["lidar_row"].append(np.asarray(rows_l, np.int64)[j])
+        candidate_rows["score"].append(probabilities[i, j].astype(float))
+    candidates = {
+        k: np.concatenate(v) if v else np.zeros(0, float if k == "score" else np.int64)
+        for k, v in candidate_rows.items()
+    }
+    write_table(out_dir / "candidates.parquet", candidates)
+    selected = select_pairs(candidates, threshold)
+    camera_det = np.zeros(len(det.camera_uv), np.int64)
+    lidar_det = np.zeros(len(det.lidar_xy), np.int64)
+    for frame in range(det.frames):
+        camera_det[det.camera_rows[frame]] = np.arange(len(det.camera_rows[frame]))
+        lidar_det[det.lidar_rows[frame]] = np.arange(len(det.lidar_rows[frame]))
+    camera_rows = selected["camera_row"]
+    lidar_rows = selected["lidar_row"]
+    rows = {
+        "frame": selected["frame"],
+        "camera_row": camera_rows,
+        "lidar_row": lidar_rows,
+        "camera_det": camera_det[camera_rows],
+        "lidar_det": lidar_det[lidar_rows],
+        "u": det.camera_uv[camera_rows, 0].astype(float),
+        "v": det.camera_uv[camera_rows, 1].astype(float),
+        "x": det.lidar_xy[lidar_rows, 0].astype(float),
+        "y": det.lidar_xy[lidar_rows, 1].astype(float),
+        "score": selected["score"],
+    }
+    write_table(out_dir / "pairs.parquet", rows)
     counts["matches"] = len(rows["frame"])
     counts["frames_with_matches"] = len(set(rows["frame"]))
     return counts
+
+
+def select_pairs(candidates: dict[str, np.ndarray], threshold: float) -> dict[str, np.ndarray]:
+    """One-to-one matches per frame, greedily by score above `threshold`, from a candidates table
+    (frame, camera_row, lidar_row, score: every scored pair the match stage kept, `candidates.parquet`).
+    Returns the selected rows as a table with the same columns, ordered by frame."""
+    frames = np.asarray(candidates["frame"], np.int64)
+    selected: list[np.ndarray] = []
+    for frame in np.unique(frames):
+        rows = np.flatnonzero(frames == frame)
+        cameras, camera_index = np.unique(candidates["camera_row"][rows], return_inverse=True)
+        lidars, lidar_index = np.unique(candidates["lidar_row"][rows], return_inverse=True)
+        probabilities = np.zeros((len(cameras), len(lidars)))
+        probabilities[camera_index, lidar_index] = candidates["score"][rows]
+        lookup = {
+            (int(c), int(lidar)): int(row)
+            for c, lidar, row in zip(camera_index, lidar_index, rows, strict=True)
+        }
+        selected.append(
+            np.array([lookup[(i, j)] for i, j in select_matches(probabilities, threshold)], np.int64)
+        )
+    chosen = np.concatenate(selected) if selected else np.zeros(0, np.int64)
+    return {
+        "frame": frames[chosen],
+        "camera_row": np.asarray(candidates["camera_row"], np.int64)[chosen],
+        "lidar_row": np.asarray(candidates["lidar_row"], np.int64)[chosen],
+        "score": np.asarray(candidates["score"], float)[chosen],
+    }

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from calibrefine_cli.io.artifacts import read_json, read_table
+from calibrefine_cli.match.run import select_pairs
 from tests.conftest import REFINE_ARGS, RefinedSite, run_calib
 
 
@@ -21,6 +23,13 @@ def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None
     truth = summary["truth"]
     assert truth["iterative"]["aed_px"] < 1.5 * truth["floor"]["aed_px"], truth
     assert truth["attention"]["aed_px"] <= 1.01 * truth["iterative"]["aed_px"], truth
+    # the pairs table is the greedy selection from the candidates table at the stage's threshold
+    match = refined_site.work / "match"
+    pairs = read_table(match / "pairs.parquet")
+    threshold = read_json(match / "manifest.json")["counts"]["threshold"]
+    again = select_pairs(read_table(match / "candidates.parquet"), threshold)
+    for column in ("frame", "camera_row", "lidar_row", "score"):
+        assert np.array_equal(pairs[column], again[column]), column
 
 
 def test_second_run_reuses_every_stage_and_a_changed_option_reruns_downstream(

@@ -155,3 +155,38 @@ def test_weighted_dbscan_gives_scikit_learns_labels() -> None:
             points, sample_weight=weights
         )
         np.testing.assert_array_equal(weighted_dbscan(points, weights, 0.7, 12), expected)
+
+
+def _arc(distance_m: float, z_m: float, azimuth_deg: float = 40.0, span_m: float = 2.0) -> np.ndarray:
+    """(12, 5) points x, y, z, intensity, ring on an arc across the line of sight (one ring's hits)."""
+    along = np.linspace(-span_m / 2, span_m / 2, 12)
+    angle = np.deg2rad(azimuth_deg) + along / distance_m
+    return np.column_stack(
+        [
+            distance_m * np.cos(angle),
+            distance_m * np.sin(angle),
+            np.full(12, z_m),
+            np.full(12, 40.0),
+            np.zeros(12),
+        ]
+    ).astype(np.float32)
+
+
+def test_far_object_fragments_are_joined_but_a_queue_is_not() -> None:
+    rng = np.random.default_rng(0)
+    # a car 55 m away: its lowest ring hits the near side 0.4 m above the ground, the next ring its roof 2.3 m
+    # farther and 1.1 m higher; the 2.3 m gap is beyond the DBSCAN radius (1.5 m), so DBSCAN sees two clusters
+    car = np.concatenate([_arc(55.0, -4.1), _arc(57.3, -3.0)])
+    separate = cluster_points(car, LidarDetectConfig(fragment_merge=False), rng)
+    joined = cluster_points(car, LidarDetectConfig(), rng)
+    assert len(separate.counts) == 2
+    assert len(joined.counts) == 1 and joined.counts[0] == 24
+    assert np.isclose(np.hypot(*joined.centers[0, :2]), 56.15, atol=0.05)
+    # two cars queued along the line of sight, both seen at the same height: two objects, kept apart
+    queue = np.concatenate([_arc(55.0, -4.1), _arc(57.3, -4.1)])
+    assert len(cluster_points(queue, LidarDetectConfig(), rng).counts) == 2
+    # two cars side by side (3.5 m lanes), the far one higher than the near one: no azimuth overlap
+    side_by_side = np.concatenate(
+        [_arc(55.0, -4.1), _arc(56.0, -3.0, azimuth_deg=40.0 + np.rad2deg(3.5 / 55))]
+    )
+    assert len(cluster_points(side_by_side, LidarDetectConfig(), rng).counts) == 2

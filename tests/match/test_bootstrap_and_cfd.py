@@ -8,7 +8,7 @@ from calibrefine_cli.errors import DegenerateError, ModelError
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.match.bootstrap import bootstrap, gated_matches
 from calibrefine_cli.match.frames import DetectionSet
-from calibrefine_cli.match.run import prior_mask
+from calibrefine_cli.match.run import prior_mask, select_pairs
 from calibrefine_cli.match.train import TrainingData, TrainSettings, load_model, score_frames, train_cfd
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
@@ -190,3 +190,25 @@ def test_quick_scorer_equals_a_brute_force_nearest_distance_score() -> None:
                 per_block[key] = per_block.get(key, 0.0) + max(0.0, 1.0 - nearest / gate)
         expected = sum(min(value, cap) for value in per_block.values())
         assert score == pytest.approx(expected, rel=1e-4, abs=1e-4)
+
+
+def test_select_pairs_is_one_to_one_greedy_by_score_above_the_threshold() -> None:
+    # frame 0: camera 10 scores 0.9 with LiDAR 20 and 0.8 with 21; camera 11 scores 0.7 with 20 and 0.04 with 21
+    candidates = {
+        "frame": np.array([0, 0, 0, 0, 3]),
+        "camera_row": np.array([10, 10, 11, 11, 12]),
+        "lidar_row": np.array([20, 21, 20, 21, 22]),
+        "score": np.array([0.9, 0.8, 0.7, 0.04, 0.5]),
+    }
+    low = select_pairs(candidates, 0.01)
+    assert list(zip(low["frame"], low["camera_row"], low["lidar_row"], strict=True)) == [
+        (0, 10, 20),
+        (0, 11, 21),
+        (3, 12, 22),
+    ]
+    assert np.allclose(low["score"], [0.9, 0.04, 0.5])
+    # above 0.05 camera 11 stays unmatched: its better LiDAR object went to camera 10
+    high = select_pairs(candidates, 0.05)
+    assert list(zip(high["camera_row"], high["lidar_row"], strict=True)) == [(10, 20), (12, 22)]
+    empty = select_pairs({k: v[:0] for k, v in candidates.items()}, 0.5)
+    assert len(empty["frame"]) == 0
