@@ -23,7 +23,8 @@ from calibrefine_cli.config import Config
 from calibrefine_cli.evaluation import detection_truth_ids, locate_truth, score_matches
 from calibrefine_cli.io.artifacts import read_table
 from calibrefine_cli.match.run import training_data, truth_labels
-from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, train_cfd
+from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
+from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, select_matches, train_cfd
 from calibrefine_cli.pipeline import run_detect, run_extract, run_match
 
 
@@ -69,15 +70,33 @@ def main() -> None:
         frames = list(range(test_data.detections.frames))
         table = evaluate_cfd(model, test_data, frames, torch.device("cpu"))
         started = time.perf_counter()
-        score_frames(model, test_data, frames, torch.device("cpu"))
+        scores = score_frames(model, test_data, frames, torch.device("cpu"))
         scoring = time.perf_counter() - started
+        # the match stage's selection: scores averaged along tracks (match.track_window_frames), greedy at 0.5
         det = test_data.detections
+        factor = det.image_size[0] / 1920.0
+        camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * factor, TRACK_GATE_M)
+        match_config = Config().match
+        smoothed = smooth_along_tracks(
+            scores, camera_track, lidar_track, match_config.track_window_frames, match_config.track_own_weight
+        )
+        found = {
+            (int(rows_c[i]), int(rows_l[j]))
+            for probabilities, rows_c, rows_l in smoothed.values()
+            for i, j in select_matches(probabilities, 0.5)
+        }
+        stage_top1 = len(found & test_data.positives) / len(test_data.positives)
+        stage_precision = len(found & test_data.positives) / max(1, len(found))
         candidates = np.mean([len(det.camera_rows[f]) * len(det.lidar_rows[f]) for f in frames])
         print(
             f"Table I analog (trained on seed 201 truth, tested on seed 202, {args.frames} frames each, {args.epochs} epochs):"
         )
         for key in ("binary_accuracy", "image_class_accuracy", "lidar_class_accuracy", "match_top1"):
             print(f"  {key:22s} {100 * table[key]:6.2f} %")
+        print(
+            f"  match stage top-1      {100 * stage_top1:6.2f} % (scores averaged along tracks over +-"
+            f"{match_config.track_window_frames} frames; precision {100 * stage_precision:.2f} %)"
+        )
         print(
             f"speed: training {per_epoch:.2f} s/epoch ({training['train_frames']} frames); matching {len(frames) / scoring:.1f} frames/s "
             f"({candidates:.0f} candidate pairs per frame, about {np.sqrt(candidates):.0f} x {np.sqrt(candidates):.0f})"

@@ -105,6 +105,11 @@ class MatchConfig:
     pseudo_positive_box_fraction: float = 0.15
     uncertain_box_fraction: float = 0.7  # bootstrap_gate_px widened: the uncertain (left out) zone
     prior_gate_box_fraction: float = 1.0
+    # scores averaged along tracks (match/smoothing.py): each tracked pair's logit becomes track_own_weight x its
+    # own + the rest x its track pair's mean over +- track_window_frames (0: off); chosen by mean F1 against
+    # truth on the 4 label-free bags of benchmarks/match_threshold.py (93.26 % unsmoothed -> 93.75 %)
+    track_window_frames: int = 10
+    track_own_weight: float = 0.3
 
 
 @dataclass(frozen=True)

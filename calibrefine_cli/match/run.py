@@ -21,6 +21,7 @@ from calibrefine_cli.geometry.homography import reprojection_errors
 from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
 from calibrefine_cli.match.bootstrap import bootstrap, box_gates, gated_matches, project_in_front
 from calibrefine_cli.match.frames import DetectionSet, load_detections
+from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import (
     TrainingData,
     TrainSettings,
@@ -148,7 +149,7 @@ def match_stage(
                 gate_px=pixels.bootstrap_gate_px,
                 hypotheses=config.bootstrap_hypotheses,
                 seed=config.seed,
-                camera_track_gate_px=90.0 * factor,
+                camera_track_gate_px=TRACK_GATE_PX * factor,
             )
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
             # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
@@ -210,6 +211,11 @@ def match_stage(
             "epochs": len(training["history"]),
         }
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
+    if config.track_window_frames > 0:
+        camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * factor, TRACK_GATE_M)
+        scores = smooth_along_tracks(
+            scores, camera_track, lidar_track, config.track_window_frames, config.track_own_weight
+        )
     threshold = config.threshold if config.threshold is not None else 0.5
     if config.threshold is None and prior_H is not None:
         # label-free: the pseudo-labels leave out the true pairs with larger offsets (the uncertain gate), so
@@ -281,13 +287,10 @@ def select_pairs(candidates: dict[str, np.ndarray], threshold: float) -> dict[st
         lidars, lidar_index = np.unique(candidates["lidar_row"][rows], return_inverse=True)
         probabilities = np.zeros((len(cameras), len(lidars)))
         probabilities[camera_index, lidar_index] = candidates["score"][rows]
-        lookup = {
-            (int(c), int(lidar)): int(row)
-            for c, lidar, row in zip(camera_index, lidar_index, rows, strict=True)
-        }
-        selected.append(
-            np.array([lookup[(i, j)] for i, j in select_matches(probabilities, threshold)], np.int64)
-        )
+        row_of = np.full(probabilities.shape, -1, np.int64)
+        row_of[camera_index, lidar_index] = rows
+        matches = select_matches(probabilities, threshold)
+        selected.append(np.array([row_of[i, j] for i, j in matches], np.int64))
     chosen = np.concatenate(selected) if selected else np.zeros(0, np.int64)
     return {
         "frame": frames[chosen],
