@@ -20,7 +20,7 @@ import numpy as np
 from common import calib, site_bag
 
 from calibrefine_cli.config import MatchConfig, scaled_pixels
-from calibrefine_cli.evaluation import detection_truth_ids, locate_truth
+from calibrefine_cli.evaluation import locate_truth, true_detection_pairs
 from calibrefine_cli.io.artifacts import read_json, read_table
 from calibrefine_cli.match.bootstrap import box_gates
 from calibrefine_cli.match.frames import load_detections
@@ -30,23 +30,6 @@ from calibrefine_cli.match.train import load_model, score_frames, select_matches
 
 THRESHOLDS = (0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
 SMOOTHING = ((0, 1.0), (5, 0.3), (5, 0.5), (10, 0.3), (10, 0.5), (10, 0.7), (20, 0.3), (20, 0.5))
-
-
-def true_pairs(work: Path) -> set[tuple[int, int]]:
-    """(camera_row, lidar_row) of the detections that are one true object in the same frame."""
-    _, objects = locate_truth(work)
-    camera_ids, lidar_ids = detection_truth_ids(work, objects)
-    camera = read_table(work / "detect" / "camera.parquet")
-    lidar = read_table(work / "detect" / "lidar.parquet")
-    pairs = set()
-    for frame in np.unique(camera["frame"]):
-        lidar_of_id = {
-            int(lidar_ids[r]): int(r) for r in np.flatnonzero(lidar["frame"] == frame) if lidar_ids[r] >= 0
-        }
-        for r in np.flatnonzero(camera["frame"] == frame):
-            if camera_ids[r] >= 0 and int(camera_ids[r]) in lidar_of_id:
-                pairs.add((int(r), lidar_of_id[int(camera_ids[r])]))
-    return pairs
 
 
 def smoothing_f1(work: Path, truth: set[tuple[int, int]]) -> list[float]:
@@ -106,7 +89,7 @@ def main() -> None:
             calib("extract", str(bag), "--work", str(work), "-q")
             calib("detect", "--work", str(work), "-q")
             calib("match", "--work", str(work), "-q")
-            truth = true_pairs(work)
+            truth = true_detection_pairs(work, locate_truth(work)[1])
             candidates = read_table(work / "match" / "candidates.parquet")
             cells = []
             for column, threshold in enumerate(THRESHOLDS):

@@ -81,12 +81,11 @@ def evaluate_work(work: Path, objects: Path | None = None) -> dict[str, Any]:
     return report
 
 
-def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
-    """Top-1 (true pairs recovered) and precision of the match stage's pairs."""
+def true_detection_pairs(work: Path, objects_path: Path) -> set[tuple[int, int]]:
+    """(camera_row, lidar_row) of the detections that are one true object in the same frame."""
     camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
     camera = read_table(work / "detect" / "camera.parquet")
     lidar = read_table(work / "detect" / "lidar.parquet")
-    pairs = read_table(work / "match" / "pairs.parquet")
     true_pairs = set()
     for frame in np.unique(camera["frame"]) if len(camera["frame"]) else []:
         cam_rows = np.flatnonzero(camera["frame"] == frame)
@@ -95,6 +94,13 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
         for r in cam_rows:
             if camera_ids[r] >= 0 and int(camera_ids[r]) in lidar_of_id:
                 true_pairs.add((int(r), lidar_of_id[int(camera_ids[r])]))
+    return true_pairs
+
+
+def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
+    """Top-1 (true pairs recovered) and precision of the match stage's pairs."""
+    true_pairs = true_detection_pairs(work, objects_path)
+    pairs = read_table(work / "match" / "pairs.parquet")
     predicted = {
         (int(c), int(lidar_row)) for c, lidar_row in zip(pairs["camera_row"], pairs["lidar_row"], strict=True)
     }
