@@ -1,8 +1,10 @@
 """CFD speed and the paper's Table I on simulated data; label-free precision on a held-out bag.
 
-Usage: python benchmarks/match.py [--frames 300] [--epochs 12] [--bags DIR]
+Usage: python benchmarks/match.py [--frames 300] [--train-frames 300] [--epochs 12] [--bags DIR]
 1. Table I: the CFD trained on the truth labels of one seed's bag, tested on another seed's bag of the
-   same site: binary same/differ accuracy, image and LiDAR class accuracy, match top-1 against truth.
+   same site: binary same/differ accuracy, image and LiDAR class accuracy, and two top-1 figures against
+   truth: ranking top-1 (each camera object with a true partner: is its best-scoring LiDAR candidate that
+   partner) and match top-1 (share of the true pairs among the one-to-one greedy matches at 0.5).
 2. Speed: training seconds per epoch and matching frames/s (all C x L candidate pairs of a frame in one batch).
 3. Label-free on the held-out bag: pseudo-label precision of the bootstrap and top-1/precision of the
    final matches, with no labels or truth used.
@@ -38,6 +40,9 @@ def prepared(bag: Path, work: Path) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument(
+        "--train-frames", type=int, default=None, help="Frames of the training bag (default: --frames)."
+    )
     parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument(
         "--objects",
@@ -55,7 +60,8 @@ def main() -> None:
         bags = args.bags or Path(temporary)
         bags.mkdir(parents=True, exist_ok=True)
         train_work = prepared(
-            site_bag(bags, 201, args.frames, objects=args.objects), Path(temporary) / "train.calib"
+            site_bag(bags, 201, args.train_frames or args.frames, objects=args.objects),
+            Path(temporary) / "train.calib",
         )
         test_work = prepared(
             site_bag(bags, 202, args.frames, objects=args.objects), Path(temporary) / "test.calib"
@@ -89,9 +95,16 @@ def main() -> None:
         stage_precision = len(found & test_data.positives) / max(1, len(found))
         candidates = np.mean([len(det.camera_rows[f]) * len(det.lidar_rows[f]) for f in frames])
         print(
-            f"Table I analog (trained on seed 201 truth, tested on seed 202, {args.frames} frames each, {args.epochs} epochs):"
+            f"Table I analog (trained on seed 201 truth, {args.train_frames or args.frames} frames, {args.epochs} epochs; "
+            f"tested on seed 202, {args.frames} frames):"
         )
-        for key in ("binary_accuracy", "image_class_accuracy", "lidar_class_accuracy", "match_top1"):
+        for key in (
+            "binary_accuracy",
+            "image_class_accuracy",
+            "lidar_class_accuracy",
+            "ranking_top1",
+            "match_top1",
+        ):
             print(f"  {key:22s} {100 * table[key]:6.2f} %")
         print(
             f"  match stage top-1      {100 * stage_top1:6.2f} % (scores averaged along tracks over +-"

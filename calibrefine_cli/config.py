@@ -60,6 +60,10 @@ class LidarDetectConfig:
         0.2  # m (z after z_scale): DBSCAN runs on weighted voxel centroids of this size (0: on points)
     )
     min_cluster_points: int = 8  # smallest cluster kept
+    # m: clusters wider than this (x, y footprint) hold several objects and are split (0: off; 2.8 raises LiDAR
+    # recall by 5-8 points but moved the calibration by -0.5 to +2 %, see docs/artifacts.md)
+    split_width_m: float = 0.0
+    split_min_eps_m: float = 0.5  # m: to split them, DBSCAN radii eps_m x 0.7, x 0.7^2, ... down to this
     fragment_merge: bool = True  # join the fragments (side, roof) of a far object; see docs/artifacts.md
     fragment_gap_m: float = 3.0  # m: largest x, y gap between two fragments of one object
     fragment_min_rise_m: float = 0.5  # m: the farther fragment lies at least this much higher (its top)

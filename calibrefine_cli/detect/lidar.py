@@ -169,9 +169,46 @@ def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random
             scaled
         )
     groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
+    if config.split_width_m > 0:
+        groups = split_merged(scaled, groups, config)
     if config.fragment_merge:
         groups = merge_fragments(points, groups, config)
     return summarize_clusters(points, groups, config, rng)
+
+
+def split_merged(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig) -> list[np.ndarray]:
+    """Split clusters wider than any vehicle (`split_width_m`, the short side of their x, y footprint):
+    DBSCAN joins objects less than its radius apart, such as two cars side by side. Such a cluster is
+    clustered again at smaller radii (`eps_m` x 0.7, x 0.7^2, ... down to `split_min_eps_m`) until it falls apart into pieces of at
+    least `min_cluster_points`; every point goes to its nearest piece, and a piece still too wide is split
+    again. A cluster that does not fall apart is kept whole.
+
+    scaled (N, 3) the DBSCAN coordinates (m, z scaled); groups: index arrays into them. Returns the groups."""
+    import cv2
+    from scipy.spatial import cKDTree
+    from sklearn.cluster import DBSCAN
+
+    def width(members: np.ndarray) -> float:
+        _, (w, h), _ = cv2.minAreaRect(scaled[members, :2].astype(np.float32))
+        return float(min(w, h))
+
+    radii = [config.eps_m * 0.7**k for k in range(1, 20) if config.eps_m * 0.7**k >= config.split_min_eps_m]
+
+    def split(members: np.ndarray, level: int) -> list[np.ndarray]:
+        if len(members) < 2 * config.min_cluster_points or width(members) <= config.split_width_m:
+            return [members]
+        for index in range(level, len(radii)):
+            labels = DBSCAN(eps=radii[index], min_samples=config.min_points).fit_predict(scaled[members])
+            sizes = np.bincount(labels[labels >= 0], minlength=1)
+            big = np.flatnonzero(sizes >= config.min_cluster_points)
+            if len(big) >= 2:
+                kept = np.isin(labels, big)
+                _, nearest = cKDTree(scaled[members[kept]]).query(scaled[members], k=1)
+                owner = labels[kept][nearest]
+                return [part for label in big for part in split(members[owner == label], index + 1)]
+        return [members]
+
+    return [part for group in groups for part in split(group, 0)]
 
 
 def merge_fragments(

@@ -408,25 +408,33 @@ def tune_threshold(
 def evaluate_cfd(
     model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device
 ) -> dict[str, float]:
-    """Binary accuracy, class accuracies and match top-1 on `frames` (labels from `data`)."""
+    """Binary accuracy, class accuracies, match top-1 (share of the true pairs among the one-to-one greedy
+    matches at 0.5) and ranking top-1 (share of the camera objects with a true partner whose best-scoring
+    candidate is that partner) on `frames` (labels from `data`)."""
     scores = score_frames(model, data, frames, device)
     correct = total = 0
-    found = wanted = 0
+    found = wanted = ranked_first = 0
     for probabilities, rows_c, rows_l in scores.values():
         labels = np.array(
             [[(int(c), int(lidar_row)) in data.positives for lidar_row in rows_l] for c in rows_c]
-        )
+        ).reshape(len(rows_c), len(rows_l))
         correct += int(((probabilities >= 0.5) == labels).sum())
         total += labels.size
         wanted += int(labels.sum())
         for i, j in select_matches(probabilities, 0.5):
             found += int(labels[i, j])
+        with_partner = labels.any(axis=1)
+        if with_partner.any():
+            best = probabilities[with_partner].argmax(axis=1)
+            ranked_first += int(labels[with_partner][np.arange(len(best)), best].sum())
     det = data.detections
     camera_rows = np.concatenate([det.camera_rows[f] for f in frames]) if frames else np.zeros(0, np.int64)
     lidar_rows = np.concatenate([_lidar_rows(data, f) for f in frames]) if frames else np.zeros(0, np.int64)
     accuracy = {
         "binary_accuracy": correct / total if total else float("nan"),
         "match_top1": found / wanted if wanted else float("nan"),
+        # retrieval top-1: camera objects with a true partner whose best-scoring LiDAR candidate is that partner
+        "ranking_top1": ranked_first / wanted if wanted else float("nan"),
     }
     for name, rows, classes, encode in (
         (

@@ -190,3 +190,40 @@ def test_far_object_fragments_are_joined_but_a_queue_is_not() -> None:
         [_arc(55.0, -4.1), _arc(56.0, -3.0, azimuth_deg=40.0 + np.rad2deg(3.5 / 55))]
     )
     assert len(cluster_points(side_by_side, LidarDetectConfig(), rng).counts) == 2
+
+
+def _car_surface(
+    center_xy: tuple[float, float], length_m: float, width_m: float, spacing_m: float = 0.15
+) -> np.ndarray:
+    """(N, 5) points x, y, z, intensity, ring: the outline of a vehicle's footprint at three heights."""
+    along = np.arange(-length_m / 2, length_m / 2 + 1e-9, spacing_m)
+    across = np.arange(-width_m / 2, width_m / 2 + 1e-9, spacing_m)
+    outline = np.concatenate(
+        [
+            np.column_stack([along, np.full_like(along, -width_m / 2)]),
+            np.column_stack([along, np.full_like(along, width_m / 2)]),
+            np.column_stack([np.full_like(across, -length_m / 2), across]),
+            np.column_stack([np.full_like(across, length_m / 2), across]),
+        ]
+    ) + np.asarray(center_xy)
+    rows = [
+        np.column_stack(
+            [outline, np.full(len(outline), z), np.full(len(outline), 40.0), np.zeros(len(outline))]
+        )
+        for z in (-1.2, -0.7, -0.2)
+    ]
+    return np.concatenate(rows).astype(np.float32)
+
+
+def test_two_cars_side_by_side_are_split_but_a_bus_is_not() -> None:
+    rng = np.random.default_rng(0)
+    # two 4.5 x 1.8 m cars 12 m ahead, side by side with 1.2 m between them: within the DBSCAN radius (1.5 m)
+    pair = np.concatenate([_car_surface((12.0, 1.5), 4.5, 1.8), _car_surface((12.0, -1.5), 4.5, 1.8)])
+    merged = cluster_points(pair, LidarDetectConfig(), rng)
+    split = cluster_points(pair, LidarDetectConfig(split_width_m=2.8), rng)
+    assert len(merged.counts) == 1
+    assert len(split.counts) == 2 and split.counts.sum() == len(pair)
+    np.testing.assert_allclose(np.sort(split.centers[:, 1]), [-1.5, 1.5], atol=0.05)
+    # one 12 x 2.5 m bus is narrower than split_width_m: kept whole
+    bus = _car_surface((20.0, 0.0), 12.0, 2.5)
+    assert len(cluster_points(bus, LidarDetectConfig(split_width_m=2.8), rng).counts) == 1
