@@ -158,6 +158,10 @@ class AttentionConfig:
     balance_block_px: int = 40  # pixels: pairs weigh 1 / (pairs in their block) in loss and judge; 0: 1
     holdout_every: int = 5  # every k-th frame is held out to decide whether H* is kept
     keep_margin: float = 0.01  # H* is kept only if it lowers the held-out AED by at least this fraction
+    # frame-wise H_delta averaged over +- this many frames before it is judged and applied (0: off); chosen by
+    # truth-pair AED on the distorted seed-401 bag, none of the Table VII seeds (at attention OFFSET_SCALE 50:
+    # 0: +0.8 %, 5: -0.6 %, 10: -0.8 %)
+    smooth_window_frames: int = 10
     every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)
     time_budget_s: float = 240.0  # CPU seconds allowed per training update
     seed: int = 0

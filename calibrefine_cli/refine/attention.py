@@ -3,8 +3,10 @@
 Per frame: a Vision Transformer over the resized image (patch embedding, multi-head self-attention
 blocks, average pooling) gives z_ViT (d,). Cross-attention takes the image points (camera box centers,
 with box sizes) as queries, the LiDAR points projected by the current H as keys and their 3D
-coordinates as values: A_cross (N, d). Each query's [z_ViT, A_cross_i] goes through a shared MLP, the
-result is averaged over the frame's queries and a linear head regresses 9 values theta. The correction is
+coordinates as values: A_cross (N, d). Each query's [z_ViT, A_cross_i, o_i] goes through a shared MLP, where
+o_i embeds where its attention lands relative to it (the attention-weighted projected LiDAR position minus
+the image point); the result is averaged over the frame's queries and a linear head regresses 9 values
+theta. The correction is
 
     H_delta = N^-1 (I + s * reshape(theta)) N,    H* = H x H_delta,
 
@@ -34,7 +36,10 @@ from calibrefine_cli.errors import DegenerateError, ModelError
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
 
 Progress = Callable[[int, int], None]
-FORMAT = "calibrefine-attention-1"
+FORMAT = "calibrefine-attention-2"
+# chosen on the two bags that are not Table VII seeds (truth-pair AED of frame-wise H* against iterative):
+# scale 10: sample -4.6 %, distorted seed 401 +0.5 %; 20: -2.3 / -0.2 %; 50: +0.4 / -0.8 %
+OFFSET_SCALE = 10.0
 
 
 @dataclass(frozen=True)
@@ -90,8 +95,9 @@ class AttentionRefiner(nn.Module):
         self.value = _mlp(3, config.width)  # LiDAR 3D coordinates, normalized
         self.cross = nn.MultiheadAttention(config.width, config.heads, batch_first=True)
         self.cross_norm = nn.LayerNorm(config.width)
+        self.offset = _mlp(2, config.width)  # attended projected position minus the query's own (u, v)
         self.fuse = nn.Sequential(
-            nn.Linear(2 * config.width, config.width),
+            nn.Linear(3 * config.width, config.width),
             nn.GELU(),
             nn.Linear(config.width, config.width),
             nn.GELU(),
@@ -112,11 +118,17 @@ class AttentionRefiner(nn.Module):
         """theta (B, 9) from images (B, 3, S, S), queries (B, N, 4), keys (B, M, 2), values (B, M, 3); masks True = valid."""
         z_vit = self.vit(images)
         q = self.query(queries)
-        attended, _ = self.cross(
-            q, self.key(keys), self.value(values), key_padding_mask=~key_mask, need_weights=False
+        attended, weights_cross = self.cross(
+            q, self.key(keys), self.value(values), key_padding_mask=~key_mask, need_weights=True
         )
         a_cross = self.cross_norm(attended + q)
-        fused = self.fuse(torch.cat([z_vit[:, None, :].expand(-1, a_cross.shape[1], -1), a_cross], dim=2))
+        # where each query's attention lands relative to the query itself: the attention-weighted projected
+        # LiDAR position minus the image point, in normalized image units (10 px = 0.01 at 1920 px), scaled up
+        # (OFFSET_SCALE) so that the per-frame corrections can vary from frame to frame
+        offset = self.offset(OFFSET_SCALE * (weights_cross @ keys - queries[..., :2]))
+        fused = self.fuse(
+            torch.cat([z_vit[:, None, :].expand(-1, a_cross.shape[1], -1), a_cross, offset], dim=2)
+        )
         weights = query_mask.float()[:, :, None]
         pooled = (fused * weights).sum(dim=1) / weights.sum(dim=1).clamp(min=1.0)
         return self.head(pooled)
@@ -389,8 +401,13 @@ def load_attention(path: Path) -> tuple[AttentionRefiner, dict[str, Any]]:
         raise ModelError(
             f"{path}: not a readable checkpoint ({str(error).splitlines()[0][:120]}); retrain it"
         ) from error
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
+    if not isinstance(state, dict) or not str(state.get("format", "")).startswith("calibrefine-attention"):
         raise ModelError(f"{path}: not a calibrefine attention checkpoint")
+    if state["format"] != FORMAT:
+        raise ModelError(
+            f"{path}: attention checkpoint format {state['format']}, this version reads {FORMAT}; "
+            "retrain it with `calib refine --attention --force`"
+        )
     try:
         model = AttentionRefiner(AttentionModelConfig(**state["config"]))
         model.load_state_dict(state["state"])

@@ -1,8 +1,8 @@
 """The attention stage: build per-frame inputs, train self-supervised, keep H* only when held-out frames agree.
 
 Frames are split: every `holdout_every`-th frame is held out. The model trains on the others; the
-frame-wise H*_f (the paper's online use) and one global H* (H times the mean normalized correction)
-are each compared with the iterative H on the held-out frames' matched pairs. Each is kept only if it
+frame-wise H*_f (the paper's online use; corrections averaged over +- `smooth_window_frames`) and one
+global H* (H times the mean normalized correction) are each compared with the iterative H on the held-out frames' matched pairs. Each is kept only if it
 lowers the held-out AED by at least `keep_margin` (1 %); otherwise the iterative H stands (frame-wise:
 identity corrections).
 
@@ -134,6 +134,25 @@ def update_frames(frames: int, every_k: int, flags: list[int]) -> list[tuple[int
     return sorted(points.items())
 
 
+def smoothed_corrections(H: np.ndarray, framewise: np.ndarray, window: int) -> np.ndarray:
+    """Frame-wise H* (F, 3, 3) whose corrections H_delta = H^-1 H* are averaged over frames f +- `window`.
+
+    A camera or LiDAR offset that the model reads from one frame persists over the next ones, while its
+    frame-to-frame scatter is noise; the mean of neighbouring corrections keeps the first and damps the second.
+    Each H_delta is scaled to H_delta[2, 2] = 1 before averaging; window 0 returns `framewise` unchanged."""
+    if window <= 0 or len(framewise) == 0:
+        return framewise
+    delta = np.linalg.inv(H)[None] @ framewise
+    delta = delta / delta[:, 2:3, 2:3]
+    cumulative = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(delta, axis=0)])
+    frames = np.arange(len(delta))
+    low = np.maximum(frames - window, 0)
+    high = np.minimum(frames + window + 1, len(delta))
+    mean = (cumulative[high] - cumulative[low]) / (high - low)[:, None, None]
+    smoothed = H[None] @ mean
+    return smoothed / np.abs(smoothed[:, 2:3, 2:3])
+
+
 def refine_with_attention(
     data: Any,
     H: np.ndarray,
@@ -205,6 +224,7 @@ def refine_with_attention(
         )
     if model is None:
         raise DegenerateError("attention refinement: no update had enough matched points to train on")
+    framewise = smoothed_corrections(H, framewise, config.smooth_window_frames)
     inference_started = time.perf_counter()
     all_rows = np.arange(frames)
     predicted = predict_homographies(model, data, H, all_rows, config.device)

@@ -93,3 +93,22 @@ def test_too_few_matched_points_is_a_clear_error() -> None:
 def test_schedule_updates_every_k_frames_and_at_flags() -> None:
     assert update_frames(300, 0, [120]) == [(300, "end")]
     assert update_frames(300, 100, [150]) == [(100, "every-k"), (150, "flag"), (200, "every-k")]
+
+
+def test_smoothed_corrections_keep_a_steady_offset_and_damp_frame_noise() -> None:
+    from calibrefine_cli.refine.attention_stage import smoothed_corrections
+
+    H = np.array([[900.0, -300.0, 960.0], [40.0, 20.0, 700.0], [0.01, 0.002, 1.0]])
+    steady = np.array([[1.0, 0.0, 0.2], [0.0, 1.0, -0.1], [0.0, 0.0, 1.0]])  # a shift in LiDAR metres
+    jitter = np.array(
+        [np.diag([1.0, 1.0, 1.0]) + np.array([[0, 0, s], [0, 0, 0], [0, 0, 0]]) for s in (0.3, -0.3) * 20]
+    )
+    framewise = H[None] @ (steady[None] @ jitter)
+    smoothed = smoothed_corrections(H, framewise, 5)
+    delta = np.linalg.inv(H)[None] @ smoothed
+    delta /= delta[:, 2:3, 2:3]
+    # away from the ends the +-0.3 m alternation averages out and the steady shift remains (to 0.3 / 11)
+    np.testing.assert_allclose(delta[5:-5, 0, 2], 0.2, atol=0.3 / 11 + 1e-9)
+    np.testing.assert_allclose(delta[5:-5, 1, 2], -0.1, atol=1e-9)
+    assert np.abs(np.linalg.inv(H)[None] @ framewise)[:, 0, 2].max() > 0.4
+    np.testing.assert_array_equal(smoothed_corrections(H, framewise, 0), framewise)
