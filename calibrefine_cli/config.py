@@ -151,7 +151,9 @@ class AttentionConfig:
     depth: int = 2  # self-attention blocks
     heads: int = 4
     tokens: int = 256  # max image points (queries) and LiDAR points (keys) per frame
-    epochs: int = 30
+    # training epochs; chosen on the two tuning bags (frame-wise against iterative, truth-pair AED, sample /
+    # seed 401): 30: -4.6 / +0.5 %, 60: -7.7 / -1.5 %, 100: -7.7 / -4.2 %, 150: -7.3 / -5.6 % (1.5x the time)
+    epochs: int = 100
     batch_size: int = 8
     learning_rate: float = 5e-4
     gate_px: float = 40.0  # pixels: pairs used by the self-supervised loss
