@@ -179,9 +179,9 @@ def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random
 def split_merged(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig) -> list[np.ndarray]:
     """Split clusters wider than any vehicle (`split_width_m`, the short side of their x, y footprint):
     DBSCAN joins objects less than its radius apart, such as two cars side by side. Such a cluster is
-    clustered again at smaller radii (`eps_m` x 0.7, x 0.7^2, ... down to `split_min_eps_m`) until it falls apart into pieces of at
-    least `min_cluster_points`; every point goes to its nearest piece, and a piece still too wide is split
-    again. A cluster that does not fall apart is kept whole.
+    clustered again at smaller radii (`eps_m` x 0.7, x 0.7^2, ... down to `split_min_eps_m`) until it
+    falls apart into pieces of at least `min_cluster_points`; every point goes to its nearest piece, and
+    a piece still too wide is split again. A cluster that does not fall apart is kept whole.
 
     scaled (N, 3) the DBSCAN coordinates (m, z scaled); groups: index arrays into them. Returns the groups."""
     import cv2

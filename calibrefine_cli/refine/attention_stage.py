@@ -2,9 +2,9 @@
 
 Frames are split: every `holdout_every`-th frame is held out. The model trains on the others; the
 frame-wise H*_f (the paper's online use; corrections averaged over +- `smooth_window_frames`) and one
-global H* (H times the mean normalized correction) are each compared with the iterative H on the held-out frames' matched pairs. Each is kept only if it
-lowers the held-out AED by at least `keep_margin` (1 %); otherwise the iterative H stands (frame-wise:
-identity corrections).
+global H* (H times the mean normalized correction) are each compared with the iterative H on the held-out
+frames' matched pairs. Each is kept only if it lowers the held-out AED by at least `keep_margin` (1 %);
+otherwise the iterative H stands (frame-wise: identity corrections).
 
 Scheduling (`every_k_frames` > 0, or decalibration flags from the refine stage): the model is
 (re)trained at each update frame t on the training frames before t, warm-started from the previous
