@@ -13,7 +13,7 @@ import pytest
 
 from calibrefine_cli.sim.simulate import SimConfig, simulate
 
-SMALL = {
+SMALL: dict[str, Any] = {
     "frames": 24,
     "width": 640,
     "height": 360,
@@ -34,7 +34,7 @@ def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def make_bag(folder: Path, name: str, **overrides: object) -> Path:
     settings = {**SMALL, "frames": 6, **overrides}
     out = folder / name
-    simulate(SimConfig(**settings), out)  # type: ignore[arg-type]
+    simulate(SimConfig(**settings), out)
     return out
 
 

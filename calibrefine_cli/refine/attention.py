@@ -3,7 +3,8 @@
 Per frame: a Vision Transformer over the resized image (patch embedding, multi-head self-attention
 blocks, average pooling) gives z_ViT (d,). Cross-attention takes the image points (camera box centers,
 with box sizes) as queries, the LiDAR points projected by the current H as keys and their 3D
-coordinates as values: A_cross (N, d). Each query's [z_ViT, A_cross_i, o_i] goes through a shared MLP, where
+coordinates as values: A_cross (N, d); the attention logits carry a learnt distance bias, so that a query
+attends to the projected points near it. Each query's [z_ViT, A_cross_i, o_i] goes through a shared MLP, where
 o_i embeds where its attention lands relative to it (the attention-weighted projected LiDAR position minus
 the image point); the result is averaged over the frame's queries and a linear head regresses 9 values
 theta. The correction is
@@ -36,10 +37,7 @@ from calibrefine_cli.errors import DegenerateError, ModelError
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
 
 Progress = Callable[[int, int], None]
-FORMAT = "calibrefine-attention-2"
-# chosen on the two bags that are not Table VII seeds (truth-pair AED of frame-wise H* against iterative):
-# scale 10: sample -4.6 %, distorted seed 401 +0.5 %; 20: -2.3 / -0.2 %; 50: +0.4 / -0.8 %
-OFFSET_SCALE = 10.0
+FORMAT = "calibrefine-attention-3"
 
 
 @dataclass(frozen=True)
@@ -51,6 +49,10 @@ class AttentionModelConfig:
     heads: int = 4
     tokens: int = 256  # most image points (queries) and LiDAR points (keys) per frame
     correction_scale: float = 0.05  # s: step of the normalized correction per unit of theta
+    # normalized image units (2 = the image width): the cross-attention logits of a query's image point and a
+    # key's projected point start with the bias -|q - k|^2 / (2 locality^2), per head, learnt from there; 0: none
+    locality: float = 0.05
+    offset_scale: float = 300.0  # o_i: attended projected position minus the image point, times this
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -94,6 +96,12 @@ class AttentionRefiner(nn.Module):
         self.key = _mlp(2, config.width)  # projected LiDAR point (u', v'), normalized
         self.value = _mlp(3, config.width)  # LiDAR 3D coordinates, normalized
         self.cross = nn.MultiheadAttention(config.width, config.heads, batch_first=True)
+        # per-head log of the locality bias's weight 1 / (2 locality^2)
+        self.log_locality = nn.Parameter(
+            torch.full((config.heads,), -2.0 * math.log(config.locality) - math.log(2.0))
+            if config.locality > 0
+            else torch.zeros(0)
+        )
         self.cross_norm = nn.LayerNorm(config.width)
         self.offset = _mlp(2, config.width)  # attended projected position minus the query's own (u, v)
         self.fuse = nn.Sequential(
@@ -105,6 +113,18 @@ class AttentionRefiner(nn.Module):
         self.head = nn.Linear(config.width, 9)
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
+
+    def locality_bias(
+        self, queries: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor
+    ) -> torch.Tensor | None:
+        """(B x heads, N, M) additive cross-attention logits -w_h |q - k|^2 (-inf on padded keys), or None
+        without a locality bias; queries (B, N, >= 2) and keys (B, M, 2) in normalized image units."""
+        if self.config.locality <= 0:
+            return None
+        distance = ((queries[:, :, None, :2] - keys[:, None, :, :]) ** 2).sum(-1)
+        bias = -self.log_locality.exp()[None, :, None, None] * distance[:, None]
+        bias = bias.masked_fill(~key_mask[:, None, None, :], float("-inf"))
+        return bias.reshape(-1, *distance.shape[1:])
 
     def forward(
         self,
@@ -118,14 +138,20 @@ class AttentionRefiner(nn.Module):
         """theta (B, 9) from images (B, 3, S, S), queries (B, N, 4), keys (B, M, 2), values (B, M, 3); masks True = valid."""
         z_vit = self.vit(images)
         q = self.query(queries)
+        bias = self.locality_bias(queries, keys, key_mask)
         attended, weights_cross = self.cross(
-            q, self.key(keys), self.value(values), key_padding_mask=~key_mask, need_weights=True
+            q,
+            self.key(keys),
+            self.value(values),
+            key_padding_mask=None if bias is not None else ~key_mask,
+            attn_mask=bias,
+            need_weights=True,
         )
         a_cross = self.cross_norm(attended + q)
         # where each query's attention lands relative to the query itself: the attention-weighted projected
-        # LiDAR position minus the image point, in normalized image units (10 px = 0.01 at 1920 px), scaled up
-        # (OFFSET_SCALE) so that the per-frame corrections can vary from frame to frame
-        offset = self.offset(OFFSET_SCALE * (weights_cross @ keys - queries[..., :2]))
+        # LiDAR position minus the image point, in normalized image units (10 px = 0.0104 at 1920 px), scaled up
+        # (offset_scale 300: 10 px -> 3.1) so that the per-frame corrections can follow it
+        offset = self.offset(self.config.offset_scale * (weights_cross @ keys - queries[..., :2]))
         fused = self.fuse(
             torch.cat([z_vit[:, None, :].expand(-1, a_cross.shape[1], -1), a_cross, offset], dim=2)
         )

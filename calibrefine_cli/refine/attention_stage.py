@@ -176,6 +176,8 @@ def refine_with_attention(
         depth=config.depth,
         heads=config.heads,
         tokens=config.tokens,
+        locality=config.locality,
+        offset_scale=config.offset_scale,
     )
     settings = AttentionSettings(
         epochs=config.epochs,

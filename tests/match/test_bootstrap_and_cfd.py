@@ -23,7 +23,10 @@ def moving_scene(frames: int, seed: int, objects: int = 12, camera_only: int = 2
         * rng.uniform(0.5, 1.2, (objects, 1))
         * rng.permutation(np.eye(2)[rng.integers(0, 2, objects)])
     )
-    camera_rows, lidar_rows, uv_all, xy_all = [], [], [], []
+    camera_rows: list[np.ndarray] = []
+    lidar_rows: list[np.ndarray] = []
+    uv_all: list[np.ndarray] = []
+    xy_all: list[np.ndarray] = []
     for frame in range(frames):
         xy = start + velocity * frame
         uv = project(H_TRUE, xy)

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import project
@@ -70,6 +71,46 @@ def test_training_reduces_the_reprojection_error_of_a_distorted_mapping() -> Non
     assert before > 8.0
     assert after < 0.5 * before, (before, after)
     assert history[-1]["loss"] < history[0]["loss"]
+
+
+def test_cross_attention_lands_on_the_nearest_projected_point() -> None:
+    data = synthetic(2, np.random.default_rng(5), H_TRUE)
+    model = AttentionRefiner(SMALL)
+    queries = torch.as_tensor(data.queries)
+    keys = queries[..., :2].flip(1).contiguous()  # the same points, in another order
+    # untrained: only the locality bias (SMALL.locality) makes each query attend to its own point
+    _, weights = model.cross(
+        model.query(queries),
+        model.key(keys),
+        model.value(torch.zeros((*keys.shape[:2], 3))),
+        attn_mask=model.locality_bias(queries, keys, torch.ones(keys.shape[:2], dtype=torch.bool)),
+    )
+    nearest = torch.arange(keys.shape[1]).flip(0)
+    assert (weights.argmax(dim=-1) == nearest).float().mean() > 0.9
+
+
+def test_training_reads_frame_shifts_it_never_saw() -> None:
+    """Each frame's image points are shifted by their own few pixels: the correction of a frame the model never
+    trained on can only come from the offsets between its image points and its projected LiDAR points."""
+    rng = np.random.default_rng(6)
+
+    def shifted_frames(frames: int) -> AttentionData:
+        data = synthetic(frames, rng, H_TRUE)
+        shifts = rng.normal(0.0, 8.0, (frames, 1, 2))  # pixels
+        data.pair_uv += shifts
+        data.queries[..., 0] += (shifts[..., 0] / 1920 * 2).astype(np.float32)
+        data.queries[..., 1] += (shifts[..., 1] / 1080 * 2).astype(np.float32)
+        return data
+
+    training, unseen = shifted_frames(64), shifted_frames(16)
+    unseen.normalization = training.normalization
+    settings = AttentionSettings(epochs=30, batch_size=8, learning_rate=2e-3, min_pairs=10)
+    model, _ = train_attention(training, H_TRUE, SMALL, settings, np.arange(64), gate_px=40.0)
+    rows = np.arange(len(unseen))
+    before = pair_errors(unseen, rows, np.repeat(H_TRUE[None], len(rows), axis=0))[0].mean()
+    after = pair_errors(unseen, rows, predict_homographies(model, unseen, H_TRUE))[0].mean()
+    assert before > 8.0
+    assert after < 0.6 * before, (before, after)
 
 
 def test_checkpoint_round_trip_gives_identical_homographies(tmp_path: Path) -> None:

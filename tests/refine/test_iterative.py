@@ -11,7 +11,10 @@ H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 
 def synthetic(
     frames: int, rng: np.random.Generator, bump_frame: int | None = None, bump_px: float = 0.0
 ) -> DetectionSet:
-    camera_rows, lidar_rows, uv_all, xy_all = [], [], [], []
+    camera_rows: list[np.ndarray] = []
+    lidar_rows: list[np.ndarray] = []
+    uv_all: list[np.ndarray] = []
+    xy_all: list[np.ndarray] = []
     for frame in range(frames):
         xy = rng.uniform([6, -25], [50, 25], (14, 2))
         uv = project(H_TRUE, xy)

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -6,7 +7,7 @@ from calibrefine_cli.config import ExtractConfig
 from calibrefine_cli.io.extract import FrameStore, extract_bag
 
 
-def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag, tmp_path) -> None:
+def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag: Path, tmp_path: Path) -> None:
     truth = json.loads((small_bag.parent / "small.truth.json").read_text())
     H = np.array(truth["H_pixel_from_lidar_ground"])
     K, T = np.array(truth["K"]), np.array(truth["T_camera_lidar"])
@@ -28,7 +29,7 @@ def test_truth_homography_maps_ground_hits_to_their_exact_projection(small_bag, 
     assert np.abs(mapped - pixels).max() < 0.1  # sub-pixel
 
 
-def test_simulator_is_deterministic_for_a_seed(tmp_path) -> None:
+def test_simulator_is_deterministic_for_a_seed(tmp_path: Path) -> None:
     from calibrefine_cli.io.artifacts import read_table
     from tests.conftest import make_bag
 
