@@ -151,7 +151,7 @@ class AttentionConfig:
     depth: int = 2  # self-attention blocks
     heads: int = 4
     tokens: int = 256  # max image points (queries) and LiDAR points (keys) per frame
-    # cross-attention distance bias (normalized image units, 2 = image width; 0: off) and the scale of the attended
+    # cross-attention distance bias (normalized image units: u and v each span -1..1; 0: off) and the scale of the attended
     # offset o_i; chosen on the two tuning bags (frame-wise against iterative, truth-pair AED, seed 401 / sample):
     # no bias, scale 10: -4.2 / -7.7 %; 0.05, 100: -4.7 / -10.4 %; 0.05, 300: -4.6 / -11.7 %; 0.025, 300: -4.5 / -11.9 %
     locality: float = 0.05

@@ -49,7 +49,7 @@ class AttentionModelConfig:
     heads: int = 4
     tokens: int = 256  # most image points (queries) and LiDAR points (keys) per frame
     correction_scale: float = 0.05  # s: step of the normalized correction per unit of theta
-    # normalized image units (2 = the image width): the cross-attention logits of a query's image point and a
+    # normalized image units (u and v each span -1..1): the cross-attention logits of a query's image point and a
     # key's projected point start with the bias -|q - k|^2 / (2 locality^2), per head, learnt from there; 0: none
     locality: float = 0.05
     offset_scale: float = 300.0  # o_i: attended projected position minus the image point, times this
