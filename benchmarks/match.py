@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from common import site_bag
 
-from calibrefine_cli.config import Config
-from calibrefine_cli.evaluation import detection_truth_ids, locate_truth, score_matches
+from calibrefine_cli.config import Config, scaled_pixels
+from calibrefine_cli.evaluation import ambiguous_pairs, detection_truth_ids, locate_truth, score_matches
 from calibrefine_cli.io.artifacts import read_table
-from calibrefine_cli.match.run import training_data, truth_labels
+from calibrefine_cli.match.run import center_residuals, geometric_penalty, training_data, truth_labels
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, select_matches, train_cfd
 from calibrefine_cli.pipeline import run_detect, run_extract, run_match
@@ -86,12 +86,27 @@ def main() -> None:
         smoothed = smooth_along_tracks(
             scores, camera_track, lidar_track, match_config.track_window_frames, match_config.track_own_weight
         )
+        # ... and taken in the geometric order (match.geometry_weight) against the model's reference homography
+        pixels = scaled_pixels(match_config, det.image_size[0])
+        reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else None
         found = {
             (int(rows_c[i]), int(rows_l[j]))
             for probabilities, rows_c, rows_l in smoothed.values()
-            for i, j in select_matches(probabilities, 0.5)
+            for i, j in select_matches(
+                probabilities,
+                0.5,
+                geometric_penalty(
+                    center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2]),
+                    match_config.geometry_weight,
+                    pixels.geometry_unit_px,
+                ),
+            )
         }
         stage_top1 = len(found & test_data.positives) / len(test_data.positives)
+        _, objects = locate_truth(test_work)
+        ambiguous = ambiguous_pairs(test_work, objects, test_data.positives)
+        clear = test_data.positives - ambiguous
+        stage_clear_top1 = len(found & clear) / len(clear)
         stage_precision = len(found & test_data.positives) / max(1, len(found))
         candidates = np.mean([len(det.camera_rows[f]) * len(det.lidar_rows[f]) for f in frames])
         print(
@@ -108,7 +123,12 @@ def main() -> None:
             print(f"  {key:22s} {100 * table[key]:6.2f} %")
         print(
             f"  match stage top-1      {100 * stage_top1:6.2f} % (scores averaged along tracks over +-"
-            f"{match_config.track_window_frames} frames; precision {100 * stage_precision:.2f} %)"
+            f"{match_config.track_window_frames} frames, geometric order weight {match_config.geometry_weight:g}; "
+            f"precision {100 * stage_precision:.2f} %)"
+        )
+        print(
+            f"  match stage top-1      {100 * stage_clear_top1:6.2f} % on the {len(clear)} true pairs that are not "
+            f"ambiguous ({len(ambiguous)} are: their cluster is within 1 m of two seen objects' footprints)"
         )
         print(
             f"speed: training {per_epoch:.2f} s/epoch ({training['train_frames']} frames); matching {len(frames) / scoring:.1f} frames/s "
@@ -116,7 +136,6 @@ def main() -> None:
         )
         # label-free on the held-out bag: the match stage as `calib refine BAG` runs it, no labels or truth
         run_match(test_work, Config())
-        _, objects = locate_truth(test_work)
         camera_ids, lidar_ids = detection_truth_ids(test_work, objects)
         pseudo = read_table(test_work / "match" / "pseudo_labels.parquet")
         true = (camera_ids[pseudo["camera_row"]] >= 0) & (
@@ -129,7 +148,8 @@ def main() -> None:
         )
         final = score_matches(test_work, objects)
         print(
-            f"  final matches: top-1 {100 * final['top1']:.2f} %, precision {100 * final['precision']:.2f} % "
+            f"  final matches: top-1 {100 * final['top1']:.2f} % ({100 * final['top1_unambiguous']:.2f} % on the "
+            f"unambiguous true pairs), precision {100 * final['precision']:.2f} % "
             f"({final['matches']} matches, {final['true_pairs']} true pairs)"
         )
 

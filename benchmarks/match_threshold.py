@@ -7,7 +7,9 @@ Bags: site seed 101 (clean), seeds 11 and 12 (lens distortion), and the bundled 
 stage's `candidates.parquet` (every scored pair inside the prior gate), so every threshold sees the same
 scores. The default `match.label_free_threshold` is the threshold with the best mean F1 over these bags.
 With --smoothing, each bag's checkpoint rescores every pair and the track-averaging window and weight
-(`match.track_window_frames`, `match.track_own_weight`) are swept at the default threshold.
+(`match.track_window_frames`, `match.track_own_weight`) are swept at the default threshold. The threshold sweep
+takes pairs in the stage's geometric order (`match.geometry_weight`); a second table sweeps that weight at the
+default threshold.
 """
 
 from __future__ import annotations
@@ -29,7 +31,23 @@ from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_
 from calibrefine_cli.match.train import load_model, score_frames, select_matches
 
 THRESHOLDS = (0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
+GEOMETRY_WEIGHTS = (0.0, 0.3, 1.0, 3.0)
 SMOOTHING = ((0, 1.0), (5, 0.3), (5, 0.5), (10, 0.3), (10, 0.5), (10, 0.7), (20, 0.3), (20, 0.5))
+
+
+def scored(
+    candidates: dict[str, np.ndarray],
+    truth: set[tuple[int, int]],
+    threshold: float,
+    weight: float,
+    unit_px: float,
+) -> tuple[float, float, float]:
+    """Top-1, precision and F1 against `truth` of the one-to-one selection from a candidates table."""
+    chosen = select_pairs(candidates, threshold, weight, unit_px)
+    found = set(zip(chosen["camera_row"].tolist(), chosen["lidar_row"].tolist(), strict=True))
+    top1 = len(found & truth) / len(truth)
+    precision = len(found & truth) / max(1, len(found))
+    return top1, precision, 2 * top1 * precision / max(1e-9, top1 + precision)
 
 
 def smoothing_f1(work: Path, truth: set[tuple[int, int]]) -> list[float]:
@@ -82,6 +100,8 @@ def main() -> None:
             "sample bag": Path(__file__).resolve().parents[1] / "sample_data" / "intersection",
         }
         f1 = np.zeros((len(cases), len(THRESHOLDS)))
+        geometric = np.zeros((len(cases), len(GEOMETRY_WEIGHTS), 3))
+        config = MatchConfig()
         smoothed = np.zeros((len(cases), len(SMOOTHING)))
         print("bag                  " + "  ".join(f"{t:>17g}" for t in THRESHOLDS))
         for index, (name, bag) in enumerate(cases.items()):
@@ -91,15 +111,19 @@ def main() -> None:
             calib("match", "--work", str(work), "-q")
             truth = true_detection_pairs(work, locate_truth(work)[1])
             candidates = read_table(work / "match" / "candidates.parquet")
+            unit_px = read_json(work / "match" / "manifest.json")["counts"]["geometry_unit_px"]
+
             cells = []
             for column, threshold in enumerate(THRESHOLDS):
-                chosen = select_pairs(candidates, threshold)
-                found = set(zip(chosen["camera_row"].tolist(), chosen["lidar_row"].tolist(), strict=True))
-                top1 = len(found & truth) / len(truth)
-                precision = len(found & truth) / max(1, len(found))
-                f1[index, column] = 2 * top1 * precision / max(1e-9, top1 + precision)
+                top1, precision, f1[index, column] = scored(
+                    candidates, truth, threshold, config.geometry_weight, unit_px
+                )
                 cells.append(f"{100 * top1:5.1f}/{100 * precision:5.1f}/{100 * f1[index, column]:5.1f}")
             print(f"{name:20s} " + "  ".join(cells))
+            for column, weight in enumerate(GEOMETRY_WEIGHTS):
+                geometric[index, column] = scored(
+                    candidates, truth, config.label_free_threshold, weight, unit_px
+                )
             if args.smoothing:
                 smoothed[index] = smoothing_f1(work, truth)
         mean = f1.mean(axis=0)
@@ -107,6 +131,15 @@ def main() -> None:
         print(
             f"cells: top-1 / precision / F1 %; best mean F1 at threshold {THRESHOLDS[int(np.argmax(mean))]:g}"
         )
+        print(
+            f"geometric order weight at threshold {config.label_free_threshold:g}: top-1 / precision / F1 % per bag, "
+            "then the mean F1"
+        )
+        for column, weight in enumerate(GEOMETRY_WEIGHTS):
+            per_bag = "  ".join(
+                "/".join(f"{100 * v:5.2f}" for v in geometric[index, column]) for index in range(len(cases))
+            )
+            print(f"  {weight:3.1f}   {per_bag}   mean F1 {100 * geometric[:, column, 2].mean():6.2f}")
         if args.smoothing:
             print(
                 "track averaging (window frames, own weight): F1 % per bag at the default threshold, then the mean"

@@ -114,6 +114,14 @@ class MatchConfig:
     # truth on the 4 label-free bags of benchmarks/match_threshold.py (93.26 % unsmoothed -> 93.75 %)
     track_window_frames: int = 10
     track_own_weight: float = 0.3
+    # one-to-one selection (match/run.py select_pairs): pairs at or above the threshold are taken in order of
+    # logit - geometry_weight x min(r / geometry_unit_px, 5), r the pixel distance from the camera center to the
+    # LiDAR point mean projected by the model's reference homography; it settles competitions between pairs the
+    # CFD scores alike (two boxes wanting one merged cluster). 0 turns it off. Chosen on truth-trained scores of
+    # site seeds 101 and 102 (match top-1 +0.05 and +0.3 points at 1.0); label-free mean F1 on the 4 bags of
+    # benchmarks/match_threshold.py 93.76 % -> 93.84 %
+    geometry_weight: float = 1.0
+    geometry_unit_px: float = 38.4  # pixels (0.02 image widths)
 
 
 @dataclass(frozen=True)
@@ -198,7 +206,7 @@ def with_updates(section: Any, **updates: Any) -> Any:
 
 
 PIXEL_FIELDS = {
-    "MatchConfig": ("bootstrap_gate_px", "pseudo_positive_px", "prior_gate_px"),
+    "MatchConfig": ("bootstrap_gate_px", "pseudo_positive_px", "prior_gate_px", "geometry_unit_px"),
     "CoarseConfig": ("ransac_threshold_px", "block_px"),
     "RefineConfig": (
         "gate_px",

@@ -97,19 +97,49 @@ def true_detection_pairs(work: Path, objects_path: Path) -> set[tuple[int, int]]
     return true_pairs
 
 
+def ambiguous_pairs(work: Path, objects_path: Path, true_pairs: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    """The true pairs (camera_row, lidar_row) whose cluster center also lies within the truth's association
+    radius (LIDAR_DISTANCE_M, 1 m) of another true object's footprint that a camera box of the same frame
+    belongs to: a cluster two seen objects share (merged neighbours), which the truth gives to the nearer one."""
+    from calibrefine_cli.detect.evaluate import LIDAR_DISTANCE_M, distance_to_footprint
+
+    truth = truth_frames(work, objects_path)
+    camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
+    camera = read_table(work / "detect" / "camera.parquet")
+    lidar = read_table(work / "detect" / "lidar.parquet")
+    out = set()
+    for camera_row, lidar_row in true_pairs:
+        frame = int(lidar["frame"][lidar_row])
+        frame_truth = truth[frame]
+        center = np.array([[lidar["x"][lidar_row], lidar["y"][lidar_row]]], float)
+        near = distance_to_footprint(center, frame_truth.centers, frame_truth.sizes, frame_truth.yaws)[0]
+        seen = set(camera_ids[camera["frame"] == frame].tolist())
+        others = frame_truth.object_id[
+            (near < LIDAR_DISTANCE_M) & (frame_truth.object_id != lidar_ids[lidar_row])
+        ]
+        if any(int(other) in seen for other in others):
+            out.add((camera_row, lidar_row))
+    return out
+
+
 def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
-    """Top-1 (true pairs recovered) and precision of the match stage's pairs."""
+    """Top-1 (true pairs recovered) and precision of the match stage's pairs; top-1 also on the true pairs
+    that are not `ambiguous_pairs` (and how many are)."""
     true_pairs = true_detection_pairs(work, objects_path)
     pairs = read_table(work / "match" / "pairs.parquet")
     predicted = {
         (int(c), int(lidar_row)) for c, lidar_row in zip(pairs["camera_row"], pairs["lidar_row"], strict=True)
     }
     correct = len(predicted & true_pairs)
+    ambiguous = ambiguous_pairs(work, objects_path, true_pairs)
+    clear = true_pairs - ambiguous
     return {
         "true_pairs": len(true_pairs),
         "matches": len(predicted),
         "top1": correct / len(true_pairs) if true_pairs else float("nan"),
         "precision": correct / len(predicted) if predicted else float("nan"),
+        "ambiguous_true_pairs": len(ambiguous),
+        "top1_unambiguous": len(predicted & clear) / len(clear) if clear else float("nan"),
     }
 
 

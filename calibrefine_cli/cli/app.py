@@ -308,8 +308,9 @@ def evaluate(
     if "matching" in report:
         matching = report["matching"]
         console.print(
-            f"matching: top-1 {matching['top1']:.3f} over {matching['true_pairs']} true pairs, "
-            f"precision {matching['precision']:.3f} of {matching['matches']} matches"
+            f"matching: top-1 {matching['top1']:.3f} over {matching['true_pairs']} true pairs "
+            f"({matching['top1_unambiguous']:.3f} over the {matching['true_pairs'] - matching['ambiguous_true_pairs']} "
+            f"not shared by two seen objects), precision {matching['precision']:.3f} of {matching['matches']} matches"
         )
     if json_output:
         emit_json(report)

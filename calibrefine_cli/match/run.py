@@ -79,6 +79,21 @@ def prior_mask(H: np.ndarray, uv: np.ndarray, xy: np.ndarray, gate_px: float | n
     return np.where(distance < np.reshape(gate_px, (-1, 1)), 1.0, 0.0)
 
 
+def geometric_penalty(residual_px: np.ndarray, weight: float, unit_px: float, cap: float = 5.0) -> np.ndarray:
+    """Order penalty (logits, same shape) of pairs whose camera center lies `residual_px` from the projected
+    LiDAR point mean: weight x min(residual / unit_px, cap); NaN (no projection) counts as the cap."""
+    units = np.where(np.isfinite(residual_px), np.asarray(residual_px, float) / unit_px, cap)
+    return weight * np.minimum(units, cap)
+
+
+def center_residuals(H: np.ndarray | None, uv: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(C, L) pixels from camera centers uv (C, 2) to LiDAR points xy (L, 2, m) projected by H; NaN without H
+    or behind the camera."""
+    if H is None:
+        return np.full((len(uv), len(xy)), np.nan)
+    return np.linalg.norm(uv[:, None, :] - project_in_front(H, xy)[None, :, :], axis=2)
+
+
 def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
     """Label table (CSV/Parquet): frame, camera_det, lidar_det (detection indices within the frame)."""
     from calibrefine_cli.detect.imports import read_detection_table
@@ -230,8 +245,12 @@ def match_stage(
             threshold, f1 = tune_threshold(validation, data.positives, data.ignored)
             counts["threshold_f1_on_validation"] = f1
     counts["threshold"] = threshold
+    counts["geometry_unit_px"] = pixels.geometry_unit_px  # scaled to this image width
+    # the selection's geometric order: camera centers against the projected LiDAR point means (lidar x, y; the
+    # footprint center sits farther from the points of a merged or partly seen cluster)
+    reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else prior_H
     candidate_rows: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("frame", "camera_row", "lidar_row", "score")
+        k: [] for k in ("frame", "camera_row", "lidar_row", "score", "residual_px")
     }
     for frame, (probabilities, rows_c, rows_l) in scores.items():
         if prior_H is not None:
@@ -244,12 +263,14 @@ def match_stage(
         candidate_rows["camera_row"].append(np.asarray(rows_c, np.int64)[i])
         candidate_rows["lidar_row"].append(np.asarray(rows_l, np.int64)[j])
         candidate_rows["score"].append(probabilities[i, j].astype(float))
+        residual = center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2])
+        candidate_rows["residual_px"].append(residual[i, j])
     candidates = {
-        k: np.concatenate(v) if v else np.zeros(0, float if k == "score" else np.int64)
+        k: np.concatenate(v) if v else np.zeros(0, float if k in ("score", "residual_px") else np.int64)
         for k, v in candidate_rows.items()
     }
     write_table(out_dir / "candidates.parquet", candidates)
-    selected = select_pairs(candidates, threshold)
+    selected = select_pairs(candidates, threshold, config.geometry_weight, pixels.geometry_unit_px)
     camera_det = np.zeros(len(det.camera_uv), np.int64)
     lidar_det = np.zeros(len(det.lidar_xy), np.int64)
     for frame in range(det.frames):
@@ -275,11 +296,19 @@ def match_stage(
     return counts
 
 
-def select_pairs(candidates: dict[str, np.ndarray], threshold: float) -> dict[str, np.ndarray]:
-    """One-to-one matches per frame, greedily by score above `threshold`, from a candidates table
-    (frame, camera_row, lidar_row, score: every scored pair the match stage kept, `candidates.parquet`).
-    Returns the selected rows as a table with the same columns, ordered by frame."""
+def select_pairs(
+    candidates: dict[str, np.ndarray],
+    threshold: float,
+    geometry_weight: float = 0.0,
+    geometry_unit_px: float = 38.4,
+) -> dict[str, np.ndarray]:
+    """One-to-one matches per frame, greedily among the pairs scoring at least `threshold`, from a candidates
+    table (frame, camera_row, lidar_row, score, residual_px: every scored pair the match stage kept,
+    `candidates.parquet`): by score, or with geometry_weight > 0 in order of logit(score) minus
+    `geometric_penalty` of residual_px. Returns the selected rows with the columns frame, camera_row,
+    lidar_row, score, ordered by frame."""
     frames = np.asarray(candidates["frame"], np.int64)
+    geometric = geometry_weight > 0 and "residual_px" in candidates
     selected: list[np.ndarray] = []
     for frame in np.unique(frames):
         rows = np.flatnonzero(frames == frame)
@@ -289,7 +318,13 @@ def select_pairs(candidates: dict[str, np.ndarray], threshold: float) -> dict[st
         probabilities[camera_index, lidar_index] = candidates["score"][rows]
         row_of = np.full(probabilities.shape, -1, np.int64)
         row_of[camera_index, lidar_index] = rows
-        matches = select_matches(probabilities, threshold)
+        penalty = None
+        if geometric:
+            penalty = np.zeros(probabilities.shape)
+            penalty[camera_index, lidar_index] = geometric_penalty(
+                np.asarray(candidates["residual_px"], float)[rows], geometry_weight, geometry_unit_px
+            )
+        matches = select_matches(probabilities, threshold, penalty)
         selected.append(np.array([row_of[i, j] for i, j in matches], np.int64))
     chosen = np.concatenate(selected) if selected else np.zeros(0, np.int64)
     return {

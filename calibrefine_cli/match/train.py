@@ -313,8 +313,6 @@ def _batch_loss(
 
 
 @torch.no_grad()
-@torch.no_grad()
-@torch.no_grad()
 def encode_rows(
     model: CommonFeatureDiscriminator,
     data: TrainingData,
@@ -371,9 +369,16 @@ def score_frames(
     return out
 
 
-def select_matches(probabilities: np.ndarray, threshold: float) -> list[tuple[int, int]]:
-    """One-to-one matches (camera index, lidar index) greedily by probability above `threshold`."""
-    return greedy_match(1.0 - probabilities, 1.0 - threshold)
+def select_matches(
+    probabilities: np.ndarray, threshold: float, penalty: np.ndarray | None = None
+) -> list[tuple[int, int]]:
+    """One-to-one matches (camera index, lidar index) greedily among the pairs with probability >= `threshold`
+    (C, L): by probability, or with `penalty` (C, L, logits) in order of logit - penalty."""
+    if penalty is None:
+        return greedy_match(1.0 - probabilities, 1.0 - threshold)
+    clipped = np.clip(probabilities, 1e-6, 1 - 1e-6)
+    key = np.log(clipped / (1 - clipped)) - penalty
+    return greedy_match(np.where(probabilities >= threshold, -key, np.inf), float(np.finfo(float).max))
 
 
 def tune_threshold(

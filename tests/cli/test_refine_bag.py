@@ -23,11 +23,17 @@ def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None
     truth = summary["truth"]
     assert truth["iterative"]["aed_px"] < 1.5 * truth["floor"]["aed_px"], truth
     assert truth["attention"]["aed_px"] <= 1.01 * truth["iterative"]["aed_px"], truth
-    # the pairs table is the greedy selection from the candidates table at the stage's threshold
+    # the pairs table is the greedy selection from the candidates table at the stage's threshold, in the
+    # geometric order of its settings
     match = refined_site.work / "match"
     pairs = read_table(match / "pairs.parquet")
-    threshold = read_json(match / "manifest.json")["counts"]["threshold"]
-    again = select_pairs(read_table(match / "candidates.parquet"), threshold)
+    manifest = read_json(match / "manifest.json")
+    again = select_pairs(
+        read_table(match / "candidates.parquet"),
+        manifest["counts"]["threshold"],
+        manifest["params"]["geometry_weight"],
+        manifest["counts"]["geometry_unit_px"],
+    )
     for column in ("frame", "camera_row", "lidar_row", "score"):
         assert np.array_equal(pairs[column], again[column]), column
 

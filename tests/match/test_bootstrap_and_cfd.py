@@ -215,3 +215,27 @@ def test_select_pairs_is_one_to_one_greedy_by_score_above_the_threshold() -> Non
     assert list(zip(high["camera_row"], high["lidar_row"], strict=True)) == [(10, 20), (12, 22)]
     empty = select_pairs({k: v[:0] for k, v in candidates.items()}, 0.5)
     assert len(empty["frame"]) == 0
+
+
+def test_select_pairs_geometric_order_settles_near_ties_but_not_clear_scores() -> None:
+    # frame 0: cameras 10 and 11 both want LiDAR 20 (0.95 vs 0.93); camera 11 sits 10 px from its projection,
+    # camera 10 190 px (5 units of 38 px). Frame 1: 0.999 vs 0.6, the likelier pair 190 px off, the other on it.
+    candidates = {
+        "frame": np.array([0, 0, 1, 1]),
+        "camera_row": np.array([10, 11, 12, 13]),
+        "lidar_row": np.array([20, 20, 21, 21]),
+        "score": np.array([0.95, 0.93, 0.999, 0.6]),
+        "residual_px": np.array([190.0, 10.0, 190.0, 0.0]),
+    }
+    by_score = select_pairs(candidates, 0.5)
+    assert list(zip(by_score["camera_row"], by_score["lidar_row"], strict=True)) == [(10, 20), (12, 21)]
+    geometric = select_pairs(candidates, 0.5, geometry_weight=1.0, geometry_unit_px=38.0)
+    # logit 0.95 - 5 < logit 0.93 - 0.26; logit 0.999 - 5 = 1.9 > logit 0.6 = 0.4
+    assert list(zip(geometric["camera_row"], geometric["lidar_row"], strict=True)) == [(11, 20), (12, 21)]
+    assert np.allclose(geometric["score"], [0.93, 0.999])
+    # no projection (NaN residual) counts as the farthest: the projected pair wins the near tie
+    unprojected = {**candidates, "residual_px": np.array([np.nan, 150.0, 0.0, 0.0])}
+    chosen = select_pairs(unprojected, 0.5, geometry_weight=1.0, geometry_unit_px=38.0)
+    assert list(chosen["camera_row"]) == [11, 12]
+    # the threshold still gates on the score alone
+    assert len(select_pairs(candidates, 0.9999, geometry_weight=1.0)["frame"]) == 0

@@ -1,0 +1,59 @@
+"""Truth-referenced match scoring: which true pairs are ambiguous (a cluster two seen objects share)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from calibrefine_cli.evaluation import ambiguous_pairs, true_detection_pairs
+from calibrefine_cli.io.artifacts import write_table
+
+
+def _car_box(u: float) -> list[float]:
+    return [u, 400.0, u + 120.0, 480.0]
+
+
+def test_a_cluster_within_1_m_of_two_seen_objects_is_ambiguous(tmp_path: Path) -> None:
+    # one frame, 4.5 x 1.8 m cars (yaw 0): A at y 0 and B at y 2.2 side by side (0.4 m apart), C alone,
+    # D with E beside it where the camera has no box of E
+    work = tmp_path / "site.calib"
+    write_table(
+        work / "extract" / "frames.parquet",
+        {"frame": [0], "cloud_stamp_ns": [1000], "image_width": [1920], "image_height": [1080]},
+    )
+    ids = [1, 2, 3, 4, 5]
+    centers = [(10.0, 0.0), (10.0, 2.2), (30.0, 0.0), (50.0, 0.0), (50.0, 2.2)]
+    boxes = [_car_box(u) for u in (100.0, 300.0, 700.0, 1100.0)] + [[np.nan] * 4]
+    write_table(
+        tmp_path / "site.objects.parquet",
+        {
+            "object_id": ids,
+            "class_index": [0] * 5,
+            "cloud_stamp_ns": [1000] * 5,
+            **{f"visible_{k}": [b[i] for b in boxes] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
+            "visibility": [1.0, 1.0, 1.0, 1.0, 0.0],
+            "cx": [c[0] for c in centers],
+            "cy": [c[1] for c in centers],
+            "cz": [0.8] * 5,
+            "sx": [4.5] * 5,
+            "sy": [1.8] * 5,
+            "sz": [1.5] * 5,
+            "yaw": [0.0] * 5,
+            "hits": [300] * 5,
+        },
+    )
+    write_table(
+        work / "detect" / "camera.parquet",
+        {"frame": [0] * 4, **{k: [b[i] for b in boxes[:4]] for i, k in enumerate(("u0", "v0", "u1", "v1"))}},
+    )
+    # clusters: one between A and B (0.1 m from A, 0.3 m from B: the truth gives it to A), one on C, and one
+    # between D and E (E unseen by the camera)
+    write_table(
+        work / "detect" / "lidar.parquet",
+        {"frame": [0] * 3, "x": [10.0, 30.0, 50.0], "y": [1.0, 0.0, 1.0], "z": [0.8] * 3},
+    )
+    objects = tmp_path / "site.objects.parquet"
+    true_pairs = true_detection_pairs(work, objects)
+    assert true_pairs == {(0, 0), (2, 1), (3, 2)}  # A, C and D have their cluster; B has none
+    assert ambiguous_pairs(work, objects, true_pairs) == {(0, 0)}
