@@ -107,17 +107,19 @@ def ambiguous_pairs(work: Path, objects_path: Path, true_pairs: set[tuple[int, i
     camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
     camera = read_table(work / "detect" / "camera.parquet")
     lidar = read_table(work / "detect" / "lidar.parquet")
+    seen_by_frame: dict[int, set[int]] = {}
+    for frame, object_id in zip(camera["frame"].tolist(), camera_ids.tolist(), strict=True):
+        seen_by_frame.setdefault(int(frame), set()).add(int(object_id))
     out = set()
     for camera_row, lidar_row in true_pairs:
         frame = int(lidar["frame"][lidar_row])
         frame_truth = truth[frame]
         center = np.array([[lidar["x"][lidar_row], lidar["y"][lidar_row]]], float)
         near = distance_to_footprint(center, frame_truth.centers, frame_truth.sizes, frame_truth.yaws)[0]
-        seen = set(camera_ids[camera["frame"] == frame].tolist())
         others = frame_truth.object_id[
             (near < LIDAR_DISTANCE_M) & (frame_truth.object_id != lidar_ids[lidar_row])
         ]
-        if any(int(other) in seen for other in others):
+        if any(int(other) in seen_by_frame.get(frame, set()) for other in others):
             out.add((camera_row, lidar_row))
     return out
 
