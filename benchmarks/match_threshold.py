@@ -7,7 +7,7 @@ Bags: site seed 101 (clean), seeds 11 and 12 (lens distortion), and the bundled 
 stage's `candidates.parquet` (every scored pair inside the prior gate), so every threshold sees the same
 scores. The default `match.label_free_threshold` is the threshold with the best mean F1 over these bags.
 With --smoothing, each bag's checkpoint rescores every pair and the track-averaging window and weight
-(`match.track_window_frames`, `match.track_own_weight`) are swept at the default threshold. The threshold sweep
+(`match.track_window_frames`, `match.track_own_weight`) are swept at the default threshold, in the geometric order. The threshold sweep
 takes pairs in the stage's geometric order (`match.geometry_weight`); a second table sweeps that weight at the
 default threshold.
 """
@@ -26,7 +26,14 @@ from calibrefine_cli.evaluation import locate_truth, true_detection_pairs
 from calibrefine_cli.io.artifacts import read_json, read_table
 from calibrefine_cli.match.bootstrap import box_gates
 from calibrefine_cli.match.frames import load_detections
-from calibrefine_cli.match.run import in_view_candidates, prior_mask, select_pairs, training_data
+from calibrefine_cli.match.run import (
+    center_residuals,
+    geometric_penalty,
+    in_view_candidates,
+    prior_mask,
+    select_pairs,
+    training_data,
+)
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import load_model, score_frames, select_matches
 
@@ -51,7 +58,8 @@ def scored(
 
 
 def smoothing_f1(work: Path, truth: set[tuple[int, int]]) -> list[float]:
-    """F1 of the label-free matches of `work` for each (window, own weight) of SMOOTHING, at the default threshold."""
+    """F1 of the label-free matches of `work` for each (window, own weight) of SMOOTHING, at the default threshold,
+    taken in the stage's geometric order."""
     import torch
 
     config = MatchConfig()
@@ -63,18 +71,24 @@ def smoothing_f1(work: Path, truth: set[tuple[int, int]]) -> list[float]:
     scores = score_frames(model, data, list(range(det.frames)), torch.device("cpu"))
     factor = det.image_size[0] / 1920.0
     camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * factor, TRACK_GATE_M)
-    prior_gate = scaled_pixels(config, det.image_size[0]).prior_gate_px
+    pixels = scaled_pixels(config, det.image_size[0])
+    reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else H
     out = []
     for window, own_weight in SMOOTHING:
         found = set()
         for probabilities, rows_c, rows_l in smooth_along_tracks(
             scores, camera_track, lidar_track, window, own_weight
         ).values():
-            gates = box_gates(det, rows_c, prior_gate, config.prior_gate_box_fraction)
+            gates = box_gates(det, rows_c, pixels.prior_gate_px, config.prior_gate_box_fraction)
             masked = probabilities * prior_mask(H, det.camera_uv[rows_c], det.lidar_xy[rows_l], gates)
+            penalty = geometric_penalty(
+                center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2]),
+                config.geometry_weight,
+                pixels.geometry_unit_px,
+            )
             found |= {
                 (int(rows_c[i]), int(rows_l[j]))
-                for i, j in select_matches(masked, config.label_free_threshold)
+                for i, j in select_matches(masked, config.label_free_threshold, penalty)
             }
         top1 = len(found & truth) / len(truth)
         precision = len(found & truth) / max(1, len(found))

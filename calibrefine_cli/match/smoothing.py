@@ -16,6 +16,12 @@ TRACK_GATE_PX = 90.0  # pixels at 1920 px image width: a box center moves less t
 TRACK_GATE_M = 2.5  # m: a LiDAR ground center moves less than this between frames
 
 
+def logit(probabilities: np.ndarray) -> np.ndarray:
+    """log(p / (1 - p)) of probabilities clipped to [1e-6, 1 - 1e-6] (finite, |logit| <= 13.8); same shape."""
+    clipped = np.clip(probabilities, 1e-6, 1 - 1e-6)
+    return np.asarray(np.log(clipped / (1 - clipped)))
+
+
 def track_ids(
     det: DetectionSet, camera_gate_px: float, lidar_gate_m: float, min_length: int = 3
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -48,8 +54,7 @@ def smooth_along_tracks(
     lidar_tracks = max(int(lidar_track.max()) + 1, 1) if len(lidar_track) else 1
     for frame in frames_list:
         probabilities, rows_c, rows_l = scores[frame]
-        clipped = np.clip(probabilities, 1e-6, 1 - 1e-6)
-        logits[frame] = np.log(clipped / (1 - clipped))
+        logits[frame] = logit(probabilities)
         a, b = camera_track[rows_c], lidar_track[rows_l]
         i, j = np.nonzero((a[:, None] >= 0) & (b[None, :] >= 0))
         entry_frame.append(np.full(len(i), frame, np.int64))

@@ -26,6 +26,7 @@ from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_devi
 from calibrefine_cli.match.checkpoint_paths import resolve_model
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
+from calibrefine_cli.match.smoothing import logit
 
 Progress = Callable[[int, int], None]
 
@@ -376,8 +377,7 @@ def select_matches(
     (C, L): by probability, or with `penalty` (C, L, logits) in order of logit - penalty."""
     if penalty is None:
         return greedy_match(1.0 - probabilities, 1.0 - threshold)
-    clipped = np.clip(probabilities, 1e-6, 1 - 1e-6)
-    key = np.log(clipped / (1 - clipped)) - penalty
+    key = logit(probabilities) - penalty
     return greedy_match(np.where(probabilities >= threshold, -key, np.inf), float(np.finfo(float).max))
 
 
