@@ -64,4 +64,13 @@ def refined_site(tmp_path_factory: pytest.TempPathFactory) -> RefinedSite:
     )
     result = run_calib("refine", str(bag), *REFINE_ARGS)
     assert result.returncode == 0, result.stderr
-    return RefinedSite(bag, bag.parent / "site.calib", json.loads(result.stdout))
+    return RefinedSite(bag, bag.parent / "site.calib", strict_json(result.stdout))
+
+
+def _reject_constant(token: str) -> None:
+    raise ValueError(f"{token} is not standard JSON")
+
+
+def strict_json(text: str) -> Any:
+    """Parse `text` as standard JSON (RFC 8259): NaN and Infinity are errors, as in JavaScript's JSON.parse."""
+    return json.loads(text, parse_constant=_reject_constant)

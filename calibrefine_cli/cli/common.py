@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -50,10 +49,10 @@ def progress_bars(enabled: bool = True) -> Iterator[Callable[[str], Callable[[in
 
 
 def emit_json(payload: Any) -> None:
-    """Write one JSON object to stdout (the only thing stdout ever carries)."""
-    from calibrefine_cli.io.artifacts import _json_default
+    """Write one standard JSON object to stdout (NaN as null; the only thing stdout ever carries)."""
+    from calibrefine_cli.io.artifacts import json_text
 
-    sys.stdout.write(json.dumps(payload, indent=2, default=_json_default) + "\n")
+    sys.stdout.write(json_text(payload) + "\n")
     sys.stdout.flush()
 
 

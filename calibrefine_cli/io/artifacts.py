@@ -49,10 +49,18 @@ def atomic_open(target: Path, mode: str = "wb") -> Iterator[IO[Any]]:
         yield stream
 
 
+def json_text(payload: Any) -> str:
+    """Standard JSON (RFC 8259) of `payload`, indented: NumPy values as plain numbers and lists, paths as
+    strings, and NaN or infinite floats as null, since many parsers (JavaScript, Go, serde) reject NaN."""
+    loose = json.dumps(payload, default=_json_default)
+    plain = json.loads(loose, parse_constant=lambda _: None)
+    return json.dumps(plain, indent=2, allow_nan=False)
+
+
 def write_json(target: Path, payload: Mapping[str, Any]) -> None:
+    """Write `payload` as standard JSON (`json_text`: NaN as null), atomically."""
     with atomic_open(target, "w") as stream:
-        json.dump(payload, stream, indent=2, sort_keys=False, default=_json_default)
-        stream.write("\n")
+        stream.write(json_text(payload) + "\n")
 
 
 def read_json(path: Path) -> dict[str, Any]:

@@ -239,16 +239,25 @@ def match_stage(
         # score only vetoes pairs it is sure differ (best mean F1 against truth on 4 bags other than the Table I
         # test bag, benchmarks/match_threshold.py); the coarse fit uses only confident matches (coarse.min_score)
         threshold = config.label_free_threshold
-    elif config.threshold is None and config.model is None:
-        validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
-        if validation:
-            threshold, f1 = tune_threshold(validation, data.positives, data.ignored)
-            counts["threshold_f1_on_validation"] = f1
-    counts["threshold"] = threshold
-    counts["geometry_unit_px"] = pixels.geometry_unit_px  # scaled to this image width
     # the selection's geometric order: camera centers against the projected LiDAR point means (lidar x, y; the
     # footprint center sits farther from the points of a merged or partly seen cluster)
     reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else prior_H
+    if config.threshold is None and prior_H is None and config.model is None:
+        # trained on --labels: the F1-best threshold on the validation frames, selected in the same order
+        validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
+        if validation:
+            penalties = {
+                f: geometric_penalty(
+                    center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2]),
+                    config.geometry_weight,
+                    pixels.geometry_unit_px,
+                )
+                for f, (_, rows_c, rows_l) in validation.items()
+            }
+            threshold, f1 = tune_threshold(validation, data.positives, data.ignored, penalties)
+            counts["threshold_f1_on_validation"] = f1
+    counts["threshold"] = threshold
+    counts["geometry_unit_px"] = pixels.geometry_unit_px  # scaled to this image width
     candidate_rows: dict[str, list[np.ndarray]] = {
         k: [] for k in ("frame", "camera_row", "lidar_row", "score", "residual_px")
     }

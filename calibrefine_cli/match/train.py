@@ -385,20 +385,23 @@ def tune_threshold(
     scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
     positives: set[tuple[int, int]],
     ignored: set[tuple[int, int]] | None = None,
+    penalties: dict[int, np.ndarray] | None = None,
 ) -> tuple[float, float]:
     """The same-probability threshold whose one-to-one matches best agree with the labels (F1), and that F1.
 
     scores: per frame (probabilities (C, L), camera rows, lidar rows), e.g. from `score_frames` on validation frames.
+    penalties: per frame (C, L) logits, the order `select_matches` takes pairs in (None: by probability).
     """
     best = (0.5, -1.0)
     for threshold in np.round(np.linspace(0.05, 0.95, 19), 2):
         found = predicted = wanted = 0
-        for probabilities, rows_c, rows_l in scores.values():
+        for frame, (probabilities, rows_c, rows_l) in scores.items():
             labels = np.array([[(int(c), int(r)) in positives for r in rows_l] for c in rows_c])
             wanted += int(labels.sum())
+            penalty = penalties.get(frame) if penalties is not None else None
             matches = [
                 (i, j)
-                for i, j in select_matches(probabilities, float(threshold))
+                for i, j in select_matches(probabilities, float(threshold), penalty)
                 if not ignored or (int(rows_c[i]), int(rows_l[j])) not in ignored
             ]
             predicted += len(matches)

@@ -46,12 +46,12 @@ def write_calibration(directory: Path, document: dict[str, Any]) -> tuple[Path, 
 
     import yaml
 
-    from calibrefine_cli.io.artifacts import _json_default
+    from calibrefine_cli.io.artifacts import json_text
 
     json_path = directory / "calibration.json"
     yaml_path = directory / "calibration.yaml"
     write_json(json_path, document)
-    plain = json.loads(json.dumps(document, default=_json_default))
+    plain = json.loads(json_text(document))
     with atomic_open(yaml_path, "w") as stream:
         stream.write(f"# {DIRECTION}\n")
         yaml.safe_dump(plain, stream, sort_keys=False, default_flow_style=None)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.errors import InputError
-from calibrefine_cli.io.artifacts import atomic_open, read_json, write_json
+from calibrefine_cli.io.artifacts import atomic_open, json_text, read_json, write_json
 from calibrefine_cli.report.extrinsic import Extrinsic, camera_info_from_yaml, extrinsic_from_homography
 
 CONVENTIONS = (
@@ -111,7 +111,7 @@ def write_extrinsic(
     write_json(out / "extrinsic.json", document)
     with atomic_open(out / "extrinsic.yaml", "w") as stream:
         stream.write(f"# {CONVENTIONS}\n")
-        yaml.safe_dump(json.loads(json.dumps(document)), stream, sort_keys=False, default_flow_style=None)
+        yaml.safe_dump(json.loads(json_text(document)), stream, sort_keys=False, default_flow_style=None)
     with atomic_open(out / "static_transform_publisher.sh", "w") as stream:
         stream.write(f"#!/bin/sh\n# {CONVENTIONS}\n{tf_line}\n")
     with atomic_open(out / "urdf_joint.xml", "w") as stream:

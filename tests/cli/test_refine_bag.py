@@ -10,7 +10,7 @@ import numpy as np
 
 from calibrefine_cli.io.artifacts import read_json, read_table
 from calibrefine_cli.match.run import select_pairs
-from tests.conftest import REFINE_ARGS, RefinedSite, run_calib
+from tests.conftest import REFINE_ARGS, RefinedSite, run_calib, strict_json
 
 
 def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None:
@@ -38,12 +38,23 @@ def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None
         assert np.array_equal(pairs[column], again[column]), column
 
 
+def test_every_json_the_run_wrote_is_standard_json(refined_site: RefinedSite) -> None:
+    # label-free training has no class labels, so the match manifest's class accuracies are undefined: null
+    written = sorted(refined_site.work.rglob("*.json"))
+    assert len(written) >= 6
+    for path in written:
+        strict_json(path.read_text())
+    validation = read_json(refined_site.work / "match" / "manifest.json")["counts"]["training"]["validation"]
+    assert validation["image_class_accuracy"] is None
+    assert 0.0 <= validation["binary_accuracy"] <= 1.0
+
+
 def test_second_run_reuses_every_stage_and_a_changed_option_reruns_downstream(
     refined_site: RefinedSite, tmp_path: Path
 ) -> None:
     again = run_calib("refine", str(refined_site.bag), *REFINE_ARGS)
     assert again.returncode == 0, again.stderr
-    assert set(json.loads(again.stdout)["skipped"]) == {
+    assert set(strict_json(again.stdout)["skipped"]) == {
         "extract",
         "detect",
         "match",

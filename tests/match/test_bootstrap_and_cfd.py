@@ -9,7 +9,14 @@ from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.match.bootstrap import bootstrap, gated_matches
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.run import prior_mask, select_pairs
-from calibrefine_cli.match.train import TrainingData, TrainSettings, load_model, score_frames, train_cfd
+from calibrefine_cli.match.train import (
+    TrainingData,
+    TrainSettings,
+    load_model,
+    score_frames,
+    train_cfd,
+    tune_threshold,
+)
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
 
@@ -239,3 +246,13 @@ def test_select_pairs_geometric_order_settles_near_ties_but_not_clear_scores() -
     assert list(chosen["camera_row"]) == [11, 12]
     # the threshold still gates on the score alone
     assert len(select_pairs(candidates, 0.9999, geometry_weight=1.0)["frame"]) == 0
+
+
+def test_tuned_threshold_is_scored_in_the_selection_order_it_is_used_in() -> None:
+    # cameras 10 and 11 want LiDAR 20 (0.9 vs 0.8); 11 is the true partner, and 10 lies 3 logits farther off
+    scores = {0: (np.array([[0.9], [0.8]]), np.array([10, 11]), np.array([20]))}
+    positives = {(11, 20)}
+    _, f1_by_score = tune_threshold(scores, positives)
+    assert f1_by_score == 0.0  # by score camera 10 takes the cluster at every threshold up to 0.9
+    threshold, f1 = tune_threshold(scores, positives, penalties={0: np.array([[3.0], [0.0]])})
+    assert f1 == 1.0 and threshold <= 0.8
