@@ -111,7 +111,8 @@ class MatchConfig:
     prior_gate_box_fraction: float = 1.0
     # scores averaged along tracks (match/smoothing.py): each tracked pair's logit becomes track_own_weight x its
     # own + the rest x its track pair's mean over +- track_window_frames (0: off); chosen by mean F1 against
-    # truth on the 4 label-free bags of benchmarks/match_threshold.py (93.26 % unsmoothed -> 93.75 %)
+    # truth on the 4 label-free bags of benchmarks/match_threshold.py (93.26 % unsmoothed -> 93.75 %; still the best
+    # of 8 settings with the geometric order: 93.53 -> 93.78 %)
     track_window_frames: int = 10
     track_own_weight: float = 0.3
     # one-to-one selection (match/run.py select_pairs): pairs at or above the threshold are taken in order of
