@@ -24,7 +24,7 @@ from common import site_bag
 from calibrefine_cli.config import Config, scaled_pixels
 from calibrefine_cli.evaluation import ambiguous_pairs, detection_truth_ids, locate_truth, score_matches
 from calibrefine_cli.io.artifacts import read_table
-from calibrefine_cli.match.run import center_residuals, geometric_penalty, training_data, truth_labels
+from calibrefine_cli.match.run import geometric_penalty, selection_residuals, training_data, truth_labels
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, select_matches, train_cfd
 from calibrefine_cli.pipeline import run_detect, run_extract, run_match
@@ -96,7 +96,7 @@ def main() -> None:
                 probabilities,
                 0.5,
                 geometric_penalty(
-                    center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2]),
+                    selection_residuals(reference, det, rows_c, rows_l),
                     match_config.geometry_weight,
                     pixels.geometry_unit_px,
                 ),

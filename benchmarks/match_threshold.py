@@ -7,9 +7,9 @@ Bags: site seed 101 (clean), seeds 11 and 12 (lens distortion), and the bundled 
 stage's `candidates.parquet` (every scored pair inside the prior gate), so every threshold sees the same
 scores. The default `match.label_free_threshold` is the threshold with the best mean F1 over these bags.
 With --smoothing, each bag's checkpoint rescores every pair and the track-averaging window and weight
-(`match.track_window_frames`, `match.track_own_weight`) are swept at the default threshold, in the geometric order. The threshold sweep
-takes pairs in the stage's geometric order (`match.geometry_weight`); a second table sweeps that weight at the
-default threshold.
+(`match.track_window_frames`, `match.track_own_weight`) are swept at the default threshold. Both sweeps take pairs
+in the stage's geometric order (`match.geometry_weight`); a second table sweeps that weight at the default
+threshold.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ from calibrefine_cli.io.artifacts import read_json, read_table
 from calibrefine_cli.match.bootstrap import box_gates
 from calibrefine_cli.match.frames import load_detections
 from calibrefine_cli.match.run import (
-    center_residuals,
     geometric_penalty,
     in_view_candidates,
     prior_mask,
     select_pairs,
+    selection_residuals,
     training_data,
 )
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
@@ -82,7 +82,7 @@ def smoothing_f1(work: Path, truth: set[tuple[int, int]]) -> list[float]:
             gates = box_gates(det, rows_c, pixels.prior_gate_px, config.prior_gate_box_fraction)
             masked = probabilities * prior_mask(H, det.camera_uv[rows_c], det.lidar_xy[rows_l], gates)
             penalty = geometric_penalty(
-                center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2]),
+                selection_residuals(reference, det, rows_c, rows_l),
                 config.geometry_weight,
                 pixels.geometry_unit_px,
             )

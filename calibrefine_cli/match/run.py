@@ -94,6 +94,15 @@ def center_residuals(H: np.ndarray | None, uv: np.ndarray, xy: np.ndarray) -> np
     return np.linalg.norm(uv[:, None, :] - project_in_front(H, xy)[None, :, :], axis=2)
 
 
+def selection_residuals(
+    H: np.ndarray | None, det: DetectionSet, rows_c: np.ndarray, rows_l: np.ndarray
+) -> np.ndarray:
+    """(C, L) pixels the selection's geometric order reads: camera centers of rows_c against the LiDAR point
+    means (lidar x, y) of rows_l projected by H (the footprint center sits farther from the points of a merged or
+    partly seen cluster)."""
+    return center_residuals(H, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2])
+
+
 def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
     """Label table (CSV/Parquet): frame, camera_det, lidar_det (detection indices within the frame)."""
     from calibrefine_cli.detect.imports import read_detection_table
@@ -239,20 +248,18 @@ def match_stage(
         # score only vetoes pairs it is sure differ (best mean F1 against truth on 4 bags other than the Table I
         # test bag, benchmarks/match_threshold.py); the coarse fit uses only confident matches (coarse.min_score)
         threshold = config.label_free_threshold
-    # the selection's geometric order: camera centers against the projected LiDAR point means (lidar x, y; the
-    # footprint center sits farther from the points of a merged or partly seen cluster)
+    # the selection's geometric order, against the model's reference homography (the bootstrap's if it has none)
     reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else prior_H
+    residuals = {
+        f: selection_residuals(reference, det, rows_c, rows_l) for f, (_, rows_c, rows_l) in scores.items()
+    }
     if config.threshold is None and prior_H is None and config.model is None:
         # trained on --labels: the F1-best threshold on the validation frames, selected in the same order
         validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
         if validation:
             penalties = {
-                f: geometric_penalty(
-                    center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2]),
-                    config.geometry_weight,
-                    pixels.geometry_unit_px,
-                )
-                for f, (_, rows_c, rows_l) in validation.items()
+                f: geometric_penalty(residuals[f], config.geometry_weight, pixels.geometry_unit_px)
+                for f in validation
             }
             threshold, f1 = tune_threshold(validation, data.positives, data.ignored, penalties)
             counts["threshold_f1_on_validation"] = f1
@@ -272,8 +279,7 @@ def match_stage(
         candidate_rows["camera_row"].append(np.asarray(rows_c, np.int64)[i])
         candidate_rows["lidar_row"].append(np.asarray(rows_l, np.int64)[j])
         candidate_rows["score"].append(probabilities[i, j].astype(float))
-        residual = center_residuals(reference, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2])
-        candidate_rows["residual_px"].append(residual[i, j])
+        candidate_rows["residual_px"].append(residuals[frame][i, j])
     candidates = {
         k: np.concatenate(v) if v else np.zeros(0, float if k in ("score", "residual_px") else np.int64)
         for k, v in candidate_rows.items()
