@@ -15,7 +15,8 @@ def site_bag(folder: Path, seed: int, frames: int = 300, **overrides: Any) -> Pa
     name = f"site_s{seed}_f{frames}" + "".join(f"_{k}{v}" for k, v in sorted(overrides.items()))
     bag = folder / name
     if not (bag / "metadata.yaml").exists() and not bag.with_suffix(".bag").exists():
-        simulate(SimConfig(seed=seed, frames=frames, **overrides), bag)
+        # whatever is at the path is not a finished bag of the cache (a dangling link, a foreign file): replace it
+        simulate(SimConfig(seed=seed, frames=frames, **overrides), bag, force=True)
     return bag
 
 

@@ -272,10 +272,11 @@ def simulate(
     if config.frames < 1:
         raise InputError("--frames must be at least 1")
     truth_file, objects_file = truth_paths(out)
-    if out.exists():
+    if out.exists() or out.is_symlink():  # a dangling link too: the bag writer would refuse it
         if not force:
             raise InputError(f"{out}: already exists; pass --force to overwrite it or choose another --out")
-        shutil.rmtree(out) if out.is_dir() else out.unlink()
+        # a link goes, not what it points to
+        shutil.rmtree(out) if out.is_dir() and not out.is_symlink() else out.unlink()
     out.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(config.seed)
     lidar = LidarModel(

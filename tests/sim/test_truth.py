@@ -37,3 +37,26 @@ def test_simulator_is_deterministic_for_a_seed(tmp_path: Path) -> None:
     b = read_table(make_bag(tmp_path / "b", "bag").parent / "bag.objects.parquet")
     np.testing.assert_array_equal(a["cx"], b["cx"])
     assert len(a["object_id"]) > 0
+
+
+def test_a_link_at_the_bag_path_needs_force_and_force_keeps_what_it_points_to(tmp_path: Path) -> None:
+    import pytest
+
+    from calibrefine_cli.errors import InputError
+    from calibrefine_cli.sim.simulate import SimConfig, simulate
+    from tests.conftest import SMALL
+
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "notes.txt").write_text("the user's")
+    dangling, linked = tmp_path / "dangling", tmp_path / "linked"
+    dangling.symlink_to(tmp_path / "gone")
+    linked.symlink_to(kept)
+    config = SimConfig(**{**SMALL, "frames": 2})
+    for link in (dangling, linked):
+        with pytest.raises(InputError, match="already exists; pass --force"):
+            simulate(config, link)
+        simulate(config, link, force=True)
+        assert not link.is_symlink() and (link / "metadata.yaml").exists()
+    assert (kept / "notes.txt").read_text() == "the user's"
+    assert not (tmp_path / "gone").exists()
