@@ -24,29 +24,15 @@ from calibrefine_cli.match.frames import DetectionSet, load_detections
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import (
     TrainingData,
-    TrainSettings,
     load_model,
     score_frames,
     select_matches,
+    settings_of,
     train_cfd,
     tune_threshold,
 )
 
 Progress = Callable[[int, int], None]
-
-
-def settings_of(config: MatchConfig) -> TrainSettings:
-    return TrainSettings(
-        epochs=config.epochs,
-        batch_frames=config.batch_frames,
-        learning_rate=config.learning_rate,
-        weight_decay=config.weight_decay,
-        warmup_ratio=config.warmup_ratio,
-        ema_decay=config.ema_decay,
-        seed=config.seed,
-        device=config.device,
-        time_budget_s=config.time_budget_s,
-    )
 
 
 def training_data(work: Path, det: DetectionSet | None = None) -> TrainingData:

@@ -12,7 +12,7 @@ import copy
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from calibrefine_cli.config import MatchConfig
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
@@ -45,18 +46,30 @@ class TrainingData:
     )  # pairs left out of the loss (uncertain labels)
 
 
+_MATCH_DEFAULTS = MatchConfig()
+
+
 @dataclass(frozen=True)
 class TrainSettings:
-    epochs: int = 12
-    batch_frames: int = 8
-    learning_rate: float = 1e-3
-    weight_decay: float = 5e-4
-    warmup_ratio: float = 0.05
-    ema_decay: float = 0.995
-    seed: int = 0
-    device: str = "cpu"
-    time_budget_s: float = 240.0
+    """How the CFD trains; the defaults are `MatchConfig`'s (`settings_of` takes a configuration's values)."""
+
+    epochs: int = _MATCH_DEFAULTS.epochs
+    batch_frames: int = _MATCH_DEFAULTS.batch_frames
+    learning_rate: float = _MATCH_DEFAULTS.learning_rate
+    weight_decay: float = _MATCH_DEFAULTS.weight_decay
+    warmup_ratio: float = _MATCH_DEFAULTS.warmup_ratio
+    ema_decay: float = _MATCH_DEFAULTS.ema_decay
+    seed: int = _MATCH_DEFAULTS.seed
+    device: str = _MATCH_DEFAULTS.device
+    time_budget_s: float = _MATCH_DEFAULTS.time_budget_s
     validation_every: int = 10  # every k-th frame is validation
+
+
+def settings_of(config: MatchConfig) -> TrainSettings:
+    """The training settings of a match configuration (every TrainSettings field it has)."""
+    return TrainSettings(
+        **{f.name: getattr(config, f.name) for f in fields(TrainSettings) if hasattr(config, f.name)}
+    )
 
 
 def _crops_tensor(crops: np.ndarray, device: torch.device) -> torch.Tensor:
