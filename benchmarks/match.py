@@ -22,7 +22,13 @@ import torch
 from common import site_bag
 
 from calibrefine_cli.config import Config, scaled_pixels
-from calibrefine_cli.evaluation import ambiguous_pairs, detection_truth_ids, locate_truth, score_matches
+from calibrefine_cli.evaluation import (
+    ambiguous_pairs,
+    detection_truth_ids,
+    locate_truth,
+    on_own_object,
+    score_matches,
+)
 from calibrefine_cli.io.artifacts import read_table
 from calibrefine_cli.match.run import geometric_penalty, selection_residuals, training_data, truth_labels
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
@@ -108,6 +114,11 @@ def main() -> None:
         clear = test_data.positives - ambiguous
         stage_clear_top1 = len(found & clear) / len(clear)
         stage_precision = len(found & test_data.positives) / max(1, len(found))
+        # by object: a box matched to any detection of its own object (another fragment, a shared cluster) counts
+        own_object = on_own_object(test_work, objects, found)
+        true_cameras = {c for c, _ in test_data.positives}
+        object_top1 = sum(c in true_cameras for c, _ in own_object) / len(test_data.positives)
+        object_precision = len(own_object) / max(1, len(found))
         candidates = np.mean([len(det.camera_rows[f]) * len(det.lidar_rows[f]) for f in frames])
         print(
             f"Table I analog (trained on seed 201 truth, {args.train_frames or args.frames} frames, {args.epochs} epochs; "
@@ -131,6 +142,10 @@ def main() -> None:
             f"ambiguous ({len(ambiguous)} are: their cluster is within 1 m of two seen objects' footprints)"
         )
         print(
+            f"  match stage by object  {100 * object_top1:6.2f} % (the box's match is a detection of its own object, "
+            f"the truth's pick or not; precision {100 * object_precision:.2f} %)"
+        )
+        print(
             f"speed: training {per_epoch:.2f} s/epoch ({training['train_frames']} frames); matching {len(frames) / scoring:.1f} frames/s "
             f"({candidates:.0f} candidate pairs per frame, about {np.sqrt(candidates):.0f} x {np.sqrt(candidates):.0f})"
         )
@@ -150,7 +165,8 @@ def main() -> None:
         print(
             f"  final matches: top-1 {100 * final['top1']:.2f} % ({100 * final['top1_unambiguous']:.2f} % on the "
             f"unambiguous true pairs), precision {100 * final['precision']:.2f} % "
-            f"({final['matches']} matches, {final['true_pairs']} true pairs)"
+            f"({final['matches']} matches, {final['true_pairs']} true pairs); by object: top-1 "
+            f"{100 * final['object_top1']:.2f} %, precision {100 * final['object_precision']:.2f} %"
         )
 
 

@@ -124,9 +124,34 @@ def ambiguous_pairs(work: Path, objects_path: Path, true_pairs: set[tuple[int, i
     return out
 
 
+def on_own_object(work: Path, objects_path: Path, pairs: set[tuple[int, int]]) -> set[tuple[int, int]]:
+    """The pairs (camera_row, lidar_row) whose cluster center lies within the truth's association radius
+    (LIDAR_DISTANCE_M, 1 m) of the footprint of the camera detection's true object: a detection of that object,
+    whether the one the truth pairs it with, another fragment of it, or a cluster it shares with a neighbour."""
+    from calibrefine_cli.detect.evaluate import LIDAR_DISTANCE_M, distance_to_footprint
+
+    truth = truth_frames(work, objects_path)
+    camera_ids, _ = detection_truth_ids(work, objects_path)
+    lidar = read_table(work / "detect" / "lidar.parquet")
+    out = set()
+    for camera_row, lidar_row in pairs:
+        frame_truth = truth[int(lidar["frame"][lidar_row])]
+        own = np.flatnonzero(frame_truth.object_id == camera_ids[camera_row])
+        if camera_ids[camera_row] < 0 or not len(own):
+            continue
+        center = np.array([[lidar["x"][lidar_row], lidar["y"][lidar_row]]], float)
+        distance = distance_to_footprint(
+            center, frame_truth.centers[own], frame_truth.sizes[own], frame_truth.yaws[own]
+        )
+        if float(distance.min()) < LIDAR_DISTANCE_M:
+            out.add((camera_row, lidar_row))
+    return out
+
+
 def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
     """Top-1 (true pairs recovered) and precision of the match stage's pairs; top-1 also on the true pairs
-    that are not `ambiguous_pairs` (and how many are)."""
+    that are not `ambiguous_pairs` (and how many are); and both by object (`on_own_object`: a camera box matched
+    to any detection of its own object counts, e.g. the other fragment of a far bus the truth pairs with one)."""
     true_pairs = true_detection_pairs(work, objects_path)
     pairs = read_table(work / "match" / "pairs.parquet")
     predicted = {
@@ -135,6 +160,8 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
     correct = len(predicted & true_pairs)
     ambiguous = ambiguous_pairs(work, objects_path, true_pairs)
     clear = true_pairs - ambiguous
+    own_object = on_own_object(work, objects_path, predicted)
+    true_cameras = {c for c, _ in true_pairs}
     return {
         "true_pairs": len(true_pairs),
         "matches": len(predicted),
@@ -142,6 +169,10 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
         "precision": correct / len(predicted) if predicted else float("nan"),
         "ambiguous_true_pairs": len(ambiguous),
         "top1_unambiguous": len(predicted & clear) / len(clear) if clear else float("nan"),
+        "object_top1": sum(c in true_cameras for c, _ in own_object) / len(true_pairs)
+        if true_pairs
+        else float("nan"),
+        "object_precision": len(own_object) / len(predicted) if predicted else float("nan"),
     }
 
 

@@ -1,4 +1,5 @@
-"""Truth-referenced match scoring: which true pairs are ambiguous (a cluster two seen objects share)."""
+"""Truth-referenced match scoring: which true pairs are ambiguous (a cluster two seen objects share), and
+matches scored by pair and by object."""
 
 from __future__ import annotations
 
@@ -6,12 +7,72 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrefine_cli.evaluation import ambiguous_pairs, true_detection_pairs
+from calibrefine_cli.evaluation import ambiguous_pairs, score_matches, true_detection_pairs
 from calibrefine_cli.io.artifacts import write_table
 
 
 def _car_box(u: float) -> list[float]:
     return [u, 400.0, u + 120.0, 480.0]
+
+
+def _site(tmp_path: Path, centers: list[tuple[float, float]], sizes: list[tuple[float, float]]) -> Path:
+    """A one-frame truth of objects (yaw 0) at `centers` with footprints `sizes` (length, width), m; all seen."""
+    work = tmp_path / "site.calib"
+    write_table(
+        work / "extract" / "frames.parquet",
+        {"frame": [0], "cloud_stamp_ns": [1000], "image_width": [1920], "image_height": [1080]},
+    )
+    boxes = [_car_box(100.0 + 300.0 * i) for i in range(len(centers))]
+    write_table(
+        tmp_path / "site.objects.parquet",
+        {
+            "object_id": list(range(1, len(centers) + 1)),
+            "class_index": [0] * len(centers),
+            "cloud_stamp_ns": [1000] * len(centers),
+            **{f"visible_{k}": [b[i] for b in boxes] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
+            "visibility": [1.0] * len(centers),
+            "cx": [c[0] for c in centers],
+            "cy": [c[1] for c in centers],
+            "cz": [1.5] * len(centers),
+            "sx": [s[0] for s in sizes],
+            "sy": [s[1] for s in sizes],
+            "sz": [3.0] * len(centers),
+            "yaw": [0.0] * len(centers),
+            "hits": [300] * len(centers),
+        },
+    )
+    write_table(
+        work / "detect" / "camera.parquet",
+        {
+            "frame": [0] * len(boxes),
+            **{k: [b[i] for b in boxes] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
+        },
+    )
+    return work
+
+
+def test_a_box_matched_to_the_other_fragment_of_its_object_counts_by_object_not_by_pair(
+    tmp_path: Path,
+) -> None:
+    # a 12 m bus at x 20 seen as two fragments (x 16.5 and 23: the truth pairs the bus with the one nearer its
+    # center, 23), and a car at x 40 with its own cluster
+    work = _site(tmp_path, [(20.0, 0.0), (40.0, 0.0)], [(12.0, 2.5), (4.5, 1.8)])
+    write_table(
+        work / "detect" / "lidar.parquet",
+        {"frame": [0] * 3, "x": [16.5, 23.0, 40.0], "y": [0.0] * 3, "z": [1.5] * 3},
+    )
+    objects = tmp_path / "site.objects.parquet"
+    assert true_detection_pairs(work, objects) == {(0, 1), (1, 2)}
+    pairs = tmp_path / "site.calib" / "match" / "pairs.parquet"
+    write_table(pairs, {"frame": [0, 0], "camera_row": [0, 1], "lidar_row": [0, 2]})
+    scores = score_matches(work, objects)
+    assert (scores["top1"], scores["precision"]) == (0.5, 0.5)  # the bus box took the other fragment
+    assert (scores["object_top1"], scores["object_precision"]) == (1.0, 1.0)
+    # the car's box taking the bus's fragment is wrong either way
+    write_table(pairs, {"frame": [0, 0], "camera_row": [0, 1], "lidar_row": [1, 0]})
+    scores = score_matches(work, objects)
+    assert (scores["top1"], scores["precision"]) == (0.5, 0.5)
+    assert (scores["object_top1"], scores["object_precision"]) == (0.5, 0.5)
 
 
 def test_a_cluster_within_1_m_of_two_seen_objects_is_ambiguous(tmp_path: Path) -> None:

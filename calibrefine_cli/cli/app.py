@@ -310,7 +310,9 @@ def evaluate(
         console.print(
             f"matching: top-1 {matching['top1']:.3f} over {matching['true_pairs']} true pairs "
             f"({matching['top1_unambiguous']:.3f} over the {matching['true_pairs'] - matching['ambiguous_true_pairs']} "
-            f"not shared by two seen objects), precision {matching['precision']:.3f} of {matching['matches']} matches"
+            f"not shared by two seen objects), precision {matching['precision']:.3f} of {matching['matches']} matches; "
+            f"by object (any detection of the box's object): top-1 {matching['object_top1']:.3f}, "
+            f"precision {matching['object_precision']:.3f}"
         )
     if json_output:
         emit_json(report)
