@@ -11,7 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+    Settings = TypeVar("Settings", bound=DataclassInstance)
 
 
 @dataclass(frozen=True)
@@ -193,6 +198,14 @@ class Config:
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     attention: AttentionConfig = field(default_factory=AttentionConfig)
+
+
+def narrowed(cls: type[Settings], section: object) -> Settings:
+    """A `cls` (a model's or a training loop's settings) from the same-named fields of a configuration section;
+    its other fields keep their defaults."""
+    return cls(
+        **{f.name: getattr(section, f.name) for f in dataclasses.fields(cls) if hasattr(section, f.name)}
+    )
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

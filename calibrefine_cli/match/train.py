@@ -12,7 +12,7 @@ import copy
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from calibrefine_cli.config import MatchConfig
+from calibrefine_cli.config import MatchConfig, narrowed
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
@@ -66,10 +66,8 @@ class TrainSettings:
 
 
 def settings_of(config: MatchConfig) -> TrainSettings:
-    """The training settings of a match configuration (every TrainSettings field it has)."""
-    return TrainSettings(
-        **{f.name: getattr(config, f.name) for f in fields(TrainSettings) if hasattr(config, f.name)}
-    )
+    """The training settings of a match configuration."""
+    return narrowed(TrainSettings, config)
 
 
 def _crops_tensor(crops: np.ndarray, device: torch.device) -> torch.Tensor:

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from calibrefine_cli.config import AttentionConfig
 from calibrefine_cli.errors import DegenerateError, ModelError
 from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
 
@@ -40,19 +41,27 @@ Progress = Callable[[int, int], None]
 FORMAT = "calibrefine-attention-3"
 
 
+_DEFAULTS = AttentionConfig()
+
+
 @dataclass(frozen=True)
 class AttentionModelConfig:
-    image_size: int = 224  # pixels: square side of the ViT input
-    patch: int = 16  # pixels: patch side
-    width: int = 64  # token dimension d
-    depth: int = 2  # self-attention blocks
-    heads: int = 4
-    tokens: int = 256  # most image points (queries) and LiDAR points (keys) per frame
+    """The model's shape, saved with its weights; the defaults are `AttentionConfig`'s (`narrowed` takes a
+    configuration's values)."""
+
+    image_size: int = _DEFAULTS.image_size  # pixels: square side of the ViT input
+    patch: int = _DEFAULTS.patch  # pixels: patch side
+    width: int = _DEFAULTS.width  # token dimension d
+    depth: int = _DEFAULTS.depth  # self-attention blocks
+    heads: int = _DEFAULTS.heads
+    tokens: int = _DEFAULTS.tokens  # most image points (queries) and LiDAR points (keys) per frame
     correction_scale: float = 0.05  # s: step of the normalized correction per unit of theta
     # normalized image units (u and v each span -1..1): the cross-attention logits of a query's image point and a
     # key's projected point start with the bias -|q - k|^2 / (2 locality^2), per head, learnt from there; 0: none
-    locality: float = 0.05
-    offset_scale: float = 300.0  # o_i: attended projected position minus the image point, times this
+    locality: float = _DEFAULTS.locality
+    offset_scale: float = (
+        _DEFAULTS.offset_scale
+    )  # o_i: attended projected position minus the image point, times this
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -229,15 +238,17 @@ class AttentionData:
 
 @dataclass(frozen=True)
 class AttentionSettings:
-    epochs: int = 30
-    batch_size: int = 8
-    learning_rate: float = 5e-4
+    """How the attention model trains; the shared defaults are `AttentionConfig`'s."""
+
+    epochs: int = _DEFAULTS.epochs
+    batch_size: int = _DEFAULTS.batch_size
+    learning_rate: float = _DEFAULTS.learning_rate
     weight_decay: float = 5e-4
     warmup_ratio: float = 0.05
     ema_decay: float = 0.99
-    seed: int = 0
-    device: str = "cpu"
-    time_budget_s: float = 240.0
+    seed: int = _DEFAULTS.seed
+    device: str = _DEFAULTS.device
+    time_budget_s: float = _DEFAULTS.time_budget_s
     min_pairs: int = 20  # fewer matched points than this over the training frames: DegenerateError
 
 

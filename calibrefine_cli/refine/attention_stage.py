@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrefine_cli.config import AttentionConfig, Config, scaled_pixels, to_dict
+from calibrefine_cli.config import AttentionConfig, Config, narrowed, scaled_pixels, to_dict
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
 from calibrefine_cli.geometry.sampling import block_balance_weights
@@ -169,24 +169,8 @@ def refine_with_attention(
         train_attention,
     )
 
-    model_config = AttentionModelConfig(
-        image_size=config.image_size,
-        patch=config.patch,
-        width=config.width,
-        depth=config.depth,
-        heads=config.heads,
-        tokens=config.tokens,
-        locality=config.locality,
-        offset_scale=config.offset_scale,
-    )
-    settings = AttentionSettings(
-        epochs=config.epochs,
-        batch_size=config.batch_size,
-        learning_rate=config.learning_rate,
-        seed=config.seed,
-        device=config.device,
-        time_budget_s=config.time_budget_s,
-    )
+    model_config = narrowed(AttentionModelConfig, config)
+    settings = narrowed(AttentionSettings, config)
     frames = len(data)
     usable = data.pair_mask.any(axis=1)
     heldout = (np.arange(frames) % config.holdout_every == config.holdout_every // 2) & usable
