@@ -16,7 +16,7 @@ from calibrefine_cli.detect.footprint import complete_footprints
 from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign_frames, read_detection_table
 from calibrefine_cli.detect.lidar import Clusters, RangeBackground, points_in_box, summarize_clusters
 from calibrefine_cli.errors import InputError
-from calibrefine_cli.io.artifacts import write_json, write_npz, write_table
+from calibrefine_cli.io.artifacts import rows_by_frame, write_json, write_npz, write_table
 from calibrefine_cli.io.extract import FrameStore
 
 Progress = Callable[[int, int], None]
@@ -290,11 +290,10 @@ def _completed_footprints(
 
     samples: (N, K, 4) point samples relative to each cluster's mean point (x, y, z, intensity)."""
     points_xy = samples[:, :, :2].astype(np.float64) + np.column_stack([table["x"], table["y"]])[:, None, :]
-    order = np.argsort(table["frame"], kind="stable")
-    splits = np.searchsorted(table["frame"][order], np.arange(frames + 1))
-    frame_rows = [order[splits[i] : splits[i + 1]] for i in range(frames)]
     rect = np.column_stack([table["fx"], table["fy"]]).astype(np.float64)
-    return complete_footprints(rect, points_xy, frame_rows, size_percentile=size_percentile)
+    return complete_footprints(
+        rect, points_xy, rows_by_frame(table["frame"], frames), size_percentile=size_percentile
+    )
 
 
 def _append_boxes(rows: dict[str, list[Any]], frame: int, detections: CameraDetections) -> None:

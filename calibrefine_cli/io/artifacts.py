@@ -128,6 +128,14 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
     return columns
 
 
+def rows_by_frame(frame: np.ndarray, frames: int) -> list[np.ndarray]:
+    """Per frame 0 .. frames - 1, the row indices (ascending) of a table whose `frame` column is (N,) int."""
+    frame = np.asarray(frame, np.int64)
+    order = np.argsort(frame, kind="stable")
+    splits = np.searchsorted(frame[order], np.arange(frames + 1))
+    return [order[splits[i] : splits[i + 1]] for i in range(frames)]
+
+
 def write_npz(target: Path, arrays: Mapping[str, np.ndarray]) -> None:
     with atomic_path(target) as temp_path, open(temp_path, "wb") as stream:
         payload: dict[str, Any] = {name: np.asarray(value) for name, value in arrays.items()}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrefine_cli.io.artifacts import read_table
+from calibrefine_cli.io.artifacts import read_table, rows_by_frame
 
 
 @dataclass
@@ -36,14 +36,10 @@ def load_detections(work: Path) -> DetectionSet:
     count = len(frames["frame"])
     camera_frame = camera["frame"] if len(camera.get("frame", [])) else np.zeros(0, np.int64)
     lidar_frame = lidar["frame"] if len(lidar.get("frame", [])) else np.zeros(0, np.int64)
-    camera_order = np.argsort(camera_frame, kind="stable")
-    lidar_order = np.argsort(lidar_frame, kind="stable")
-    camera_split = np.searchsorted(camera_frame[camera_order], np.arange(count + 1))
-    lidar_split = np.searchsorted(lidar_frame[lidar_order], np.arange(count + 1))
     return DetectionSet(
         frames=count,
-        camera_rows=[camera_order[camera_split[i] : camera_split[i + 1]] for i in range(count)],
-        lidar_rows=[lidar_order[lidar_split[i] : lidar_split[i + 1]] for i in range(count)],
+        camera_rows=rows_by_frame(camera_frame, count),
+        lidar_rows=rows_by_frame(lidar_frame, count),
         camera_uv=np.column_stack([camera["u"], camera["v"]]).astype(float)
         if len(camera_frame)
         else np.zeros((0, 2)),
