@@ -105,7 +105,7 @@ class MatchConfig:
     device: str = "cpu"
     bootstrap_gate_px: float = 40.0  # pixels: a candidate pair is consistent with a hypothesis within this
     bootstrap_hypotheses: int = 300000  # most track-pair hypotheses tried (all pairs when fewer)
-    time_budget_s: float = 240.0  # CPU seconds allowed for CFD training
+    time_budget_s: float = 240.0  # wall-clock seconds of CFD training (checked after each epoch)
     pseudo_positive_px: float = 20.0  # pixels: bootstrap pairs this close are pseudo-positives; farther ones
     # (up to bootstrap_gate_px) are left out of the training loss, neither same nor differ
     prior_gate_px: float = 120.0  # pixels: label-free mode only matches pairs the bootstrap H puts this close
@@ -184,7 +184,7 @@ class AttentionConfig:
     # 0: +0.8 %, 5: -0.6 %, 10: -0.8 %)
     smooth_window_frames: int = 10
     every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)
-    time_budget_s: float = 240.0  # CPU seconds allowed per training update
+    time_budget_s: float = 240.0  # wall-clock seconds per training update (checked after each epoch)
     seed: int = 0
     device: str = "cpu"
 
