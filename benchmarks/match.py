@@ -26,8 +26,8 @@ from calibrefine_cli.evaluation import (
     ambiguous_pairs,
     detection_truth_ids,
     locate_truth,
-    on_own_object,
     score_matches,
+    scores_by_object,
 )
 from calibrefine_cli.io.artifacts import read_table
 from calibrefine_cli.match.run import geometric_penalty, selection_residuals, training_data, truth_labels
@@ -115,10 +115,7 @@ def main() -> None:
         stage_clear_top1 = len(found & clear) / len(clear)
         stage_precision = len(found & test_data.positives) / max(1, len(found))
         # by object: a box matched to any detection of its own object (another fragment, a shared cluster) counts
-        own_object = on_own_object(test_work, objects, found)
-        true_cameras = {c for c, _ in test_data.positives}
-        object_top1 = sum(c in true_cameras for c, _ in own_object) / len(test_data.positives)
-        object_precision = len(own_object) / max(1, len(found))
+        by_object = scores_by_object(test_work, objects, found, test_data.positives)
         candidates = np.mean([len(det.camera_rows[f]) * len(det.lidar_rows[f]) for f in frames])
         print(
             f"Table I analog (trained on seed 201 truth, {args.train_frames or args.frames} frames, {args.epochs} epochs; "
@@ -142,8 +139,8 @@ def main() -> None:
             f"ambiguous ({len(ambiguous)} are: their cluster is within 1 m of two seen objects' footprints)"
         )
         print(
-            f"  match stage by object  {100 * object_top1:6.2f} % (the box's match is a detection of its own object, "
-            f"the truth's pick or not; precision {100 * object_precision:.2f} %)"
+            f"  match stage by object  {100 * by_object['object_top1']:6.2f} % (the box's match is a detection of its "
+            f"own object, the truth's pick or not; precision {100 * by_object['object_precision']:.2f} %)"
         )
         print(
             f"speed: training {per_epoch:.2f} s/epoch ({training['train_frames']} frames); matching {len(frames) / scoring:.1f} frames/s "

@@ -148,6 +148,21 @@ def on_own_object(work: Path, objects_path: Path, pairs: set[tuple[int, int]]) -
     return out
 
 
+def scores_by_object(
+    work: Path, objects_path: Path, predicted: set[tuple[int, int]], true_pairs: set[tuple[int, int]]
+) -> dict[str, float]:
+    """object_top1 (the share of the true pairs whose camera box is matched to a detection of its own object,
+    `on_own_object`) and object_precision (the share of the matches that are) of matches `predicted`."""
+    own_object = on_own_object(work, objects_path, predicted)
+    true_cameras = {c for c, _ in true_pairs}
+    return {
+        "object_top1": sum(c in true_cameras for c, _ in own_object) / len(true_pairs)
+        if true_pairs
+        else float("nan"),
+        "object_precision": len(own_object) / len(predicted) if predicted else float("nan"),
+    }
+
+
 def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
     """Top-1 (true pairs recovered) and precision of the match stage's pairs; top-1 also on the true pairs
     that are not `ambiguous_pairs` (and how many are); and both by object (`on_own_object`: a camera box matched
@@ -160,8 +175,6 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
     correct = len(predicted & true_pairs)
     ambiguous = ambiguous_pairs(work, objects_path, true_pairs)
     clear = true_pairs - ambiguous
-    own_object = on_own_object(work, objects_path, predicted)
-    true_cameras = {c for c, _ in true_pairs}
     return {
         "true_pairs": len(true_pairs),
         "matches": len(predicted),
@@ -169,10 +182,7 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
         "precision": correct / len(predicted) if predicted else float("nan"),
         "ambiguous_true_pairs": len(ambiguous),
         "top1_unambiguous": len(predicted & clear) / len(clear) if clear else float("nan"),
-        "object_top1": sum(c in true_cameras for c, _ in own_object) / len(true_pairs)
-        if true_pairs
-        else float("nan"),
-        "object_precision": len(own_object) / len(predicted) if predicted else float("nan"),
+        **scores_by_object(work, objects_path, predicted, true_pairs),
     }
 
 

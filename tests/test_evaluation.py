@@ -15,37 +15,45 @@ def _car_box(u: float) -> list[float]:
     return [u, 400.0, u + 120.0, 480.0]
 
 
-def _site(tmp_path: Path, centers: list[tuple[float, float]], sizes: list[tuple[float, float]]) -> Path:
-    """A one-frame truth of objects (yaw 0) at `centers` with footprints `sizes` (length, width), m; all seen."""
+def _site(
+    tmp_path: Path,
+    centers: list[tuple[float, float]],
+    sizes: list[tuple[float, float]],
+    seen: int | None = None,
+) -> Path:
+    """A one-frame truth of objects (yaw 0) at `centers` with footprints `sizes` (length, width), m; the first
+    `seen` (default: all) have a camera box, side by side, and the camera detection of it."""
     work = tmp_path / "site.calib"
+    count = len(centers)
+    seen = count if seen is None else seen
     write_table(
         work / "extract" / "frames.parquet",
         {"frame": [0], "cloud_stamp_ns": [1000], "image_width": [1920], "image_height": [1080]},
     )
-    boxes = [_car_box(100.0 + 300.0 * i) for i in range(len(centers))]
+    boxes = [_car_box(100.0 + 300.0 * i) for i in range(seen)] + [[np.nan] * 4] * (count - seen)
     write_table(
         tmp_path / "site.objects.parquet",
         {
-            "object_id": list(range(1, len(centers) + 1)),
-            "class_index": [0] * len(centers),
-            "cloud_stamp_ns": [1000] * len(centers),
+            "object_id": list(range(1, count + 1)),
+            "class_index": [0] * count,
+            "cloud_stamp_ns": [1000] * count,
             **{f"visible_{k}": [b[i] for b in boxes] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
-            "visibility": [1.0] * len(centers),
+            "visibility": [1.0] * seen + [0.0] * (count - seen),
             "cx": [c[0] for c in centers],
             "cy": [c[1] for c in centers],
-            "cz": [1.5] * len(centers),
+            "cz": [0.8] * count,
             "sx": [s[0] for s in sizes],
             "sy": [s[1] for s in sizes],
-            "sz": [3.0] * len(centers),
-            "yaw": [0.0] * len(centers),
-            "hits": [300] * len(centers),
+            "sz": [1.5] * count,
+            "yaw": [0.0] * count,
+            "hits": [300] * count,
         },
     )
     write_table(
         work / "detect" / "camera.parquet",
         {
-            "frame": [0] * len(boxes),
-            **{k: [b[i] for b in boxes] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
+            "frame": [0] * seen,
+            **{k: [b[i] for b in boxes[:seen]] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
         },
     )
     return work
@@ -78,36 +86,8 @@ def test_a_box_matched_to_the_other_fragment_of_its_object_counts_by_object_not_
 def test_a_cluster_within_1_m_of_two_seen_objects_is_ambiguous(tmp_path: Path) -> None:
     # one frame, 4.5 x 1.8 m cars (yaw 0): A at y 0 and B at y 2.2 side by side (0.4 m apart), C alone,
     # D with E beside it where the camera has no box of E
-    work = tmp_path / "site.calib"
-    write_table(
-        work / "extract" / "frames.parquet",
-        {"frame": [0], "cloud_stamp_ns": [1000], "image_width": [1920], "image_height": [1080]},
-    )
-    ids = [1, 2, 3, 4, 5]
     centers = [(10.0, 0.0), (10.0, 2.2), (30.0, 0.0), (50.0, 0.0), (50.0, 2.2)]
-    boxes = [_car_box(u) for u in (100.0, 300.0, 700.0, 1100.0)] + [[np.nan] * 4]
-    write_table(
-        tmp_path / "site.objects.parquet",
-        {
-            "object_id": ids,
-            "class_index": [0] * 5,
-            "cloud_stamp_ns": [1000] * 5,
-            **{f"visible_{k}": [b[i] for b in boxes] for i, k in enumerate(("u0", "v0", "u1", "v1"))},
-            "visibility": [1.0, 1.0, 1.0, 1.0, 0.0],
-            "cx": [c[0] for c in centers],
-            "cy": [c[1] for c in centers],
-            "cz": [0.8] * 5,
-            "sx": [4.5] * 5,
-            "sy": [1.8] * 5,
-            "sz": [1.5] * 5,
-            "yaw": [0.0] * 5,
-            "hits": [300] * 5,
-        },
-    )
-    write_table(
-        work / "detect" / "camera.parquet",
-        {"frame": [0] * 4, **{k: [b[i] for b in boxes[:4]] for i, k in enumerate(("u0", "v0", "u1", "v1"))}},
-    )
+    work = _site(tmp_path, centers, [(4.5, 1.8)] * 5, seen=4)
     # clusters: one between A and B (0.1 m from A, 0.3 m from B: the truth gives it to A), one on C, and one
     # between D and E (E unseen by the camera)
     write_table(

@@ -59,9 +59,8 @@ class AttentionModelConfig:
     # normalized image units (u and v each span -1..1): the cross-attention logits of a query's image point and a
     # key's projected point start with the bias -|q - k|^2 / (2 locality^2), per head, learnt from there; 0: none
     locality: float = _DEFAULTS.locality
-    offset_scale: float = (
-        _DEFAULTS.offset_scale
-    )  # o_i: attended projected position minus the image point, times this
+    # o_i: attended projected position minus the image point, times this
+    offset_scale: float = _DEFAULTS.offset_scale
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
