@@ -61,6 +61,22 @@ def main() -> None:
             "quality against truth: "
             + ", ".join(f"{k} {v:.3f}" for k, v in quality.items() if isinstance(v, float))
         )
+        # the two cluster rules of 2026-12-16 (small merged neighbours split, roof lines joined): cost and effect
+        without = Config(
+            lidar=dataclasses.replace(
+                serial.lidar,
+                split_small_length_m=0.0,
+                fragment_line_min_rise_m=config.lidar.fragment_min_rise_m,
+            )
+        )
+        lidar_with = counts["timings_s"]["lidar_s"]
+        lidar_without = run_detect(work, without, force=True).manifest["counts"]["timings_s"]["lidar_s"]
+        before = evaluate_work(work)["detection"]
+        print(
+            f"  LiDAR busy time with the small-neighbour split and roof-line joining / without them (one process): "
+            f"x{lidar_with / lidar_without:.2f}; without them LiDAR recall {before['lidar_recall']:.3f}, "
+            f"precision {before['lidar_precision']:.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -69,9 +69,16 @@ class LidarDetectConfig:
     # recall by 5-8 points but moved the calibration by -0.5 to +2 %, see docs/artifacts.md)
     split_width_m: float = 0.0
     split_min_eps_m: float = 0.5  # m: to split them, DBSCAN radii eps_m x 0.7, x 0.7^2, ... down to this
+    # m: clusters no longer than this (x, y footprint: a pedestrian or cyclist, never a whole car) that fall into
+    # pieces at the tighter radius split_small_eps_m are split (two people walking close; 0: off)
+    split_small_length_m: float = 3.0
+    split_small_eps_m: float = 0.7  # m: the tighter DBSCAN radius for them
     fragment_merge: bool = True  # join the fragments (side, roof) of a far object; see docs/artifacts.md
     fragment_gap_m: float = 3.0  # m: largest x, y gap between two fragments of one object
     fragment_min_rise_m: float = 0.5  # m: the farther fragment lies at least this much higher (its top)
+    fragment_line_min_rise_m: float = (
+        0.1  # m: the same for a farther fragment that is one ring's line (a roof)
+    )
     fragment_azimuth_overlap: float = 0.5  # share of the narrower fragment's azimuth span the other covers
     fragment_max_width_m: float = 3.0  # m: the joined footprint is no wider than one vehicle
     fragment_max_length_m: float = 13.0  # m: ... and no longer than a bus

@@ -171,6 +171,8 @@ def cluster_points(points: np.ndarray, config: LidarDetectConfig, rng: np.random
     groups = [np.flatnonzero(labels == label) for label in range(labels.max() + 1)]
     if config.split_width_m > 0:
         groups = split_merged(scaled, groups, config)
+    if config.split_small_length_m > 0:
+        groups = split_small(scaled, groups, config)
     if config.fragment_merge:
         groups = merge_fragments(points, groups, config)
     return summarize_clusters(points, groups, config, rng)
@@ -211,6 +213,48 @@ def split_merged(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDete
     return [part for group in groups for part in split(group, 0)]
 
 
+def split_small(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig) -> list[np.ndarray]:
+    """Split the clusters of small objects that are two objects close together (two pedestrians walking
+    side by side or one behind the other, a pedestrian beside a cyclist): DBSCAN's radius (`eps_m`, 1.5 m)
+    joins them. A cluster whose x, y footprint is no longer than `split_small_length_m` (shorter than any
+    whole car) is clustered again at the tighter radius `split_small_eps_m`; when that gives two or more
+    pieces of at least `min_cluster_points`, every point goes to its nearest piece. One person's or one
+    cyclist's points lie closer together than that radius, so they stay whole.
+
+    scaled (N, 3) the DBSCAN coordinates (m, z scaled); groups: index arrays into them. Returns the groups."""
+    import cv2
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    out: list[np.ndarray] = []
+    for members in groups:
+        if len(members) < 2 * config.min_cluster_points:
+            out.append(members)
+            continue
+        _, (width, length), _ = cv2.minAreaRect(scaled[members, :2].astype(np.float32))
+        if max(width, length) > config.split_small_length_m:
+            out.append(members)
+            continue
+        # DBSCAN with min_samples 2 at this radius is single linkage: the connected components of the pairs
+        # within it (3x faster than scikit-learn's DBSCAN on these few-dozen-point clusters, same partition)
+        pairs = cKDTree(scaled[members]).query_pairs(config.split_small_eps_m, output_type="ndarray")
+        graph = coo_matrix(
+            (np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(members), len(members))
+        )
+        labels = connected_components(graph, directed=False)[1]
+        sizes = np.bincount(labels)
+        pieces = np.flatnonzero(sizes >= config.min_cluster_points)
+        if len(pieces) < 2:
+            out.append(members)
+            continue
+        kept = np.isin(labels, pieces)
+        _, nearest = cKDTree(scaled[members[kept]]).query(scaled[members], k=1)
+        owner = labels[kept][nearest]
+        out.extend(members[owner == piece] for piece in pieces)
+    return out
+
+
 def merge_fragments(
     points: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig
 ) -> list[np.ndarray]:
@@ -221,8 +265,11 @@ def merge_fragments(
     farther one's median height is at least `fragment_min_rise_m` above the nearer one's, and their
     joined footprint fits one vehicle (`fragment_max_width_m` x `fragment_max_length_m`). Two objects
     one behind the other rarely pass: the far one's visible part is not above the near one's.
+    A farther fragment whose points all come from one ring (the line one ring draws along a roof, often less
+    than `fragment_min_rise_m` above the body's median) need only rise `fragment_line_min_rise_m`.
 
-    points (N, >=3) m; groups: index arrays into points. Returns the joined groups (unions of groups)."""
+    points (N, 5) x, y, z [m], intensity, ring (-1: unknown); groups: index arrays into points. Returns the
+    joined groups (unions of groups)."""
     import cv2
     from scipy.spatial import cKDTree
 
@@ -235,6 +282,8 @@ def merge_fragments(
     direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
     distance = np.array([np.median(np.hypot(c[:, 0], c[:, 1])) for c in xy])
     height = np.array([np.median(points[g, 2]) for g in groups])
+    rings = points[:, 4].astype(np.int64)
+    one_ring = np.array([rings[g[0]] >= 0 and bool(np.all(rings[g] == rings[g[0]])) for g in groups])
     parent = list(range(len(groups)))
 
     def root(index: int) -> int:
@@ -249,7 +298,8 @@ def merge_fragments(
             if np.any(low[i] - high[j] > gap_limit) or np.any(low[j] - high[i] > gap_limit):
                 continue
             near, far = (i, j) if distance[i] <= distance[j] else (j, i)
-            if height[far] - height[near] < config.fragment_min_rise_m:
+            least_rise = config.fragment_line_min_rise_m if one_ring[far] else config.fragment_min_rise_m
+            if height[far] - height[near] < least_rise:
                 continue
             # azimuth spans measured from the near fragment's direction (no wrap-around)
             reference = direction[near]

@@ -227,3 +227,18 @@ def test_two_cars_side_by_side_are_split_but_a_bus_is_not() -> None:
     # one 12 x 2.5 m bus is narrower than split_width_m: kept whole
     bus = _car_surface((20.0, 0.0), 12.0, 2.5)
     assert len(cluster_points(bus, LidarDetectConfig(split_width_m=2.8), rng).counts) == 1
+
+
+def test_two_pedestrians_walking_close_are_split_but_one_cyclist_is_not() -> None:
+    rng = np.random.default_rng(0)
+    # two 0.5 x 0.5 m pedestrians 10 m ahead, 1.4 m apart (0.9 m between them): within the DBSCAN radius (1.5 m)
+    pair = np.concatenate(
+        [_car_surface((10.0, 0.0), 0.5, 0.5, 0.1), _car_surface((10.0, 1.4), 0.5, 0.5, 0.1)]
+    )
+    assert len(cluster_points(pair, LidarDetectConfig(split_small_length_m=0.0), rng).counts) == 1
+    split = cluster_points(pair, LidarDetectConfig(), rng)
+    assert len(split.counts) == 2 and split.counts.sum() == len(pair)
+    np.testing.assert_allclose(np.sort(split.centers[:, 1]), [0.0, 1.4], atol=0.05)
+    # one 1.8 x 0.6 m cyclist is as short, but its points lie closer together than split_small_eps_m: kept whole
+    cyclist = _car_surface((15.0, 0.0), 1.8, 0.6, 0.1)
+    assert len(cluster_points(cyclist, LidarDetectConfig(), rng).counts) == 1
