@@ -69,8 +69,13 @@ def main() -> None:
                 fragment_line_min_rise_m=config.lidar.fragment_min_rise_m,
             )
         )
-        lidar_with = counts["timings_s"]["lidar_s"]
-        lidar_without = run_detect(work, without, force=True).manifest["counts"]["timings_s"]["lidar_s"]
+        lidar_s: dict[str, list[float]] = {"with": [], "without": []}
+        for _ in range(2):  # alternated, best of two each: the runs share the machine with nothing else
+            for name, variant in (("without", without), ("with", serial)):
+                manifest = run_detect(work, variant, force=True).manifest
+                lidar_s[name].append(manifest["counts"]["timings_s"]["lidar_s"])
+        lidar_with, lidar_without = min(lidar_s["with"]), min(lidar_s["without"])
+        run_detect(work, without, force=True)
         before = evaluate_work(work)["detection"]
         print(
             f"  LiDAR busy time with the small-neighbour split and roof-line joining / without them (one process): "
