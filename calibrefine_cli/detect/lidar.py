@@ -221,38 +221,42 @@ def split_small(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDetec
     pieces of at least `min_cluster_points`, every point goes to its nearest piece. One person's or one
     cyclist's points lie closer together than that radius, so they stay whole.
 
-    scaled (N, 3) the DBSCAN coordinates (m, z scaled); groups: index arrays into them. Returns the groups."""
+    scaled (N, 3) the DBSCAN coordinates (m, z scaled); groups: index arrays into them. Returns the groups,
+    each split cluster's pieces in its place."""
     import cv2
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    out: list[np.ndarray] = []
-    for members in groups:
-        if len(members) < 2 * config.min_cluster_points:
-            out.append(members)
-            continue
+    def short(members: np.ndarray) -> bool:
         _, (width, length), _ = cv2.minAreaRect(scaled[members, :2].astype(np.float32))
-        if max(width, length) > config.split_small_length_m:
-            out.append(members)
-            continue
-        # DBSCAN with min_samples 2 at this radius is single linkage: the connected components of the pairs
-        # within it (3x faster than scikit-learn's DBSCAN on these few-dozen-point clusters, same partition)
-        pairs = cKDTree(scaled[members]).query_pairs(config.split_small_eps_m, output_type="ndarray")
-        graph = coo_matrix(
-            (np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(members), len(members))
-        )
-        labels = connected_components(graph, directed=False)[1]
-        sizes = np.bincount(labels)
-        pieces = np.flatnonzero(sizes >= config.min_cluster_points)
+        return max(width, length) <= config.split_small_length_m
+
+    candidates = [i for i, g in enumerate(groups) if len(g) >= 2 * config.min_cluster_points and short(g)]
+    if not candidates:
+        return groups
+    # the tighter clustering of all candidates at once: DBSCAN with min_samples 2 is single linkage, the connected
+    # components of the point pairs within the radius (pairs across two clusters left out)
+    stacked = np.concatenate([groups[i] for i in candidates])
+    owner = np.repeat(np.arange(len(candidates)), [len(groups[i]) for i in candidates])
+    pairs = cKDTree(scaled[stacked]).query_pairs(config.split_small_eps_m, output_type="ndarray")
+    pairs = pairs[owner[pairs[:, 0]] == owner[pairs[:, 1]]]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(stacked), len(stacked)))
+    component = connected_components(graph, directed=False)[1]
+    large = np.bincount(component)[component] >= config.min_cluster_points
+    pieces_of: dict[int, list[np.ndarray]] = {}
+    offset = 0
+    for index in candidates:
+        members = groups[index]
+        own = slice(offset, offset + len(members))
+        offset += len(members)
+        pieces = np.unique(component[own][large[own]])
         if len(pieces) < 2:
-            out.append(members)
             continue
-        kept = np.isin(labels, pieces)
-        _, nearest = cKDTree(scaled[members[kept]]).query(scaled[members], k=1)
-        owner = labels[kept][nearest]
-        out.extend(members[owner == piece] for piece in pieces)
-    return out
+        _, nearest = cKDTree(scaled[members[large[own]]]).query(scaled[members], k=1)
+        piece_of_point = component[own][large[own]][nearest]
+        pieces_of[index] = [members[piece_of_point == piece] for piece in pieces]
+    return [part for index, group in enumerate(groups) for part in pieces_of.get(index, [group])]
 
 
 def merge_fragments(
