@@ -242,3 +242,23 @@ def test_two_pedestrians_walking_close_are_split_but_one_cyclist_is_not() -> Non
     # one 1.8 x 0.6 m cyclist is as short, but its points lie closer together than split_small_eps_m: kept whole
     cyclist = _car_surface((15.0, 0.0), 1.8, 0.6, 0.1)
     assert len(cluster_points(cyclist, LidarDetectConfig(), rng).counts) == 1
+
+
+def test_a_roof_line_joins_its_body_though_it_rises_less_than_a_fragment_must() -> None:
+    rng = np.random.default_rng(0)
+    # a car 20 m away: rings 3 and 4 on its side (0.3 m apart in height), ring 5 along its roof 0.25 m above the
+    # side's median height and 2.1 m beyond its upper ring (past the DBSCAN radius): less than fragment_min_rise_m
+    side = np.concatenate([_arc(20.0, -4.4), _arc(20.2, -4.1)])
+    side[:12, 4], side[12:, 4] = 3, 4
+    roof = _arc(22.3, -4.0)
+    roof[:, 4] = 5
+    car = np.concatenate([side, roof])
+    joined = cluster_points(car, LidarDetectConfig(), rng)
+    assert len(joined.counts) == 1 and joined.counts[0] == 36
+    # the same roof points on two rings are no roof line: they must rise fragment_min_rise_m, and do not
+    roof[:6, 4] = 6
+    assert len(cluster_points(np.concatenate([side, roof]), LidarDetectConfig(), rng).counts) == 2
+    # with the roof-line rise set to the fragment rise, the line stays apart too
+    roof[:, 4] = 5
+    strict = LidarDetectConfig(fragment_line_min_rise_m=0.5)
+    assert len(cluster_points(np.concatenate([side, roof]), strict, rng).counts) == 2
