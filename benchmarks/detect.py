@@ -71,12 +71,11 @@ def main() -> None:
         )
         lidar_s: dict[str, list[float]] = {"with": [], "without": []}
         for _ in range(2):  # alternated, best of two each: the runs share the machine with nothing else
-            for name, variant in (("without", without), ("with", serial)):
+            for name, variant in (("with", serial), ("without", without)):
                 manifest = run_detect(work, variant, force=True).manifest
                 lidar_s[name].append(manifest["counts"]["timings_s"]["lidar_s"])
         lidar_with, lidar_without = min(lidar_s["with"]), min(lidar_s["without"])
-        run_detect(work, without, force=True)
-        before = evaluate_work(work)["detection"]
+        before = evaluate_work(work)["detection"]  # the last run was without them
         print(
             f"  LiDAR busy time with the small-neighbour split and roof-line joining / without them (one process): "
             f"x{lidar_with / lidar_without:.2f}; without them LiDAR recall {before['lidar_recall']:.3f}, "

@@ -76,9 +76,7 @@ class LidarDetectConfig:
     fragment_merge: bool = True  # join the fragments (side, roof) of a far object; see docs/artifacts.md
     fragment_gap_m: float = 3.0  # m: largest x, y gap between two fragments of one object
     fragment_min_rise_m: float = 0.5  # m: the farther fragment lies at least this much higher (its top)
-    fragment_line_min_rise_m: float = (
-        0.1  # m: the same for a farther fragment that is one ring's line (a roof)
-    )
+    fragment_line_min_rise_m: float = 0.1  # m: the same for a one-ring fragment (a roof line)
     fragment_azimuth_overlap: float = 0.5  # share of the narrower fragment's azimuth span the other covers
     fragment_max_width_m: float = 3.0  # m: the joined footprint is no wider than one vehicle
     fragment_max_length_m: float = 13.0  # m: ... and no longer than a bus

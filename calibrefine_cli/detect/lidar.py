@@ -187,7 +187,6 @@ def split_merged(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDete
 
     scaled (N, 3) the DBSCAN coordinates (m, z scaled); groups: index arrays into them. Returns the groups."""
     import cv2
-    from scipy.spatial import cKDTree
     from sklearn.cluster import DBSCAN
 
     def width(members: np.ndarray) -> float:
@@ -204,13 +203,19 @@ def split_merged(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDete
             sizes = np.bincount(labels[labels >= 0], minlength=1)
             big = np.flatnonzero(sizes >= config.min_cluster_points)
             if len(big) >= 2:
-                kept = np.isin(labels, big)
-                _, nearest = cKDTree(scaled[members[kept]]).query(scaled[members], k=1)
-                owner = labels[kept][nearest]
+                owner = nearest_piece(scaled[members], labels, np.isin(labels, big))
                 return [part for label in big for part in split(members[owner == label], index + 1)]
         return [members]
 
     return [part for group in groups for part in split(group, 0)]
+
+
+def nearest_piece(points: np.ndarray, labels: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """(N,) piece label of every point (N, 3): its own where `kept` (N,) bool, else that of the nearest kept point."""
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(points[kept]).query(points, k=1)
+    return np.asarray(labels[kept][nearest])
 
 
 def split_small(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDetectConfig) -> list[np.ndarray]:
@@ -253,8 +258,7 @@ def split_small(scaled: np.ndarray, groups: list[np.ndarray], config: LidarDetec
         pieces = np.unique(component[own][large[own]])
         if len(pieces) < 2:
             continue
-        _, nearest = cKDTree(scaled[members[large[own]]]).query(scaled[members], k=1)
-        piece_of_point = component[own][large[own]][nearest]
+        piece_of_point = nearest_piece(scaled[members], component[own], large[own])
         pieces_of[index] = [members[piece_of_point == piece] for piece in pieces]
     return [part for index, group in enumerate(groups) for part in pieces_of.get(index, [group])]
 
