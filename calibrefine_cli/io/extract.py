@@ -21,7 +21,7 @@ from calibrefine_cli.config import ExtractConfig
 from calibrefine_cli.errors import BagError, InputError
 from calibrefine_cli.io.artifacts import atomic_open, read_json, read_table, write_json, write_table
 from calibrefine_cli.io.bag import find_topics, iter_messages, open_bag, stamp_ns
-from calibrefine_cli.io.images import RAW_ENCODINGS, compressed_encoding, decode_image
+from calibrefine_cli.io.images import RAW_ENCODINGS, SUPPORTED_IMAGES, compressed_encoding, decode_image
 from calibrefine_cli.io.pointcloud import cloud_to_array
 
 Progress = Callable[[int, int], None]
@@ -64,14 +64,19 @@ def _image_record(message: Any, msgtype: str, topic: str) -> tuple[bytes, str, i
     encoding = str(message.encoding).lower()
     if encoding not in RAW_ENCODINGS:
         raise InputError(
-            f"topic {topic}: unsupported image encoding '{message.encoding}'; supported: {', '.join(RAW_ENCODINGS)}"
+            f"topic {topic}: unsupported image encoding '{message.encoding}'; {SUPPORTED_IMAGES}"
         )
     width, height = int(message.width), int(message.height)
     step = int(message.step)
-    channels = 3 if encoding in ("rgb8", "bgr8") else 1
+    row_bytes = width * RAW_ENCODINGS[encoding][0]
     data = np.asarray(message.data, np.uint8)
-    if step != width * channels:
-        data = data.reshape(height, step)[:, : width * channels].reshape(-1)
+    if step < row_bytes or data.size < step * height:
+        raise InputError(
+            f"topic {topic}: a {encoding} image message holds {data.size} bytes with step {step}, but "
+            f"{width}x{height} needs {row_bytes} bytes per row; the bag may be corrupt"
+        )
+    if step != row_bytes:
+        data = data[: step * height].reshape(height, step)[:, :row_bytes].reshape(-1)
     return data.tobytes(), encoding, width, height
 
 

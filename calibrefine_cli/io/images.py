@@ -1,4 +1,4 @@
-"""Image messages -> BGR uint8 arrays (CompressedImage jpeg/png, Image rgb8/bgr8/mono8/bayer)."""
+"""Image messages -> BGR uint8 arrays (CompressedImage jpeg/png; Image in the 8-bit encodings of RAW_ENCODINGS)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,32 @@ import numpy as np
 
 from calibrefine_cli.errors import InputError
 
-RAW_ENCODINGS = ("rgb8", "bgr8", "mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
+# Each raw sensor_msgs/Image encoding read, by its lower-case name (as `calib extract` stores it): bytes per pixel
+# and the OpenCV conversion to BGR (None: already BGR). 8UC3 / 8UC4 are taken as BGR / BGRA (the cv_bridge
+# convention); yuv422 is UYVY (ROS 1's name for it) and yuv422_yuy2 is YUYV.
+RAW_ENCODINGS: dict[str, tuple[int, str | None]] = {
+    "bgr8": (3, None),
+    "8uc3": (3, None),
+    "rgb8": (3, "COLOR_RGB2BGR"),
+    "bgra8": (4, "COLOR_BGRA2BGR"),
+    "8uc4": (4, "COLOR_BGRA2BGR"),
+    "rgba8": (4, "COLOR_RGBA2BGR"),
+    "mono8": (1, "COLOR_GRAY2BGR"),
+    "8uc1": (1, "COLOR_GRAY2BGR"),
+    "bayer_rggb8": (1, "COLOR_BayerRG2BGR"),
+    "bayer_bggr8": (1, "COLOR_BayerBG2BGR"),
+    "bayer_gbrg8": (1, "COLOR_BayerGB2BGR"),
+    "bayer_grbg8": (1, "COLOR_BayerGR2BGR"),
+    "yuv422": (2, "COLOR_YUV2BGR_UYVY"),
+    "uyvy": (2, "COLOR_YUV2BGR_UYVY"),
+    "yuv422_yuy2": (2, "COLOR_YUV2BGR_YUYV"),
+    "yuyv": (2, "COLOR_YUV2BGR_YUYV"),
+}
 
+SUPPORTED_IMAGES = (
+    f"supported: CompressedImage in jpeg or png, Image in {', '.join(RAW_ENCODINGS)}; "
+    "republish the topic in one of them (e.g. compressed with image_transport) and record it again"
+)
 
 REDUCED_FLAGS = {
     1: "IMREAD_COLOR",
@@ -43,34 +67,20 @@ def decode_image(
             )
         return image
     if encoding not in RAW_ENCODINGS:
-        raise InputError(
-            f"unsupported image encoding '{encoding}'; supported: jpeg, png, {', '.join(RAW_ENCODINGS)}"
-        )
-    channels = 3 if encoding in ("rgb8", "bgr8") else 1
+        raise InputError(f"unsupported image encoding '{encoding}'; {SUPPORTED_IMAGES}")
+    channels, conversion = RAW_ENCODINGS[encoding]
+    if channels == 2 and width % 2:
+        raise InputError(f"a {encoding} image needs an even width (pixel pairs share chroma), not {width}")
     expected = width * height * channels
     if buffer.size < expected:
         raise InputError(
             f"{encoding} image holds {buffer.size} bytes, {expected} expected for {width}x{height}"
         )
-    array = (
-        buffer[:expected].reshape(height, width, channels)
-        if channels == 3
-        else buffer[:expected].reshape(height, width)
+    shape = (height, width, channels) if channels > 1 else (height, width)
+    array = buffer[:expected].reshape(shape)
+    image = (
+        np.ascontiguousarray(array) if conversion is None else cv2.cvtColor(array, getattr(cv2, conversion))
     )
-    if encoding == "bgr8":
-        image = np.ascontiguousarray(array)
-    elif encoding == "rgb8":
-        image = cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
-    elif encoding == "mono8":
-        image = cv2.cvtColor(array, cv2.COLOR_GRAY2BGR)
-    else:
-        bayer = {
-            "bayer_rggb8": cv2.COLOR_BayerRG2BGR,
-            "bayer_bggr8": cv2.COLOR_BayerBG2BGR,
-            "bayer_gbrg8": cv2.COLOR_BayerGB2BGR,
-            "bayer_grbg8": cv2.COLOR_BayerGR2BGR,
-        }[encoding]
-        image = cv2.cvtColor(array, bayer)
     if reduction == 1:
         return image
     size = (-(-width // reduction), -(-height // reduction))

@@ -35,6 +35,36 @@ from calibrefine_cli.sim.sensors import CameraModel, LidarModel, cast_rays, look
 
 Progress = Callable[[int, int], None]
 FORMATS = ("mcap", "db3", "bag")
+RAW_IMAGE_FORMATS = ("bgr8", "rgb8", "bgra8", "mono8", "yuv422")  # sensor_msgs/Image encodings written
+
+
+def raw_image(image: np.ndarray, encoding: str) -> np.ndarray:
+    """An (H, W, 3) uint8 BGR image as the pixels of a raw Image message: (H, W, C) uint8 with C the encoding's
+    bytes per pixel. yuv422 is UYVY, ITU-R BT.601 at video range (Y 16-235), each pixel pair sharing the mean
+    of its two chroma values; it needs an even width."""
+    import cv2
+
+    if encoding == "bgr8":
+        return image
+    if encoding == "rgb8":
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if encoding == "bgra8":
+        return cv2.cvtColor(image, cv2.COLOR_BGR2BGRA)
+    if encoding == "mono8":
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[:, :, None]
+    if encoding != "yuv422":
+        raise InputError(f"unknown raw image encoding '{encoding}'; choose {', '.join(RAW_IMAGE_FORMATS)}")
+    if image.shape[1] % 2:
+        raise InputError(f"a yuv422 image needs an even width, not {image.shape[1]}")
+    blue, green, red = (image[:, :, k].astype(np.float64) for k in range(3))
+    luma = 16.0 + (65.481 * red + 128.553 * green + 24.966 * blue) / 255.0
+    blue_difference = 128.0 + (-37.797 * red - 74.203 * green + 112.0 * blue) / 255.0
+    red_difference = 128.0 + (112.0 * red - 93.786 * green - 18.214 * blue) / 255.0
+    pixels = np.empty((*image.shape[:2], 2), np.float64)
+    pixels[:, :, 1] = luma
+    pixels[:, 0::2, 0] = 0.5 * (blue_difference[:, 0::2] + blue_difference[:, 1::2])  # U Y0 V Y1
+    pixels[:, 1::2, 0] = 0.5 * (red_difference[:, 0::2] + red_difference[:, 1::2])
+    return np.clip(np.rint(pixels), 0, 255).astype(np.uint8)
 
 
 @dataclass(frozen=True)
@@ -67,7 +97,7 @@ class SimConfig:
     lidar_roll_deg: float = -0.9
     bump_frame: int | None = None  # LiDAR sweep from which the camera is turned
     bump_deg: float = 0.0  # pan of the camera from bump_frame on, degrees
-    image_format: str = "jpeg"  # jpeg | png | bgr8 | rgb8
+    image_format: str = "jpeg"  # jpeg | png (CompressedImage) or one of RAW_IMAGE_FORMATS (Image)
     jpeg_quality: int = 90
     bag_format: str = "mcap"
     compress: bool = False  # zstd message compression (ROS2 bags)
@@ -212,15 +242,15 @@ class _BagSink:
             )
             self._write("image", log_ns, message, self.image_type)
             return
-        pixels = image if self.image_format == "bgr8" else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-        height, width = pixels.shape[:2]
+        pixels = raw_image(image, self.image_format)
+        height, width = image.shape[:2]
         message = types["sensor_msgs/msg/Image"](
             header=header,
             height=height,
             width=width,
             encoding=self.image_format,
             is_bigendian=0,
-            step=width * 3,
+            step=pixels.size // height,
             data=np.ascontiguousarray(pixels).reshape(-1),
         )
         self._write("image", log_ns, message, self.image_type)
@@ -267,8 +297,12 @@ def simulate(
         raise InputError(f"unknown --format '{config.bag_format}'; choose one of {', '.join(FORMATS)}")
     if config.bag_format == "bag" and out.suffix != ".bag":
         raise InputError(f"{out}: a ROS1 bag path must end in .bag")
-    if config.image_format not in ("jpeg", "png", "bgr8", "rgb8"):
-        raise InputError(f"unknown --image-format '{config.image_format}'; choose jpeg, png, bgr8 or rgb8")
+    if config.image_format not in ("jpeg", "png", *RAW_IMAGE_FORMATS):
+        raise InputError(
+            f"unknown --image-format '{config.image_format}'; choose jpeg, png or {', '.join(RAW_IMAGE_FORMATS)}"
+        )
+    if config.image_format == "yuv422" and config.width % 2:
+        raise InputError(f"--image-format yuv422 needs an even --width, not {config.width}")
     if config.frames < 1:
         raise InputError("--frames must be at least 1")
     truth_file, objects_file = truth_paths(out)

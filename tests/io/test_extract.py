@@ -19,7 +19,8 @@ def calib(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.parametrize(
-    "bag_format, image_format", [("mcap", "jpeg"), ("db3", "bgr8"), ("bag", "rgb8"), ("mcap", "png")]
+    "bag_format, image_format",
+    [("mcap", "jpeg"), ("db3", "bgr8"), ("bag", "rgb8"), ("mcap", "png"), ("mcap", "yuv422")],
 )
 def test_simulate_extract_round_trip(tmp_path: Path, bag_format: str, image_format: str) -> None:
     name = "ros1.bag" if bag_format == "bag" else "bag"
@@ -32,6 +33,71 @@ def test_simulate_extract_round_trip(tmp_path: Path, bag_format: str, image_form
     assert store.cloud(2).shape[1] == 5 and len(store.cloud(2)) > 1000
     table = read_table(tmp_path / "extract" / "frames.parquet")
     assert np.all(np.abs(table["dt_s"]) < 0.04)
+
+
+def test_raw_encodings_decode_to_the_same_picture(tmp_path: Path) -> None:
+    """The simulator's frames written as bgra8, mono8 and yuv422 (UYVY) decode to its bgr8 frames: exactly for
+    bgra8, to their gray for mono8, and within the video-range rounding and shared chroma of yuv422."""
+    import cv2
+
+    images = {}
+    for encoding in ("bgr8", "bgra8", "mono8", "yuv422"):
+        bag = make_bag(tmp_path, encoding, bag_format="mcap", image_format=encoding, frames=3)
+        extract_bag(bag, tmp_path / f"extract_{encoding}", ExtractConfig())
+        images[encoding] = FrameStore(tmp_path / f"extract_{encoding}").image(1).astype(np.int64)
+    reference = images["bgr8"]
+    assert np.array_equal(images["bgra8"], reference)
+    gray = cv2.cvtColor(reference.astype(np.uint8), cv2.COLOR_BGR2GRAY)
+    assert np.array_equal(images["mono8"], np.repeat(gray[:, :, None], 3, axis=2))
+    difference = np.abs(images["yuv422"] - reference)
+    assert difference.mean() < 2.5 and np.percentile(difference, 99) < 12
+
+
+def test_yuv_layouts_decode_reference_colors() -> None:
+    """BT.601 video-range values of pure red, green and blue, packed by hand as UYVY and YUYV, decode to them."""
+    from calibrefine_cli.io.images import decode_image
+
+    colors = {
+        (0, 0, 255): (81, 90, 240),
+        (0, 255, 0): (145, 54, 34),
+        (255, 0, 0): (41, 240, 110),
+    }  # BGR: Y, U, V
+    for bgr, (y, u, v) in colors.items():
+        uyvy = np.array([u, y, v, y] * 8, np.uint8)  # 4 x 4 pixels
+        yuyv = np.array([y, u, y, v] * 8, np.uint8)
+        for encoding, payload in (("yuv422", uyvy), ("uyvy", uyvy), ("yuv422_yuy2", yuyv), ("yuyv", yuyv)):
+            image = decode_image(payload.tobytes(), encoding, 4, 4)
+            assert image.shape == (4, 4, 3)
+            assert np.abs(image.astype(int) - np.array(bgr)).max() <= 3, (encoding, bgr, image[0, 0])
+
+
+def test_image_messages_strip_row_padding_and_reject_bad_ones() -> None:
+    """A padded row step is cut to the pixels; a short buffer, an odd-width yuv422 image and an encoding that is
+    not read each give one clear error naming the topic."""
+    from types import SimpleNamespace
+
+    from calibrefine_cli.errors import InputError
+    from calibrefine_cli.io.extract import _image_record
+    from calibrefine_cli.io.images import decode_image
+
+    pixels = np.arange(3 * 5 * 4, dtype=np.uint8).reshape(3, 5, 4)
+    padded = np.zeros((3, 24), np.uint8)
+    padded[:, :20] = pixels.reshape(3, 20)
+
+    def message(encoding: str, data: np.ndarray, width: int = 5, step: int = 24) -> SimpleNamespace:
+        return SimpleNamespace(encoding=encoding, width=width, height=3, step=step, data=data.reshape(-1))
+
+    payload, encoding, width, height = _image_record(
+        message("BGRA8", padded), "sensor_msgs/msg/Image", "/cam"
+    )
+    assert (encoding, width, height) == ("bgra8", 5, 3)
+    assert np.array_equal(decode_image(payload, encoding, width, height), pixels[:, :, :3])
+    with pytest.raises(InputError, match=r"/cam.*may be corrupt"):
+        _image_record(message("bgra8", padded[:2]), "sensor_msgs/msg/Image", "/cam")
+    with pytest.raises(InputError, match=r"/cam: unsupported image encoding 'mono16'.*republish"):
+        _image_record(message("mono16", padded), "sensor_msgs/msg/Image", "/cam")
+    with pytest.raises(InputError, match="even width"):
+        decode_image(np.zeros(30, np.uint8).tobytes(), "yuv422", 5, 3)
 
 
 def test_clock_offset_is_corrected_by_time_offset(tmp_path: Path) -> None:
