@@ -36,6 +36,9 @@ class CameraDetectConfig:
     background_frames: int = 40  # frames sampled over the bag for the median background
     scale: float = 0.5  # processing scale of the foreground mask (1.0 = full resolution)
     diff_threshold: float = 28.0  # grey levels (0-255) of brightness-normalized difference
+    # the same for a monochrome camera (mono8, grey JPEG): one channel has no colour contrast, so an object near the
+    # road's grey needs a finer cut (docs/artifacts.md, "Monochrome cameras")
+    mono_diff_threshold: float = 15.0
     min_box_px: int = 12  # pixels at 1920 px width (scaled with the image width): smallest box side
     min_area_px: int = 250  # pixels^2 at 1920 px width (scaled): smallest blob area kept
     crop_px: int = 48  # side of the square crop handed to the matcher

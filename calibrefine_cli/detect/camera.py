@@ -5,7 +5,9 @@ frames are detected as well as the last. Each frame is brightness-normalized aga
 gain), shadow-like darkening with unchanged chroma is ignored, and the foreground mask is cleaned
 with morphology before connected components give the blobs. Fragments of one object cut apart by a
 pole are merged back (same rows, small gap, same chroma); a blob of two occluding objects of clearly
-different chroma is split in two.
+different chroma is split in two. A monochrome camera (a background with no chroma: mono8, or a grey JPEG)
+has no chroma to tell a shadow from a dark object or two objects apart, so neither rule runs there: a dark
+vehicle on a lighter road is kept, and shadows stay in its blob.
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ class BackgroundModel:
         small = [self._shrink(frame) for frame in frames]
         self.background = temporal_median(np.stack(small)).astype(np.uint8)
         grey = cv2.cvtColor(self.background, cv2.COLOR_BGR2GRAY)
+        self.monochrome = is_monochrome(self.background)
+        self.diff_threshold = config.mono_diff_threshold if self.monochrome else config.diff_threshold
         self.background_grey_sample = grey[::4, ::4].astype(np.float32) + 1.0
         kernel = 3 if config.scale <= 0.5 else 5
         self.open_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel, kernel))
@@ -91,9 +95,9 @@ class BackgroundModel:
         difference = cv2.absdiff(normalized, self.background)
         blue, green, red = cv2.split(difference)
         channel_max = cv2.max(cv2.max(blue, green), red)  # numpy's max over axis 2 is ~10x slower
-        _, mask = cv2.threshold(channel_max, self.config.diff_threshold, 255, cv2.THRESH_BINARY)
+        _, mask = cv2.threshold(channel_max, self.diff_threshold, 255, cv2.THRESH_BINARY)
         moving = cv2.findNonZero(mask)  # int32 x, y of the moving pixels; faster than np.nonzero
-        if moving is not None:
+        if moving is not None and not self.monochrome:
             cols, rows = moving.reshape(-1, 2).T
             # shadow: darker by a similar factor in every channel (chroma kept) -> not foreground
             ratio = (normalized[rows, cols].astype(np.float32) + 1.0) / (
@@ -118,7 +122,7 @@ class BackgroundModel:
         size_factor = self.full_size[0] / 1920.0  # size limits are stated for a 1920 px wide image
         min_area = self.config.min_area_px * (scale * size_factor) ** 2
         min_side = self.config.min_box_px * scale * size_factor
-        use_chroma = self.config.split_chroma > 0
+        use_chroma = self.config.split_chroma > 0 and not self.monochrome
         chroma = normalized if use_chroma else None  # chromaticity is computed inside blob boxes only
         groups = self._merge_fragments(
             labels, stats, chroma, min_area / 4, self.config.merge_gap_px * scale * size_factor
@@ -233,6 +237,14 @@ class BackgroundModel:
                 ):
                     parts.append((int(x), int(y), int(w), int(h), int(area)))
         return parts if len(parts) >= 2 else []
+
+
+def is_monochrome(image: np.ndarray, tolerance: int = 2) -> bool:
+    """Whether an (H, W, 3) uint8 BGR image holds no chroma: 99 % of its pixels have channels within `tolerance`
+    grey levels of each other (a mono camera, decoded to three equal channels up to JPEG noise)."""
+    sample = image[::4, ::4].astype(np.int16)
+    spread = sample.max(axis=2) - sample.min(axis=2)
+    return bool(np.percentile(spread, 99) <= tolerance)
 
 
 def _squared_distance(points: np.ndarray, center: np.ndarray) -> np.ndarray:

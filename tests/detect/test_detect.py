@@ -262,3 +262,47 @@ def test_a_roof_line_joins_its_body_though_it_rises_less_than_a_fragment_must() 
     roof[:, 4] = 5
     strict = LidarDetectConfig(fragment_line_min_rise_m=0.5)
     assert len(cluster_points(np.concatenate([side, roof]), strict, rng).counts) == 2
+
+
+def test_a_monochrome_camera_keeps_dark_objects_a_colour_camera_calls_shadows() -> None:
+    """A patch darkened by one factor in every channel is a shadow to a colour camera (its chroma is kept) and is
+    dropped; on a grey background there is no chroma to tell it from a dark vehicle, so it is detected, in place."""
+    from calibrefine_cli.config import CameraDetectConfig
+    from calibrefine_cli.detect.camera import BackgroundModel, is_monochrome
+
+    rng = np.random.default_rng(3)
+    texture = rng.normal(0.0, 4.0, (360, 640)).clip(-10, 10)
+    colour = np.stack([120 + texture, 150 + texture, 170 + texture], axis=2).astype(np.uint8)
+    grey = np.repeat((150 + texture)[:, :, None], 3, axis=2).astype(np.uint8)
+    config = CameraDetectConfig(scale=1.0)
+    for background, expect_box in ((colour, False), (grey, True)):
+        frame = background.copy()
+        frame[200:260, 300:420] = (frame[200:260, 300:420] * 0.6).astype(np.uint8)
+        model = BackgroundModel([background] * 5, config)
+        assert model.monochrome == expect_box == is_monochrome(frame)
+        boxes = model.detect(frame).boxes
+        if not expect_box:
+            assert len(boxes) == 0
+            continue
+        assert len(boxes) == 1
+        assert np.abs(boxes[0] - np.array([300, 200, 420, 260])).max() <= 3
+
+
+def test_a_mono8_bag_is_detected_about_as_well_as_its_colour_twin(tmp_path: Path) -> None:
+    """The same simulated scene written as mono8 and as JPEG: the grey camera finds most of what the colour one
+    finds (it lacks colour contrast, so a vehicle close to the road's grey is lost), and its boxes are whole."""
+    from tests.conftest import make_bag
+
+    scores = {}
+    for image_format in ("jpeg", "mono8"):
+        bag = make_bag(tmp_path, image_format, image_format=image_format, frames=40, seed=6)
+        work = tmp_path / f"{image_format}.calib"
+        run_extract(bag, work, Config())
+        run_detect(work, Config())
+        camera = read_table(work / "detect" / "camera.parquet")
+        lidar = read_table(work / "detect" / "lidar.parquet")
+        scores[image_format] = score_detections(
+            camera, lidar, truth_frames(work, bag.parent / f"{bag.name}.objects.parquet")
+        )
+    colour, mono = scores["jpeg"], scores["mono8"]
+    assert mono.camera_recall >= colour.camera_recall - 0.2 and mono.camera_precision > 0.7
