@@ -100,7 +100,9 @@ def simulate(
     bump_deg: Annotated[float, typer.Option(help="Pan of the camera from --bump-frame on, degrees.")] = 0.5,
     image_format: Annotated[
         str,
-        typer.Option(help="jpeg | png (CompressedImage) or bgr8 | rgb8 | bgra8 | mono8 | yuv422 (Image)."),
+        typer.Option(
+            help="jpeg | png (CompressedImage) or bgr8 | rgb8 | bgra8 | mono8 | mono16 | yuv422 (Image)."
+        ),
     ] = "jpeg",
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
     bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",

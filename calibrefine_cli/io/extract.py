@@ -21,7 +21,14 @@ from calibrefine_cli.config import ExtractConfig
 from calibrefine_cli.errors import BagError, InputError
 from calibrefine_cli.io.artifacts import atomic_open, read_json, read_table, write_json, write_table
 from calibrefine_cli.io.bag import find_topics, iter_messages, open_bag, stamp_ns
-from calibrefine_cli.io.images import RAW_ENCODINGS, SUPPORTED_IMAGES, compressed_encoding, decode_image
+from calibrefine_cli.io.images import (
+    RAW_ENCODINGS,
+    SIXTEEN_BIT,
+    SUPPORTED_IMAGES,
+    compressed_encoding,
+    decode_image,
+    sixteen_bit_range,
+)
 from calibrefine_cli.io.pointcloud import cloud_to_array
 
 Progress = Callable[[int, int], None]
@@ -77,6 +84,8 @@ def _image_record(message: Any, msgtype: str, topic: str) -> tuple[bytes, str, i
         )
     if step != row_bytes:
         data = data[: step * height].reshape(height, step)[:, :row_bytes].reshape(-1)
+    if encoding in SIXTEEN_BIT and bool(getattr(message, "is_bigendian", 0)):
+        data = data[: row_bytes * height].view(">u2").astype("<u2").view(np.uint8)
     return data.tobytes(), encoding, width, height
 
 
@@ -150,6 +159,7 @@ def extract_bag(
         image_position = 0
         cloud_position = 0
         done = 0
+        grey_samples: list[np.ndarray] = []
         with (
             atomic_open(out_dir / "images.bin") as image_stream,
             atomic_open(out_dir / "clouds.bin") as cloud_stream,
@@ -176,6 +186,9 @@ def extract_bag(
                     if width == 0:
                         width, height = compressed_size(payload, encoding, topics.image)
                     image_stream.write(payload)
+                    if encoding in SIXTEEN_BIT:  # every 32nd pixel each way, for the bag's 8-bit map
+                        counts = np.frombuffer(payload, "<u2", width * height).reshape(height, width)
+                        grey_samples.append(counts[::32, ::32].ravel())
                     for frame in frames:
                         image_slot[frame] = (image_position, len(payload), encoding, width, height)
                     image_position += len(payload)
@@ -198,6 +211,9 @@ def extract_bag(
         "cloud_points": np.array([cloud_slot[f][1] for f in range(count)], np.int64),
         "cloud_nonfinite_dropped": np.array([cloud_slot[f][2] for f in range(count)], np.int64),
     }
+    grey_range = sixteen_bit_range(np.concatenate(grey_samples)) if grey_samples else (np.nan, np.nan)
+    columns["image_grey_low"] = np.full(count, grey_range[0], np.float64)
+    columns["image_grey_high"] = np.full(count, grey_range[1], np.float64)
     write_table(out_dir / "frames.parquet", columns)
     if camera_info is not None:
         write_json(out_dir / "camera_info.json", camera_info)
@@ -245,12 +261,20 @@ class FrameStore:
 
     def image(self, frame: int, reduction: int = 1) -> np.ndarray:
         """(H, W, 3) uint8 BGR; with `reduction` 2, 4 or 8, about that many times smaller per side."""
+        encoding = str(self.table["image_encoding"][frame])
+        grey_range = None
+        if encoding in SIXTEEN_BIT:
+            grey_range = (
+                float(self.table["image_grey_low"][frame]),
+                float(self.table["image_grey_high"][frame]),
+            )
         return decode_image(
             self.image_bytes(frame),
-            str(self.table["image_encoding"][frame]),
+            encoding,
             int(self.table["image_width"][frame]),
             int(self.table["image_height"][frame]),
             reduction,
+            grey_range,
         )
 
     def cloud(self, frame: int) -> np.ndarray:

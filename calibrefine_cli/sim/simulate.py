@@ -35,13 +35,15 @@ from calibrefine_cli.sim.sensors import CameraModel, LidarModel, cast_rays, look
 
 Progress = Callable[[int, int], None]
 FORMATS = ("mcap", "db3", "bag")
-RAW_IMAGE_FORMATS = ("bgr8", "rgb8", "bgra8", "mono8", "yuv422")  # sensor_msgs/Image encodings written
+# sensor_msgs/Image encodings the simulator writes
+RAW_IMAGE_FORMATS = ("bgr8", "rgb8", "bgra8", "mono8", "mono16", "yuv422")
 
 
 def raw_image(image: np.ndarray, encoding: str) -> np.ndarray:
     """An (H, W, 3) uint8 BGR image as the pixels of a raw Image message: (H, W, C) uint8 with C the encoding's
-    bytes per pixel. yuv422 is UYVY, ITU-R BT.601 at video range (Y 16-235), each pixel pair sharing the mean
-    of its two chroma values; it needs an even width."""
+    bytes per pixel. mono16 is a thermal-like narrow range, 7000 + 12 x grey counts, little-endian. yuv422 is UYVY,
+    ITU-R BT.601 at video range (Y 16-235), each pixel pair sharing the mean of its two chroma values; it needs an
+    even width."""
     import cv2
 
     if encoding == "bgr8":
@@ -52,6 +54,9 @@ def raw_image(image: np.ndarray, encoding: str) -> np.ndarray:
         return cv2.cvtColor(image, cv2.COLOR_BGR2BGRA)
     if encoding == "mono8":
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[:, :, None]
+    if encoding == "mono16":
+        counts = 7000 + 12 * cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype("<u2")
+        return counts.view(np.uint8).reshape(*image.shape[:2], 2)
     if encoding != "yuv422":
         raise InputError(f"unknown raw image encoding '{encoding}'; choose {', '.join(RAW_IMAGE_FORMATS)}")
     if image.shape[1] % 2:

@@ -53,6 +53,44 @@ def test_raw_encodings_decode_to_the_same_picture(tmp_path: Path) -> None:
     assert difference.mean() < 2.5 and np.percentile(difference, 99) < 12
 
 
+def test_a_sixteen_bit_camera_decodes_to_its_grey_on_one_scale_for_the_bag(tmp_path: Path) -> None:
+    """A mono16 bag (thermal-like counts 7000 + 12 x grey) decodes to a linear map of its mono8 twin's grey with one
+    scale for every frame, spread over most of 0..255."""
+    images = {}
+    for encoding in ("mono8", "mono16"):
+        bag = make_bag(tmp_path, encoding, image_format=encoding, frames=4)
+        extract_bag(bag, tmp_path / f"extract_{encoding}", ExtractConfig())
+        store = FrameStore(tmp_path / f"extract_{encoding}")
+        images[encoding] = np.stack([store.image(frame)[:, :, 0] for frame in range(4)]).astype(np.float64)
+    grey, mapped = images["mono8"].ravel(), images["mono16"].ravel()
+    slope, offset = np.polyfit(grey, mapped, 1)
+    assert np.abs(mapped - (slope * grey + offset)).max() <= 1.0  # one map for all four frames
+    assert mapped.max() - mapped.min() > 180  # not squeezed into a few grey levels
+
+
+def test_big_endian_sixteen_bit_images_are_stored_little_endian() -> None:
+    from types import SimpleNamespace
+
+    from calibrefine_cli.io.extract import _image_record
+    from calibrefine_cli.io.images import decode_image, sixteen_bit_range
+
+    counts = np.array([[1000, 2000, 3000], [4000, 5000, 6000]], np.uint16)
+    message = SimpleNamespace(
+        encoding="16UC1",
+        width=3,
+        height=2,
+        step=6,
+        is_bigendian=1,
+        data=counts.astype(">u2").view(np.uint8).ravel(),
+    )
+    payload, encoding, width, height = _image_record(message, "sensor_msgs/msg/Image", "/thermal")
+    assert np.array_equal(np.frombuffer(payload, "<u2").reshape(2, 3), counts)
+    image = decode_image(payload, encoding, width, height, grey_range=(1000.0, 6000.0))
+    assert image[:, :, 0].tolist() == [[0, 51, 102], [153, 204, 255]]
+    low, high = sixteen_bit_range(counts.ravel())
+    assert low < 1000 and high > 6000  # widened beyond the sampled span
+
+
 def test_yuv_layouts_decode_reference_colors() -> None:
     """BT.601 video-range values of pure red, green and blue, packed by hand as UYVY and YUYV, decode to them."""
     from calibrefine_cli.io.images import decode_image
@@ -94,8 +132,8 @@ def test_image_messages_strip_row_padding_and_reject_bad_ones() -> None:
     assert np.array_equal(decode_image(payload, encoding, width, height), pixels[:, :, :3])
     with pytest.raises(InputError, match=r"/cam.*may be corrupt"):
         _image_record(message("bgra8", padded[:2]), "sensor_msgs/msg/Image", "/cam")
-    with pytest.raises(InputError, match=r"/cam: unsupported image encoding 'mono16'.*republish"):
-        _image_record(message("mono16", padded), "sensor_msgs/msg/Image", "/cam")
+    with pytest.raises(InputError, match=r"/cam: unsupported image encoding '32FC1'.*republish"):
+        _image_record(message("32FC1", padded), "sensor_msgs/msg/Image", "/cam")
     with pytest.raises(InputError, match="even width"):
         decode_image(np.zeros(30, np.uint8).tobytes(), "yuv422", 5, 3)
 
