@@ -34,6 +34,9 @@ class CameraDetectConfig:
     weights: str | None = None  # Ultralytics weights file for detector=yolo
     detections_file: str | None = None  # CSV/Parquet of boxes for detector=import
     background_frames: int = 40  # frames sampled over the bag for the median background
+    # share of the sampled frames within 16 levels (each channel) of a pixel's median for the median to be its background;
+    # below it (traffic covers the spot most of the time) the most populated grey window's median is (0: median)
+    background_support: float = 0.5
     scale: float = 0.5  # processing scale of the foreground mask (1.0 = full resolution)
     diff_threshold: float = 28.0  # grey levels (0-255) of brightness-normalized difference
     # the same for a monochrome camera (mono8, grey JPEG): one channel has no colour contrast, so an object near the

@@ -1,7 +1,8 @@
 """Camera detection against a static background (fixed pole-mounted cameras).
 
 The background is the per-pixel median over frames sampled across the whole bag, so the first
-frames are detected as well as the last. Each frame is brightness-normalized against it (a global
+frames are detected as well as the last; where traffic covers a spot most of the time, the median of the
+frames that agree most (`traffic_robust_background`). Each frame is brightness-normalized against it (a global
 gain), shadow-like darkening with unchanged chroma is ignored, and the foreground mask is cleaned
 with morphology before connected components give the blobs. Fragments of one object cut apart by a
 pole are merged back (same rows, small gap, same chroma); a blob of two occluding objects of clearly
@@ -47,6 +48,52 @@ def temporal_median(frames: np.ndarray, bands: int = 32) -> np.ndarray:
     return np.concatenate(parts, axis=0)
 
 
+def traffic_robust_background(
+    frames: np.ndarray, support: float = 0.5, tolerance: float = 16.0, bin_width: int = 16
+) -> np.ndarray:
+    """(H, W, 3) uint8 background of (F, H, W, 3) uint8 BGR frames.
+
+    Where at least `support` of the frames lie within `tolerance` levels of the per-pixel median in every channel,
+    the median.
+    Elsewhere (a stop line or crosswalk that traffic covers most of the time, where the median mixes vehicles and
+    is no frame's content) the median of the frames in the most populated grey window, three `bin_width` bins
+    wide: the free road looks alike whenever it is seen, and outnumbers any one vehicle's colour. support 0: the
+    plain median."""
+    import cv2
+
+    from calibrefine_cli.detect.lidar import nan_percentile
+
+    median = temporal_median(frames).astype(np.uint8)
+    if support <= 0 or len(frames) < 3:
+        return median
+    near_median = np.zeros(median.shape[:2], np.int32)
+    for frame in frames:  # frame by frame: no (F, H, W, 3) temporary; OpenCV's channel max is ~10x numpy's
+        blue, green, red = cv2.split(cv2.absdiff(frame, median))
+        near_median += cv2.max(cv2.max(blue, green), red) <= tolerance
+    rows, cols = np.nonzero(near_median < support * len(frames))
+    if rows.size == 0:
+        return median
+    grey = [cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)[rows, cols] for frame in frames]
+    samples = np.stack(grey).astype(np.int16)  # (F, N)
+    bins = samples // bin_width
+    counts = np.stack([(bins == b).sum(axis=0) for b in range(256 // bin_width)])  # (B, N)
+    windowed = counts.copy()
+    windowed[1:] += counts[:-1]
+    windowed[:-1] += counts[1:]
+    inside = np.abs(bins - windowed.argmax(axis=0)[None]) <= 1  # (F, N)
+    colours = frames[:, rows, cols].astype(np.float32)  # (F, N, 3)
+    estimate = nan_percentile(np.where(inside[..., None], colours, np.nan), 50.0)
+    # then only the frames whose colour (not just grey) agrees with that estimate: a vehicle of the road's grey
+    # but another hue is left out
+    agrees = np.abs(colours - estimate[None]).max(axis=2) <= tolerance
+    refined = nan_percentile(np.where(agrees[..., None], colours, np.nan), 50.0)
+    background = median.copy()
+    background[rows, cols] = np.clip(np.where(np.isfinite(refined), refined, estimate) + 0.5, 0, 255).astype(
+        np.uint8
+    )
+    return background
+
+
 class BackgroundModel:
     """Median background of sampled frames at the processing scale."""
 
@@ -63,7 +110,7 @@ class BackgroundModel:
         self.full_size = full_size or (frames[0].shape[1], frames[0].shape[0])
         self.size = (round(self.full_size[0] * config.scale), round(self.full_size[1] * config.scale))
         small = [self._shrink(frame) for frame in frames]
-        self.background = temporal_median(np.stack(small)).astype(np.uint8)
+        self.background = traffic_robust_background(np.stack(small), config.background_support)
         grey = cv2.cvtColor(self.background, cv2.COLOR_BGR2GRAY)
         self.monochrome = is_monochrome(self.background)
         self.diff_threshold = config.mono_diff_threshold if self.monochrome else config.diff_threshold

@@ -132,6 +132,30 @@ def test_nan_percentile_matches_numpy() -> None:
     np.testing.assert_allclose(nan_percentile(stack, 90.0), expected, rtol=1e-6, equal_nan=True)
 
 
+def test_background_of_a_spot_traffic_covers_most_of_the_time_is_the_free_road() -> None:
+    """40 frames of a light grey road; a patch of it is covered in 60 % of them by vehicles of random colours (a
+    queue at a stop line), most of them darker than the road. The median there is a vehicle mixture; the traffic-robust background gives the road back, within noise, and is the
+    median itself wherever the road is seen in most frames."""
+    from calibrefine_cli.detect.camera import temporal_median, traffic_robust_background
+
+    rng = np.random.default_rng(4)
+    road = np.array([195, 200, 205], np.float64)
+    frames = np.clip(road + rng.normal(0, 2.0, (40, 60, 80, 3)), 0, 255)
+    covered = rng.permutation(40)[:24]
+    for frame in covered:
+        frames[frame, 20:40, 30:60] = rng.integers(0, 256, 3)  # one vehicle colour per frame
+    frames = frames.astype(np.uint8)
+    background = traffic_robust_background(frames).astype(np.float64)
+    median = temporal_median(frames).astype(np.float64)
+    patch = (slice(20, 40), slice(30, 60))
+    assert np.abs(background[patch] - road).max() <= 4
+    assert np.abs(median[patch] - road).max(axis=-1).mean() > 8  # what the plain median gave
+    free = np.ones((60, 80), bool)
+    free[patch] = False
+    assert np.array_equal(background[free], median[free].astype(np.uint8))
+    assert np.array_equal(traffic_robust_background(frames, support=0.0), median.astype(np.uint8))
+
+
 def test_temporal_median_matches_numpy() -> None:
     from calibrefine_cli.detect.camera import temporal_median
 
