@@ -95,7 +95,7 @@ def traffic_robust_background(
 
 
 class BackgroundModel:
-    """Median background of sampled frames at the processing scale."""
+    """Traffic-robust median background (`traffic_robust_background`) of sampled frames at the processing scale."""
 
     def __init__(
         self, frames: list[np.ndarray], config: CameraDetectConfig, full_size: tuple[int, int] | None = None
