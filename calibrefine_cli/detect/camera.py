@@ -48,17 +48,25 @@ def temporal_median(frames: np.ndarray, bands: int = 32) -> np.ndarray:
     return np.concatenate(parts, axis=0)
 
 
+def channel_max(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 largest of the three channels of an (H, W, 3) uint8 image (numpy's max over axis 2 is ~10x
+    slower than OpenCV's)."""
+    import cv2
+
+    blue, green, red = cv2.split(image)
+    return cv2.max(cv2.max(blue, green), red)
+
+
 def traffic_robust_background(
     frames: np.ndarray, support: float = 0.5, tolerance: float = 16.0, bin_width: int = 16
 ) -> np.ndarray:
     """(H, W, 3) uint8 background of (F, H, W, 3) uint8 BGR frames.
 
     Where at least `support` of the frames lie within `tolerance` levels of the per-pixel median in every channel,
-    the median.
-    Elsewhere (a stop line or crosswalk that traffic covers most of the time, where the median mixes vehicles and
-    is no frame's content) the median of the frames in the most populated grey window, three `bin_width` bins
-    wide: the free road looks alike whenever it is seen, and outnumbers any one vehicle's colour. support 0: the
-    plain median."""
+    the median. Elsewhere (a stop line or crosswalk that traffic covers most of the time, where the median mixes
+    vehicles and is no frame's content) the median of the frames in the most populated grey window, three
+    `bin_width` bins wide, then of those within `tolerance` of that in every channel: the free road looks alike
+    whenever it is seen, and outnumbers any one vehicle's colour. support 0: the plain median."""
     import cv2
 
     from calibrefine_cli.detect.lidar import nan_percentile
@@ -67,9 +75,8 @@ def traffic_robust_background(
     if support <= 0 or len(frames) < 3:
         return median
     near_median = np.zeros(median.shape[:2], np.int32)
-    for frame in frames:  # frame by frame: no (F, H, W, 3) temporary; OpenCV's channel max is ~10x numpy's
-        blue, green, red = cv2.split(cv2.absdiff(frame, median))
-        near_median += cv2.max(cv2.max(blue, green), red) <= tolerance
+    for frame in frames:  # frame by frame: no (F, H, W, 3) temporary
+        near_median += channel_max(cv2.absdiff(frame, median)) <= tolerance
     rows, cols = np.nonzero(near_median < support * len(frames))
     if rows.size == 0:
         return median
@@ -140,9 +147,7 @@ class BackgroundModel:
         gain = float(np.median(grey / self.background_grey_sample))
         normalized = cv2.convertScaleAbs(small, alpha=1.0 / max(gain, 1e-3))
         difference = cv2.absdiff(normalized, self.background)
-        blue, green, red = cv2.split(difference)
-        channel_max = cv2.max(cv2.max(blue, green), red)  # numpy's max over axis 2 is ~10x slower
-        _, mask = cv2.threshold(channel_max, self.diff_threshold, 255, cv2.THRESH_BINARY)
+        _, mask = cv2.threshold(channel_max(difference), self.diff_threshold, 255, cv2.THRESH_BINARY)
         moving = cv2.findNonZero(mask)  # int32 x, y of the moving pixels; faster than np.nonzero
         if moving is not None and not self.monochrome:
             cols, rows = moving.reshape(-1, 2).T

@@ -32,6 +32,7 @@ RAW_ENCODINGS: dict[str, tuple[int, str | None]] = {
     "16uc1": (2, "COLOR_GRAY2BGR"),
 }
 SIXTEEN_BIT = ("mono16", "16uc1")
+CHROMA_PAIRED = ("yuv422", "uyvy", "yuv422_yuy2", "yuyv")  # 4:2:2: two neighbouring pixels share one chroma
 
 SUPPORTED_IMAGES = (
     f"supported: CompressedImage in jpeg or png, Image in {', '.join(RAW_ENCODINGS)}; "
@@ -80,7 +81,7 @@ def decode_image(
     if encoding not in RAW_ENCODINGS:
         raise InputError(f"unsupported image encoding '{encoding}'; {SUPPORTED_IMAGES}")
     channels, conversion = RAW_ENCODINGS[encoding]
-    if channels == 2 and width % 2 and encoding not in SIXTEEN_BIT:
+    if encoding in CHROMA_PAIRED and width % 2:
         raise InputError(f"a {encoding} image needs an even width (pixel pairs share chroma), not {width}")
     expected = width * height * channels
     if buffer.size < expected:
