@@ -116,6 +116,13 @@ class MatchConfig:
     device: str = "cpu"
     bootstrap_gate_px: float = 40.0  # pixels: a candidate pair is consistent with a hypothesis within this
     bootstrap_hypotheses: int = 300000  # most track-pair hypotheses tried (all pairs when fewer)
+    bootstrap_frame_samples: int = (
+        1_000_000  # four-box assignments drawn from nearby frames (no tracks needed)
+    )
+    support_box_fraction: float = 0.5  # the search's gate per box: max(bootstrap_gate_px, this x box height)
+    min_confidence: float = (
+        0.25  # refuse (exit 4) a label-free search whose evidence is weaker (match/evidence.py)
+    )
     time_budget_s: float = 240.0  # wall-clock seconds of CFD training (checked after each epoch)
     pseudo_positive_px: float = 20.0  # pixels: bootstrap pairs this close are pseudo-positives; farther ones
     # (up to bootstrap_gate_px) are left out of the training loss, neither same nor differ

@@ -32,6 +32,14 @@ class DegenerateError(CalibError):
     """Correspondences cannot determine a calibration (too few, collinear, clustered, ...)."""
 
 
+class AmbiguousError(CalibError):
+    """The detections do not determine a calibration: too little evidence, or two answers explain them alike.
+
+    Exit code 4, so that a script can tell "record more data" from a bad input (2) or a failed gate (1)."""
+
+    exit_code = 4
+
+
 class ModelError(CalibError):
     """A model checkpoint is missing, corrupt or does not fit its configuration."""
 

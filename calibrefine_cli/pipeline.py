@@ -143,7 +143,7 @@ def run_match(
     from calibrefine_cli.match.run import match_stage  # imports torch: only when the stage runs
 
     run = begin_stage(stage_dir, "match", params, inputs)
-    label_free = ("bootstrap.json", "pseudo_labels.parquet")
+    label_free = ("bootstrap.json", "pseudo_labels.parquet", "hypotheses.npz")
     if params["model"] or params["labels"]:
         for name in label_free:  # a label-free run's leftovers would describe another run
             (stage_dir / name).unlink(missing_ok=True)
@@ -215,6 +215,7 @@ def run_refine(
     from calibrefine_cli.evaluation import truth_errors
     from calibrefine_cli.geometry.homography import aed, rmse
     from calibrefine_cli.io.artifacts import read_json, read_table, write_table
+    from calibrefine_cli.match.evidence import refuse_unless_confident
     from calibrefine_cli.match.frames import load_detections
     from calibrefine_cli.refine.files import calibration_document, write_calibration
     from calibrefine_cli.refine.iterative import iterative_refinement
@@ -243,9 +244,12 @@ def run_refine(
     result = iterative_refinement(
         det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
+    evidence = final_evidence(work, det, result.H, result.pairs, config)
+    refuse_unless_confident(evidence, config.match.min_confidence)
     metrics = {
         "aed_px": aed(result.final_errors),
         "rmse_px": rmse(result.final_errors),
+        "evidence": evidence.to_dict(),
         "pairs": len(result.pairs),
         "recalibrations": len(result.evolution),
         "updates": sum(bool(r["updated"]) for r in result.evolution),
@@ -287,9 +291,48 @@ def run_refine(
     write_calibration(stage_dir, document)
     run.finish(
         ["calibration.json", "calibration.yaml", "evolution.parquet", "monitor.parquet", "pairs.parquet"],
-        {k: v for k, v in metrics.items() if k not in ("decalibration_flags", "dismissed_flags")},
+        {k: v for k, v in metrics.items() if k not in ("decalibration_flags", "dismissed_flags", "evidence")},
     )
     return _finished(stage_dir, "refine", False)
+
+
+def final_evidence(work: Path, det: Any, H: Any, pairs: list[tuple[int, int, int]], config: Config) -> Any:
+    """`match.evidence` of the final H: its support against the label-free search's distinct alternatives
+    (match/hypotheses.npz, when the match stage wrote one), its one-to-one matches over all frames, and its
+    spread under a bootstrap over the frames of its pairs."""
+    import numpy as np
+
+    from calibrefine_cli.config import scaled_pixels
+    from calibrefine_cli.io.artifacts import read_npz
+    from calibrefine_cli.match.bootstrap import distinct_from, support_of
+    from calibrefine_cli.match.evidence import combine, frame_bootstrap_spread
+    from calibrefine_cli.match.run import lidar_up
+
+    gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
+    fraction, up = config.match.support_box_fraction, lidar_up(work)
+    frames = list(range(det.frames))
+    own = support_of(H, det, frames, gate, fraction, up)
+    matched_xy = det.lidar_xy[[p[2] for p in own.pairs]] if own.pairs else det.lidar_xy
+    alternatives: list[float] = []
+    path = work / "match" / "hypotheses.npz"
+    if path.is_file():
+        for other in read_npz(path)["H"]:
+            if distinct_from(other, [H], matched_xy, gate):
+                alternatives.append(support_of(other, det, frames, gate, fraction, up).score)
+    xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
+    uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
+    pair_frames = np.array([p[0] for p in pairs], np.int64)
+    spread = frame_bootstrap_spread(H, xy, uv, pair_frames, gate, seed=config.match.seed)
+    return combine(
+        own.score,
+        alternatives,
+        own.explained,
+        own.matches,
+        spread,
+        det.image_size[0],
+        sum(1 for f in frames if len(det.camera_rows[f]) and len(det.lidar_rows[f])),
+        sum(len(r) for r in det.camera_rows),
+    )
 
 
 # modules the stages after detection import (torch: the matcher; scipy.optimize: the homography refinement)
@@ -365,6 +408,7 @@ def run_pipeline(
         "stage": document["stage"],
         "aed_px": document["metrics"]["aed_px"],
         "rmse_px": document["metrics"]["rmse_px"],
+        "evidence": refine["metrics"].get("evidence"),
         "stages": stages,
         "truth": document.get("truth"),
         "calibration_file": str((final_dir / "calibration.json").resolve()),

@@ -409,6 +409,47 @@ def summarize_clusters(
     )
 
 
+def clusters_from_boxes(
+    points: np.ndarray,
+    boxes: list[tuple[np.ndarray, np.ndarray, float, str, float]],
+    sample_points: int,
+    rng: np.random.Generator,
+) -> Clusters:
+    """Bring-your-own LiDAR boxes as detections, however few points fall inside them.
+
+    points: (N, >= 4) x, y, z [m], intensity of the sweep; boxes: (center (3,) m, size (3,) m, yaw rad,
+    label, score). The center, footprint and size come from the box; the point features (intensity, the
+    point sample) from whatever points lie inside it (none: zero intensity and an all-zero sample)."""
+    if not boxes:
+        return Clusters.empty(sample_points)
+    centers, footprints, extents, counts, intensity, samples = [], [], [], [], [], []
+    for center, size, yaw, _, _ in boxes:
+        members = points[points_in_box(points, center, size, yaw)]
+        centers.append(np.asarray(center, float))
+        footprints.append(np.asarray(center[:2], float))
+        extents.append((max(size[0], size[1]), min(size[0], size[1]), float(size[2])))
+        counts.append(len(members))
+        if len(members):
+            intensity.append((float(members[:, 3].mean()), float(members[:, 3].std())))
+            choice = rng.choice(len(members), sample_points, replace=len(members) < sample_points)
+            samples.append(
+                np.column_stack([members[choice, :3] - center, members[choice, 3] / 100.0]).astype(np.float32)
+            )
+        else:
+            intensity.append((0.0, 0.0))
+            samples.append(np.zeros((sample_points, 4), np.float32))
+    return Clusters(
+        np.array(centers, float),
+        np.array(footprints, float),
+        np.array(extents, float),
+        np.array(counts, np.int64),
+        np.array(intensity, float),
+        np.stack(samples),
+        np.array([b[3] for b in boxes], dtype="<U16"),
+        np.array([b[4] for b in boxes], float),
+    )
+
+
 def points_in_box(points: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: float) -> np.ndarray:
     """Indices of points inside an oriented 3D box (center (3,), size (3,), yaw rad about z)."""
     relative = points[:, :3] - center

@@ -14,7 +14,7 @@ from calibrefine_cli.config import CameraDetectConfig, LidarDetectConfig
 from calibrefine_cli.detect.camera import BackgroundModel, CameraDetections, YoloDetector, crop_boxes
 from calibrefine_cli.detect.footprint import complete_footprints
 from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign_frames, read_detection_table
-from calibrefine_cli.detect.lidar import Clusters, RangeBackground, points_in_box, summarize_clusters
+from calibrefine_cli.detect.lidar import Clusters, RangeBackground, clusters_from_boxes
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import rows_by_frame, write_json, write_npz, write_table
 from calibrefine_cli.io.extract import FrameStore
@@ -60,12 +60,9 @@ class LidarPipeline:
             read = time.perf_counter()
             rng = np.random.default_rng((0, frame))  # per frame: the same samples in any process
             if self.imported is not None:
-                boxes = self.imported.get(frame, [])
-                groups = [points_in_box(cloud, center, size, yaw) for center, size, yaw, _, _ in boxes]
+                # a box the user gives is a detection, however few points fall inside it
                 out.append(
-                    summarize_clusters(
-                        cloud, groups, self.config, rng, [b[3] for b in boxes], [b[4] for b in boxes]
-                    )
+                    clusters_from_boxes(cloud, self.imported.get(frame, []), self.config.sample_points, rng)
                 )
             else:
                 out.append(self.background.detect(cloud, rng))

@@ -1,14 +1,17 @@
-"""Label-free bootstrap: the homography most frames agree on, found with no guess and no intrinsics.
+"""Label-free bootstrap: the homography the detections agree on, found with no guess and no intrinsics.
 
-1. Track objects over frames in each sensor (greedy nearest neighbour, gated).
-2. Candidate track pairs: a LiDAR track and a camera track that coexist for several frames.
-3. Hypotheses: every two candidate track pairs of different objects (a random subset when there are
-   more than `hypotheses`); a batched normalized DLT over points spread along both tracks gives H,
-   kept only if it fits them tightly and keeps them on one side of the horizon.
-4. Score: over all frames, the camera detections that have a projected LiDAR center within the gate,
-   counted per image block with a cap (block coverage). A raw count lets a wrong H win by pairing a
-   static false detection with a static cluster in every frame; the true H explains moving objects
-   all over the image. The best hypotheses are re-estimated from all their gated greedy matches (RANSAC).
+1. Hypotheses from two sources, pooled:
+   - track pairs: a LiDAR track and a camera track that coexist for several frames; every two of them (a
+     random subset when there are more than `hypotheses`) give H by a batched normalized DLT over points
+     spread along both tracks, kept if it fits them tightly and keeps them on one side of the horizon;
+   - four box pairs of one frame or of nearby frames (match/search.py), kept when a camera above the ground
+     could make the homography: no tracks needed, so a few sparse labelled frames suffice.
+2. A quick batched score (block coverage of camera detections with a projected LiDAR center within the gate)
+   short-lists them; the short list is ranked by `search.assignment_support` (one-to-one matches, box
+   heights consistent with the camera H implies, unexplained boxes and unmatched in-view objects count
+   against); the best are re-estimated from all their gated matches (RANSAC) and ranked again over all frames.
+3. The chosen H comes with its distinct alternatives (refined hypotheses that move the matched points by
+   more than the gate): the evidence (match/evidence.py) of how much better H explains the detections.
 The final gated matches are pseudo-labels (same); the other pairs of those frames are negatives.
 """
 
@@ -18,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibrefine_cli.errors import DegenerateError
+from calibrefine_cli.errors import AmbiguousError, DegenerateError
 from calibrefine_cli.geometry.homography import (
     batched_dlt,
     batched_project,
@@ -26,18 +29,22 @@ from calibrefine_cli.geometry.homography import (
     project,
     projective_depth,
 )
-from calibrefine_cli.geometry.sampling import greedy_match, match_points
+from calibrefine_cli.geometry.sampling import greedy_match
 from calibrefine_cli.geometry.tracks import build_tracks
 from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.match.search import Support, assignment_support, frame_hypotheses
 
 
 @dataclass(frozen=True)
 class BootstrapResult:
     H: np.ndarray  # (3, 3) LiDAR ground -> pixels
     pairs: list[tuple[int, int, int]]  # (frame, camera row, lidar row) pseudo-positive pairs
-    support: int  # block coverage of the matches H explains over all frames
-    hypotheses: int  # hypotheses scored
+    support: int  # `search.assignment_support` score of H over all frames
+    hypotheses: int  # hypotheses tried (track pairs and four-box assignments)
     candidate_track_pairs: int
+    matches: int  # one-to-one matches H explains over all frames
+    explained: float  # share of the camera boxes (in frames with LiDAR detections) H explains
+    alternatives: list[Alternative]  # H first, then refined hypotheses distinct from every earlier one
 
 
 def _padded(det: DetectionSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -52,42 +59,11 @@ def _padded(det: DetectionSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     return camera, lidar, np.isfinite(camera[..., 0]), np.isfinite(lidar[..., 0])
 
 
-def coverage(uv: np.ndarray, weights: np.ndarray, block_px: float, cap: float) -> float:
-    """Block coverage of weighted image points: sum over image blocks of min(cap, sum of weights in the block).
-
-    uv (N, 2) pixels, weights (N,) in [0, 1].
-    """
-    if len(uv) == 0:
-        return 0.0
-    blocks = np.floor(uv / block_px).astype(np.int64)
-    keys = blocks[:, 0] * 1_000_003 + blocks[:, 1]
-    _, inverse = np.unique(keys, return_inverse=True)
-    per_block = np.bincount(inverse, weights=weights)
-    return float(np.minimum(per_block, cap).sum())
-
-
 def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """(N, 2) pixels of LiDAR points (N, 2); points behind the camera (beyond the horizon) become NaN."""
     projected = project(H, xy)
     projected[projective_depth(H, xy) <= 0] = np.nan
     return projected
-
-
-def one_to_one_support(
-    H: np.ndarray, det: DetectionSet, frames: list[int], gate: float, block_px: float, cap: float = 3.0
-) -> float:
-    """Block coverage of greedy one-to-one matches within `gate` over `frames` (soft weights 1 - d / gate)."""
-    points, weights = [], []
-    for frame in frames:
-        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
-        if len(camera_rows) == 0 or len(lidar_rows) == 0:
-            continue
-        projected = project_in_front(H, det.lidar_xy[lidar_rows])
-        uv = det.camera_uv[camera_rows]
-        for lidar_index, camera_index in match_points(projected, uv, gate):
-            points.append(uv[camera_index])
-            weights.append(1.0 - float(np.linalg.norm(projected[lidar_index] - uv[camera_index])) / gate)
-    return coverage(np.array(points).reshape(-1, 2), np.array(weights), block_px, cap)
 
 
 def box_gates(det: DetectionSet, camera_rows: np.ndarray, gate: float, box_fraction: float) -> np.ndarray:
@@ -212,6 +188,63 @@ class _QuickScorer:
         return np.minimum(per_block, self.cap).sum(axis=1).astype(float)
 
 
+@dataclass(frozen=True)
+class Alternative:
+    """A refined hypothesis and its support over all frames (see `search.assignment_support`)."""
+
+    H: np.ndarray  # (3, 3)
+    support: float
+    matches: int
+
+
+def detection_views(
+    det: DetectionSet, gate_px: float, box_fraction: float
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Per frame: camera centers (C, 2) px, box heights (C,) px, LiDAR centers (L, 2) m, LiDAR heights (L,) m,
+    and each camera box's gate (C,) px (`box_gates`)."""
+    has_boxes = len(det.camera_boxes) == len(det.camera_uv)  # without box sizes: no height check, fixed gate
+    camera_uv = [det.camera_uv[rows] for rows in det.camera_rows]
+    camera_heights = [
+        det.camera_boxes[rows][:, 3] - det.camera_boxes[rows][:, 1]
+        if has_boxes
+        else np.full(len(rows), np.nan)
+        for rows in det.camera_rows
+    ]
+    lidar_xy = [det.lidar_xy[rows] for rows in det.lidar_rows]
+    lidar_heights = [
+        det.lidar_shape[rows][:, 2]
+        if len(det.lidar_shape) == len(det.lidar_xy)
+        else np.full(len(rows), np.nan)
+        for rows in det.lidar_rows
+    ]
+    gates = [box_gates(det, rows, gate_px, box_fraction if has_boxes else 0.0) for rows in det.camera_rows]
+    return camera_uv, camera_heights, lidar_xy, lidar_heights, gates
+
+
+def support_of(
+    H: np.ndarray, det: DetectionSet, frames: list[int], gate_px: float, box_fraction: float, up: float = 1.0
+) -> Support:
+    """`search.assignment_support` of H over `frames` of the detection set; pairs as detection-table rows."""
+    camera_uv, camera_heights, lidar_xy, lidar_heights, gates = detection_views(det, gate_px, box_fraction)
+    support = assignment_support(
+        H, camera_uv, camera_heights, lidar_xy, lidar_heights, gates, det.image_size, frames, up=up
+    )
+    pairs = [(f, int(det.camera_rows[f][c]), int(det.lidar_rows[f][lidar])) for f, c, lidar in support.pairs]
+    return Support(support.score, support.matches, support.explained, support.misses, pairs)
+
+
+def distinct_from(H: np.ndarray, others: list[np.ndarray], xy: np.ndarray, distance_px: float) -> bool:
+    """True when H moves the LiDAR points xy (N, 2) by a median of more than `distance_px` pixels from every
+    homography in `others` (or maps them to the other side of its horizon)."""
+    reference = project_in_front(H, xy)
+    for other in others:
+        moved = np.linalg.norm(project_in_front(other, xy) - reference, axis=1)
+        moved = np.where(np.isfinite(moved), moved, np.inf)
+        if np.median(moved) <= distance_px:
+            return False
+    return True
+
+
 def bootstrap(
     det: DetectionSet,
     gate_px: float = 40.0,
@@ -221,20 +254,99 @@ def bootstrap(
     camera_track_gate_px: float = 90.0,
     min_track: int = 5,
     block_px: float | None = None,
+    frame_samples: int = 1_000_000,
+    box_fraction: float = 0.2,
+    up: float = 1.0,
 ) -> BootstrapResult:
-    """Find the homography consistent with the most frames' candidate pairs (see module doc).
+    """Find the homography that explains the most detections (see the module doc and match/search.py).
 
-    `block_px` is the side of the coverage blocks (default: 2 x the gate).
-    """
+    Hypotheses come from track pairs (when objects are tracked over `min_track` frames) and from four box
+    pairs of nearby frames (`frame_samples` candidate assignments; no tracks needed). `block_px` is the side
+    of the quick score's coverage blocks (default: 2 x the gate). Deterministic for a given seed."""
     block = 2.0 * gate_px if block_px is None else block_px
     rng = np.random.default_rng(seed)
+    track_H, candidate_count, tried = _track_hypotheses(
+        det, gate_px, hypotheses, rng, lidar_track_gate_m, camera_track_gate_px, min_track
+    )
+    frames_with_both = [f for f in range(det.frames) if len(det.camera_rows[f]) and len(det.lidar_rows[f])]
+    sampled_frames = (
+        [
+            frames_with_both[i]
+            for i in np.unique(
+                np.linspace(0, len(frames_with_both) - 1, min(len(frames_with_both), 64)).round().astype(int)
+            )
+        ]
+        if frames_with_both
+        else []
+    )
+    frame_H = frame_hypotheses(
+        [det.camera_uv[det.camera_rows[f]] for f in sampled_frames],
+        [det.lidar_xy[det.lidar_rows[f]] for f in sampled_frames],
+        det.image_size,
+        frame_samples,
+        rng,
+        up=up,
+    )
+    tried += frame_samples if sampled_frames else 0
+    pool = np.concatenate([track_H, frame_H]) if len(track_H) or len(frame_H) else np.zeros((0, 3, 3))
+    if len(pool) == 0:
+        raise AmbiguousError(
+            f"no plausible homography: {len(frames_with_both)} frames with detections in both sensors and "
+            f"{candidate_count} tracked object pairs give no camera-like assignment of 4 boxes; record more frames "
+            "with more objects in view of both sensors"
+        )
+    camera, lidar, _, _ = _padded(det)
+    score_frames = np.linspace(0, det.frames - 1, min(det.frames, 80)).round().astype(int)
+    scorer = _QuickScorer(camera[score_frames], lidar[score_frames], gate_px, block)
+    quick = np.concatenate([scorer(pool[i : i + _SCORE_CHUNK]) for i in range(0, len(pool), _SCORE_CHUNK)])
+    source_track = np.arange(len(pool)) < len(track_H)
+    shortlist: list[int] = []
+    for mask, count in ((np.ones(len(pool), bool), 200), (source_track, 60), (~source_track, 60)):
+        index = np.flatnonzero(mask)
+        shortlist.extend(index[np.argsort(-quick[index], kind="stable")[:count]].tolist())
+    shortlist = sorted(set(shortlist))
+    subset = sorted({int(f) for f in score_frames})
+    ranked = sorted(
+        shortlist, key=lambda i: (-support_of(pool[i], det, subset, gate_px, box_fraction, up).score, i)
+    )
+    refined: list[tuple[Support, np.ndarray]] = []
+    all_frames = list(range(det.frames))
+    for candidate in ranked[:12]:
+        H, _ = _refine(pool[candidate], det, gate_px)
+        refined.append((support_of(H, det, all_frames, gate_px, box_fraction, up), H))
+    refined.sort(key=lambda item: -item[0].score)
+    best_support, best_H = refined[0]
+    matched_xy = det.lidar_xy[[p[2] for p in best_support.pairs]] if best_support.pairs else det.lidar_xy
+    alternatives = [Alternative(best_H, best_support.score, best_support.matches)]
+    for support, H in refined[1:]:
+        if distinct_from(H, [a.H for a in alternatives], matched_xy, gate_px):
+            alternatives.append(Alternative(H, support.score, support.matches))
+    pairs = gated_matches(best_H, det, gate_px)
+    return BootstrapResult(
+        best_H,
+        pairs,
+        round(best_support.score),
+        tried,
+        candidate_count,
+        best_support.matches,
+        best_support.explained,
+        alternatives,
+    )
+
+
+def _track_hypotheses(
+    det: DetectionSet,
+    gate_px: float,
+    hypotheses: int,
+    rng: np.random.Generator,
+    lidar_track_gate_m: float,
+    camera_track_gate_px: float,
+    min_track: int,
+) -> tuple[np.ndarray, int, int]:
+    """Plausible homographies (S, 3, 3) from pairs of coexisting LiDAR / camera tracks, the number of
+    candidate track pairs and of hypotheses tried (none when too few objects are tracked)."""
     camera_tracks = build_tracks([det.camera_uv[r] for r in det.camera_rows], camera_track_gate_px, min_track)
     lidar_tracks = build_tracks([det.lidar_xy[r] for r in det.lidar_rows], lidar_track_gate_m, min_track)
-    if not camera_tracks or not lidar_tracks:
-        raise DegenerateError(
-            f"too few objects to bootstrap: {len(camera_tracks)} camera and {len(lidar_tracks)} LiDAR tracks of "
-            f">= {min_track} frames; record more frames with moving objects in view"
-        )
     camera_by_frame = [dict(track) for track in camera_tracks]
     lidar_by_frame = [dict(track) for track in lidar_tracks]
     candidates = []  # (lidar track, camera track, frames, xy (K,2), uv (K,2))
@@ -249,12 +361,7 @@ def bootstrap(
                 continue  # a still object constrains nothing
             candidates.append((li, ci, set(common), xy, uv))
     if len(candidates) < 2:
-        raise DegenerateError(
-            f"only {len(candidates)} LiDAR/camera track pairs coexist long enough; the bag needs more moving objects in view"
-        )
-    camera, lidar, _, _ = _padded(det)
-    score_frames = np.linspace(0, det.frames - 1, min(det.frames, 80)).round().astype(int)
-    scorer = _QuickScorer(camera[score_frames], lidar[score_frames], gate_px, block)
+        return np.zeros((0, 3, 3)), len(candidates), 0
     xy_samples = np.stack([_spread_sample(c[3]) for c in candidates])
     uv_samples = np.stack([_spread_sample(c[4]) for c in candidates])
     lidar_ids = np.array([c[0] for c in candidates])
@@ -265,9 +372,8 @@ def bootstrap(
     if len(first) > hypotheses:
         chosen = np.sort(rng.choice(len(first), hypotheses, replace=False))
         first, second = first[chosen], second[chosen]
-    tried = len(first)
-    scored: list[tuple[float, np.ndarray]] = []
-    for begin in range(0, tried, _CHUNK):
+    kept: list[np.ndarray] = []
+    for begin in range(0, len(first), _CHUNK):
         a, b = first[begin : begin + _CHUNK], second[begin : begin + _CHUNK]
         xy = np.concatenate([xy_samples[a], xy_samples[b]], axis=1)
         uv = np.concatenate([uv_samples[a], uv_samples[b]], axis=1)
@@ -276,26 +382,8 @@ def bootstrap(
             _, depth = batched_project(H, xy)
             H *= np.where(np.median(depth, axis=1) < 0, -1.0, 1.0)[:, None, None]  # in-view points in front
             keep = _batched_plausible(H, xy, uv, fit_px=gate_px / 2)
-        for start_index in range(0, int(keep.sum()), _SCORE_CHUNK):
-            survivors = H[keep][start_index : start_index + _SCORE_CHUNK]
-            for value, matrix in zip(scorer(survivors), survivors, strict=False):
-                scored.append((float(value), matrix))
-    if not scored:
-        raise DegenerateError(
-            f"no plausible homography among {tried} hypotheses; the objects seen by both sensors are too few or too still"
-        )
-    scored.sort(key=lambda item: -item[0])
-    # the quick score lets a collapsing H count one LiDAR point for many boxes: re-rank one-to-one
-    subset = [int(f) for f in score_frames]
-    reranked = sorted(scored[:60], key=lambda item: -one_to_one_support(item[1], det, subset, gate_px, block))
-    best_H, best_support, best_pairs = None, -1.0, []
-    for _, H in reranked[:8]:
-        refined, pairs = _refine(H, det, gate_px)
-        support = one_to_one_support(refined, det, list(range(det.frames)), gate_px, block)
-        if support > best_support:
-            best_H, best_support, best_pairs = refined, support, pairs
-    assert best_H is not None
-    return BootstrapResult(best_H, best_pairs, round(best_support), tried, len(candidates))
+        kept.append(H[keep])
+    return (np.concatenate(kept) if kept else np.zeros((0, 3, 3))), len(candidates), len(first)
 
 
 def _refine(

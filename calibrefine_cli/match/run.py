@@ -18,8 +18,15 @@ import numpy as np
 from calibrefine_cli.config import MatchConfig, scaled_pixels
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.geometry.homography import reprojection_errors
-from calibrefine_cli.io.artifacts import read_npz, read_table, write_json, write_table
-from calibrefine_cli.match.bootstrap import bootstrap, box_gates, gated_matches, project_in_front
+from calibrefine_cli.io.artifacts import read_json, read_npz, read_table, write_json, write_npz, write_table
+from calibrefine_cli.match.bootstrap import (
+    BootstrapResult,
+    bootstrap,
+    box_gates,
+    gated_matches,
+    project_in_front,
+)
+from calibrefine_cli.match.evidence import Evidence, combine, refuse_unless_confident
 from calibrefine_cli.match.frames import DetectionSet, load_detections
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import (
@@ -87,6 +94,42 @@ def selection_residuals(
     means (lidar x, y) of rows_l projected by H (the footprint center sits farther from the points of a merged or
     partly seen cluster)."""
     return center_residuals(H, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2])
+
+
+def lidar_up(work: Path) -> float:
+    """+1 when the LiDAR sits above its ground plane (z = a x + b y + c with c < 0), -1 below (mounted upside
+    down); +1 when the detect stage wrote no ground plane."""
+    path = work / "detect" / "ground.json"
+    if not path.is_file():
+        return 1.0
+    c = read_json(path).get("c")
+    return -1.0 if isinstance(c, (int, float)) and np.isfinite(c) and c > 0 else 1.0
+
+
+def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
+    """The evidence of the label-free search's own choice (no frame bootstrap: that is the refine stage's)."""
+    return combine(
+        result.alternatives[0].support,
+        [a.support for a in result.alternatives[1:]],
+        result.explained,
+        result.matches,
+        None,
+        det.image_size[0],
+        sum(1 for f in range(det.frames) if len(det.camera_rows[f]) and len(det.lidar_rows[f])),
+        sum(len(r) for r in det.camera_rows),
+    )
+
+
+def write_alternatives(path: Path, result: BootstrapResult) -> None:
+    """The chosen H and its distinct alternatives (K, 3, 3) with their supports (K,) and matches (K,)."""
+    write_npz(
+        path,
+        {
+            "H": np.stack([a.H for a in result.alternatives]),
+            "support": np.array([a.support for a in result.alternatives], float),
+            "matches": np.array([a.matches for a in result.alternatives], np.int64),
+        },
+    )
 
 
 def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
@@ -160,7 +203,13 @@ def match_stage(
                 hypotheses=config.bootstrap_hypotheses,
                 seed=config.seed,
                 camera_track_gate_px=TRACK_GATE_PX * factor,
+                frame_samples=config.bootstrap_frame_samples,
+                box_fraction=config.support_box_fraction,
+                up=lidar_up(work),
             )
+            evidence = bootstrap_evidence(result, det)
+            refuse_unless_confident(evidence, config.min_confidence)
+            write_alternatives(out_dir / "hypotheses.npz", result)
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
             # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
             # (measured on the held-out Table I bag: the fixed 20 px gate finds 73.5 % of the true pairs at
@@ -206,6 +255,7 @@ def match_stage(
                     "support": result.support,
                     "hypotheses": result.hypotheses,
                     "candidate_track_pairs": result.candidate_track_pairs,
+                    "evidence": evidence.to_dict(),
                     "gated_pairs": len(labelled),
                     "pseudo_positive_pairs": len(data.positives),
                     "ignored_pairs": len(data.ignored),

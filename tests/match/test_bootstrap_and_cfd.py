@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from calibrefine_cli.errors import DegenerateError, ModelError
+from calibrefine_cli.errors import AmbiguousError, ModelError
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.match.bootstrap import bootstrap, gated_matches
 from calibrefine_cli.match.frames import DetectionSet
@@ -69,7 +69,7 @@ def test_label_free_bootstrap_recovers_the_true_homography() -> None:
 
 def test_bootstrap_with_too_few_objects_is_a_clear_error() -> None:
     det = moving_scene(3, seed=1, objects=1, camera_only=0)
-    with pytest.raises(DegenerateError, match=r"too few|track pairs"):
+    with pytest.raises(AmbiguousError, match=r"no plausible homography.*record more frames"):
         bootstrap(det)
 
 

@@ -1,0 +1,152 @@
+"""Evidence that a homography is the calibration, readable without ground truth.
+
+Four measures, each mapped to a term in [0, 1]; the confidence is the weakest term:
+- support advantage: how much better H explains the detections than the best hypothesis of the label-free
+  search that is distinct from H (moves the matched LiDAR points by more than the gate): the difference of
+  their supports (`search.assignment_support`, a log-likelihood-like sum in which every unexplained box
+  counts against) per camera box; 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1). A
+  difference, not a ratio: boxes no hypothesis can explain (camera-only objects, false boxes) shift every
+  support alike and cancel;
+- explained fraction: the share of the camera boxes (in frames with LiDAR detections) that H matches one to
+  one; 0.1 -> 0.25, 0.4 or more -> 1 (low limits: automatic detectors make many boxes no LiDAR object
+  explains; on the README's sample the true H explains 22 % of them);
+- matches: one-to-one matches; 10 -> 0.25, 40 or more -> 1;
+- spread: how far H moves (pixels, 90th percentile over bootstrap resamples of the frames, median over the
+  matched points) when fitted again to resampled frames; 3.75 % of the image width -> 0.25, 0 -> 1.
+A result below `min_confidence` (0.25 by default: any one measure at its limit) is refused, not reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.errors import AmbiguousError, DegenerateError
+
+
+@dataclass(frozen=True)
+class Evidence:
+    confidence: float  # the weakest of the terms, in [0, 1]
+    support_advantage: float | None  # per camera box; None: no distinct alternative was found
+    explained_fraction: float
+    matches: int
+    spread_px: float | None  # None: not measured (the label-free search's own check)
+    frames: int  # frames with detections in both sensors
+    camera_boxes: int
+    terms: dict[str, float]
+
+    def weakest(self) -> str:
+        return min(self.terms, key=lambda k: self.terms[k])
+
+    def reason(self) -> str:
+        """What the weakest term says, in words."""
+        weakest = self.weakest()
+        if weakest == "support_advantage":
+            return (
+                "two different homographies explain the detections almost equally well "
+                f"(support advantage {self.support_advantage:.2f} per camera box)"
+            )
+        if weakest == "explained_fraction":
+            return (
+                f"the best homography explains only {100 * self.explained_fraction:.0f} % of the camera boxes"
+            )
+        if weakest == "matches":
+            return f"the best homography matches only {self.matches} detections"
+        return f"H moves by {self.spread_px:.0f} px when frames are left out"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "confidence": round(self.confidence, 4),
+            "support_advantage": None if self.support_advantage is None else round(self.support_advantage, 4),
+            "explained_fraction": round(self.explained_fraction, 4),
+            "matches": self.matches,
+            "spread_px": None if self.spread_px is None else round(self.spread_px, 2),
+            "frames": self.frames,
+            "camera_boxes": self.camera_boxes,
+            "terms": {k: round(v, 4) for k, v in self.terms.items()},
+            "weakest": self.weakest(),
+        }
+
+
+def _ramp(value: float, zero: float, one: float) -> float:
+    """Linear 0 at `zero` to 1 at `one`, clipped."""
+    return float(np.clip((value - zero) / (one - zero), 0.0, 1.0))
+
+
+def combine(
+    support: float,
+    alternatives: list[float],
+    explained: float,
+    matches: int,
+    spread_px: float | None,
+    image_width: int,
+    frames: int,
+    camera_boxes: int,
+) -> Evidence:
+    """The evidence terms and confidence (see the module doc)."""
+    advantage = (support - max(alternatives)) / max(camera_boxes, 1) if alternatives else None
+    if advantage is None:
+        advantage_term = 1.0
+    elif advantage >= 0.15:
+        advantage_term = 0.25 + 0.75 * _ramp(advantage, 0.15, 0.45)
+    else:
+        advantage_term = 0.25 * _ramp(advantage, 0.0, 0.15)
+    terms = {
+        "support_advantage": advantage_term,
+        "explained_fraction": _ramp(explained, 0.0, 0.4),
+        "matches": _ramp(matches, 0.0, 40.0),
+    }
+    if spread_px is not None:
+        limit = 0.05 * image_width
+        terms["spread"] = _ramp(-spread_px, -limit, 0.0) if np.isfinite(spread_px) else 0.0
+    return Evidence(
+        min(terms.values()), advantage, explained, matches, spread_px, frames, camera_boxes, terms
+    )
+
+
+def frame_bootstrap_spread(
+    H: np.ndarray,
+    xy: np.ndarray,
+    uv: np.ndarray,
+    frames: np.ndarray,
+    threshold_px: float,
+    replicates: int = 20,
+    seed: int = 0,
+) -> float:
+    """90th percentile over `replicates` frame resamples of the median distance (pixels) by which the refit H
+    moves the matched LiDAR points xy (N, 2) [m]; pairs uv (N, 2) px of frames (N,). inf when more than a
+    fifth of the refits fail (too few frames to stand on their own)."""
+    from calibrefine_cli.geometry.homography import fit_homography, project
+
+    unique = np.unique(frames)
+    if len(unique) < 2:
+        return float("inf")
+    rng = np.random.default_rng(seed)
+    reference = project(H, xy)
+    moves: list[float] = []
+    failures = 0
+    for _ in range(replicates):
+        chosen = rng.choice(unique, len(unique), replace=True)
+        rows = np.concatenate([np.flatnonzero(frames == f) for f in chosen])
+        try:
+            refit = fit_homography(xy[rows], uv[rows], threshold_px).H
+        except DegenerateError:
+            failures += 1
+            continue
+        moved = np.linalg.norm(project(refit, xy) - reference, axis=1)
+        moves.append(float(np.median(np.where(np.isfinite(moved), moved, np.inf))))
+    if failures > replicates // 5 or not moves:
+        return float("inf")
+    return float(np.percentile(moves, 90))
+
+
+def refuse_unless_confident(evidence: Evidence, min_confidence: float) -> None:
+    """Raise AmbiguousError (exit 4) when the evidence is below `min_confidence`."""
+    if evidence.confidence < min_confidence:
+        raise AmbiguousError(
+            f"{evidence.frames} frames and {evidence.camera_boxes} camera boxes do not determine H: "
+            f"{evidence.reason()} (confidence {evidence.confidence:.2f} < {min_confidence:.2f}); record more "
+            "frames or more moving objects"
+        )

@@ -1,0 +1,164 @@
+"""The track-free label-free search: known answers from single frames, refusal of ambiguous sets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibrefine_cli.errors import AmbiguousError
+from calibrefine_cli.geometry.homography import project, projective_depth
+from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.evidence import combine, refuse_unless_confident
+from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.match.run import bootstrap_evidence
+from calibrefine_cli.match.search import CameraLimits, camera_of, frame_hypotheses, plausible_cameras
+
+WIDTH, HEIGHT = 1920, 1080
+
+
+def camera_homography(
+    focal: float, center: tuple[float, float, float], yaw_deg: float, pitch_deg: float
+) -> np.ndarray:
+    """Ground (x, y, 0) -> pixels of a pinhole camera at `center` (m), heading yaw, tilted down by pitch."""
+    yaw, pitch = np.radians(yaw_deg), np.radians(pitch_deg)
+    forward = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), -np.sin(pitch)])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    rotation = np.stack([right, np.cross(forward, right), forward])
+    K = np.array([[focal, 0, WIDTH / 2], [0, focal, HEIGHT / 2], [0, 0, 1.0]])
+    plane = np.array([[1.0, 0, -center[0]], [0, 1.0, -center[1]], [0, 0, -center[2]]])
+    H = K @ rotation @ plane
+    return H / H[2, 2]
+
+
+H_TRUE = camera_homography(1150.0, (-20.0, -15.0, 6.0), 40.0, 15.0)
+
+
+def sparse_scene(
+    H: np.ndarray,
+    frames: int,
+    seed: int,
+    objects: int = 12,
+    false_boxes: int = 1,
+    frame_homographies: list[np.ndarray] | None = None,
+) -> DetectionSet:
+    """Objects at new random places in every frame (no tracks); LiDAR sees all of them, in the camera's view
+    or not, the camera those in view (3 px noise) plus `false_boxes` boxes of nothing."""
+    rng = np.random.default_rng(seed)
+    camera_rows: list[np.ndarray] = []
+    lidar_rows: list[np.ndarray] = []
+    uv_all: list[np.ndarray] = []
+    boxes_all: list[np.ndarray] = []
+    xy_all: list[np.ndarray] = []
+    for frame in range(frames):
+        frame_H = frame_homographies[frame] if frame_homographies else H
+        xy = rng.uniform([-25, -20], [45, 45], (objects, 2))
+        depth = projective_depth(frame_H, xy)
+        uv = project(frame_H, xy)
+        inside = (
+            (depth > 0)
+            & (uv[:, 0] > 20)
+            & (uv[:, 0] < WIDTH - 20)
+            & (uv[:, 1] > 20)
+            & (uv[:, 1] < HEIGHT - 20)
+        )
+        seen = uv[inside] + rng.normal(0, 3.0, (int(inside.sum()), 2))
+        box_height = np.clip(
+            1150.0 * 1.5 / np.maximum(depth[inside] / depth[inside].min() * 10.0, 1.0), 10, 400
+        )
+        fake = rng.uniform([0, 300], [WIDTH, HEIGHT], (false_boxes, 2))
+        seen = np.vstack([seen, fake])
+        box_height = np.concatenate([box_height, rng.uniform(20, 120, false_boxes)])
+        boxes = np.column_stack(
+            [
+                seen[:, 0] - box_height * 0.6,
+                seen[:, 1] - box_height / 2,
+                seen[:, 0] + box_height * 0.6,
+                seen[:, 1] + box_height / 2,
+            ]
+        )
+        camera_rows.append(np.arange(len(seen)) + sum(len(u) for u in uv_all))
+        lidar_rows.append(np.arange(len(xy)) + sum(len(x) for x in xy_all))
+        uv_all.append(seen)
+        boxes_all.append(boxes)
+        xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
+    xy = np.vstack(xy_all)
+    return DetectionSet(
+        frames,
+        camera_rows,
+        lidar_rows,
+        np.vstack(uv_all),
+        np.vstack(boxes_all),
+        xy,
+        np.column_stack([xy, np.zeros(len(xy))]),
+        (WIDTH, HEIGHT),
+        np.column_stack([np.full((len(xy), 2), 4.0), np.full(len(xy), np.nan), np.full(len(xy), 50.0)]),
+    )
+
+
+def in_view_error(H: np.ndarray, truth: np.ndarray) -> float:
+    """Median distance (px) between H and the truth over ground points the true camera sees."""
+    grid = np.stack(np.meshgrid(np.linspace(-25, 45, 30), np.linspace(-20, 45, 30)), axis=-1).reshape(-1, 2)
+    uv = project(truth, grid)
+    seen = (
+        (projective_depth(truth, grid) > 0)
+        & (uv[:, 0] > 0)
+        & (uv[:, 0] < WIDTH)
+        & (uv[:, 1] > 0)
+        & (uv[:, 1] < HEIGHT)
+    )
+    return float(np.median(np.linalg.norm(project(H, grid[seen]) - uv[seen], axis=1)))
+
+
+def test_camera_of_recovers_focal_and_height() -> None:
+    camera = camera_of(H_TRUE[None], (WIDTH, HEIGHT))
+    assert camera.focal_px[0] == pytest.approx(1150.0, rel=1e-6)
+    np.testing.assert_allclose(camera.center[0], [-20.0, -15.0, 6.0], atol=1e-6)
+    assert abs(camera.axis_cosine[0]) < 1e-9 and camera.axis_ratio[0] == pytest.approx(1.0)
+    assert plausible_cameras(H_TRUE[None], (WIDTH, HEIGHT), CameraLimits())[0]
+    mirrored = H_TRUE @ np.diag([1.0, -1.0, 1.0])  # the ground seen from below: no camera above it makes this
+    assert not plausible_cameras(mirrored[None], (WIDTH, HEIGHT), CameraLimits())[0]
+
+
+def test_random_assignments_rarely_look_like_a_camera() -> None:
+    det = sparse_scene(H_TRUE, 1, seed=3, objects=14, false_boxes=0)
+    camera_uv, lidar_xy = [det.camera_uv[det.camera_rows[0]]], [det.lidar_xy[det.lidar_rows[0]]]
+    H = frame_hypotheses(camera_uv, lidar_xy, (WIDTH, HEIGHT), 200_000, np.random.default_rng(0))
+    # of 200,000 random assignments of 4 boxes, well under 1 % give a homography a camera could make
+    assert 0 < len(H) < 2000
+
+
+@pytest.mark.parametrize("frames", [16, 8])
+def test_single_frames_without_tracks_give_the_true_homography(frames: int) -> None:
+    det = sparse_scene(H_TRUE, frames, seed=11)
+    result = bootstrap(det, frame_samples=400_000, seed=0)
+    assert in_view_error(result.H, H_TRUE) < 8.0
+    evidence = bootstrap_evidence(result, det)
+    assert evidence.confidence >= 0.5
+    refuse_unless_confident(evidence, 0.25)
+
+
+def test_two_equally_supported_homographies_are_refused() -> None:
+    other = camera_homography(1150.0, (25.0, 30.0, 6.0), 220.0, 15.0)  # a camera facing the other way
+    homographies = [H_TRUE if frame % 2 == 0 else other for frame in range(16)]
+    det = sparse_scene(H_TRUE, 16, seed=5, frame_homographies=homographies)
+    result = bootstrap(det, frame_samples=400_000, seed=0)
+    evidence = bootstrap_evidence(result, det)
+    with pytest.raises(AmbiguousError, match="two different homographies explain the detections"):
+        refuse_unless_confident(evidence, 0.25)
+
+
+def test_too_few_detections_are_refused_not_answered() -> None:
+    det = sparse_scene(H_TRUE, 2, seed=2, objects=5, false_boxes=0)
+    with pytest.raises(AmbiguousError, match="do not determine H"):
+        refuse_unless_confident(bootstrap_evidence(bootstrap(det, frame_samples=100_000), det), 0.25)
+
+
+def test_confidence_is_the_weakest_term_at_its_documented_limits() -> None:
+    limits = combine(30.0, [24.0], 0.1, 10, 0.0375 * WIDTH, WIDTH, 8, 40)
+    assert limits.support_advantage == pytest.approx(0.15)
+    for term in ("support_advantage", "explained_fraction", "matches", "spread"):
+        assert limits.terms[term] == pytest.approx(0.25)
+    # boxes nobody explains shift every support alike: the advantage, not the sign, decides
+    offset = combine(-60.0, [-120.0], 0.6, 80, 2.0, WIDTH, 30, 200)
+    assert offset.support_advantage == pytest.approx(0.3) and offset.confidence > 0.6
+    assert combine(10.0, [9.0], 0.9, 80, 2.0, WIDTH, 30, 300).confidence < 0.05
