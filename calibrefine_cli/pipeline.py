@@ -245,7 +245,9 @@ def run_refine(
         det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
     evidence = final_evidence(work, det, result.H, result.pairs, config)
-    refuse_unless_confident(evidence, config.match.min_confidence)
+    search = work / "match" / "bootstrap.json"
+    if search.is_file() and read_json(search).get("candidate_track_pairs", 0) < 2:
+        refuse_unless_confident(evidence, config.match.min_confidence)  # the track-free regime (match/run.py)
     metrics = {
         "aed_px": aed(result.final_errors),
         "rmse_px": rmse(result.final_errors),

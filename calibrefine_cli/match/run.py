@@ -208,7 +208,11 @@ def match_stage(
                 up=lidar_up(work),
             )
             evidence = bootstrap_evidence(result, det)
-            refuse_unless_confident(evidence, config.min_confidence)
+            if result.candidate_track_pairs < 2:
+                # no tracked objects: the geometric evidence is all there is, and it is what was measured to
+                # separate right from wrong (docs/short_captures.md); on cluttered automatic detections of long
+                # bags it does not yet, so there it is reported, not enforced
+                refuse_unless_confident(evidence, config.min_confidence)
             write_alternatives(out_dir / "hypotheses.npz", result)
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
             # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
