@@ -245,9 +245,9 @@ def run_refine(
         det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
     evidence = final_evidence(work, det, result.H, result.pairs, config)
-    search = work / "match" / "bootstrap.json"
-    if search.is_file() and read_json(search).get("candidate_track_pairs", 0) < 2:
-        refuse_unless_confident(evidence, config.match.min_confidence)  # the track-free regime (match/run.py)
+    search = work / "match" / "bootstrap.json"  # the match stage decided whether weak evidence refuses
+    if search.is_file() and read_json(search).get("refusal_enforced", False):
+        refuse_unless_confident(evidence, config.match.min_confidence)
     metrics = {
         "aed_px": aed(result.final_errors),
         "rmse_px": rmse(result.final_errors),
@@ -306,21 +306,17 @@ def final_evidence(work: Path, det: Any, H: Any, pairs: list[tuple[int, int, int
 
     from calibrefine_cli.config import scaled_pixels
     from calibrefine_cli.io.artifacts import read_npz
-    from calibrefine_cli.match.bootstrap import distinct_from, support_of
+    from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
     from calibrefine_cli.match.evidence import combine, frame_bootstrap_spread
     from calibrefine_cli.match.run import lidar_up
 
     gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
-    fraction, up = config.match.support_box_fraction, lidar_up(work)
-    frames = list(range(det.frames))
-    own = support_of(H, det, frames, gate, fraction, up)
+    support_of = SupportScorer(det, gate, config.match.support_box_fraction, lidar_up(work))
+    own = support_of(H)
     matched_xy = det.lidar_xy[[p[2] for p in own.pairs]] if own.pairs else det.lidar_xy
-    alternatives: list[float] = []
     path = work / "match" / "hypotheses.npz"
-    if path.is_file():
-        for other in read_npz(path)["H"]:
-            if distinct_from(other, [H], matched_xy, gate):
-                alternatives.append(support_of(other, det, frames, gate, fraction, up).score)
+    others = list(read_npz(path)["H"]) if path.is_file() else []
+    alternatives = [support_of(o).score for o in others if distinct_from(o, [H], matched_xy, gate)]
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     pair_frames = np.array([p[0] for p in pairs], np.int64)
@@ -332,7 +328,7 @@ def final_evidence(work: Path, det: Any, H: Any, pairs: list[tuple[int, int, int
         own.matches,
         spread,
         det.image_size[0],
-        sum(1 for f in frames if len(det.camera_rows[f]) and len(det.lidar_rows[f])),
+        len(det.paired_frames()),
         sum(len(r) for r in det.camera_rows),
     )
 

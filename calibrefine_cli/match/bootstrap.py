@@ -197,40 +197,50 @@ class Alternative:
     matches: int
 
 
-def detection_views(
-    det: DetectionSet, gate_px: float, box_fraction: float
-) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
-    """Per frame: camera centers (C, 2) px, box heights (C,) px, LiDAR centers (L, 2) m, LiDAR heights (L,) m,
-    and each camera box's gate (C,) px (`box_gates`)."""
-    has_boxes = len(det.camera_boxes) == len(det.camera_uv)  # without box sizes: no height check, fixed gate
-    camera_uv = [det.camera_uv[rows] for rows in det.camera_rows]
-    camera_heights = [
-        det.camera_boxes[rows][:, 3] - det.camera_boxes[rows][:, 1]
-        if has_boxes
-        else np.full(len(rows), np.nan)
-        for rows in det.camera_rows
-    ]
-    lidar_xy = [det.lidar_xy[rows] for rows in det.lidar_rows]
-    lidar_heights = [
-        det.lidar_shape[rows][:, 2]
-        if len(det.lidar_shape) == len(det.lidar_xy)
-        else np.full(len(rows), np.nan)
-        for rows in det.lidar_rows
-    ]
-    gates = [box_gates(det, rows, gate_px, box_fraction if has_boxes else 0.0) for rows in det.camera_rows]
-    return camera_uv, camera_heights, lidar_xy, lidar_heights, gates
+class SupportScorer:
+    """`search.assignment_support` over the frames of one detection set, its per-frame views built once.
 
+    Gates: max(gate_px, box_fraction x box height) per camera box (`box_gates`); without box sizes the fixed
+    gate and no height check."""
 
-def support_of(
-    H: np.ndarray, det: DetectionSet, frames: list[int], gate_px: float, box_fraction: float, up: float = 1.0
-) -> Support:
-    """`search.assignment_support` of H over `frames` of the detection set; pairs as detection-table rows."""
-    camera_uv, camera_heights, lidar_xy, lidar_heights, gates = detection_views(det, gate_px, box_fraction)
-    support = assignment_support(
-        H, camera_uv, camera_heights, lidar_xy, lidar_heights, gates, det.image_size, frames, up=up
-    )
-    pairs = [(f, int(det.camera_rows[f][c]), int(det.lidar_rows[f][lidar])) for f, c, lidar in support.pairs]
-    return Support(support.score, support.matches, support.explained, support.misses, pairs)
+    def __init__(self, det: DetectionSet, gate_px: float, box_fraction: float, up: float = 1.0) -> None:
+        self.det, self.up = det, up
+        has_boxes = len(det.camera_boxes) == len(det.camera_uv)
+        has_shape = len(det.lidar_shape) == len(det.lidar_xy)
+        self.camera_uv = [det.camera_uv[rows] for rows in det.camera_rows]
+        self.camera_heights = [
+            det.camera_boxes[rows][:, 3] - det.camera_boxes[rows][:, 1]
+            if has_boxes
+            else np.full(len(rows), np.nan)
+            for rows in det.camera_rows
+        ]
+        self.lidar_xy = [det.lidar_xy[rows] for rows in det.lidar_rows]
+        self.lidar_heights = [
+            det.lidar_shape[rows][:, 2] if has_shape else np.full(len(rows), np.nan)
+            for rows in det.lidar_rows
+        ]
+        self.gates = [
+            box_gates(det, rows, gate_px, box_fraction if has_boxes else 0.0) for rows in det.camera_rows
+        ]
+
+    def __call__(self, H: np.ndarray, frames: list[int] | None = None) -> Support:
+        """Support of H (3, 3) over `frames` (default: all); pairs as (frame, camera row, lidar row) of the tables."""
+        det = self.det
+        support = assignment_support(
+            H,
+            self.camera_uv,
+            self.camera_heights,
+            self.lidar_xy,
+            self.lidar_heights,
+            self.gates,
+            det.image_size,
+            list(range(det.frames)) if frames is None else frames,
+            up=self.up,
+        )
+        pairs = [
+            (f, int(det.camera_rows[f][c]), int(det.lidar_rows[f][lidar])) for f, c, lidar in support.pairs
+        ]
+        return Support(support.score, support.matches, support.explained, support.misses, pairs)
 
 
 def distinct_from(H: np.ndarray, others: list[np.ndarray], xy: np.ndarray, distance_px: float) -> bool:
@@ -268,7 +278,7 @@ def bootstrap(
     track_H, candidate_count, tried = _track_hypotheses(
         det, gate_px, hypotheses, rng, lidar_track_gate_m, camera_track_gate_px, min_track
     )
-    frames_with_both = [f for f in range(det.frames) if len(det.camera_rows[f]) and len(det.lidar_rows[f])]
+    frames_with_both = det.paired_frames()
     sampled_frames = (
         [
             frames_with_both[i]
@@ -306,14 +316,12 @@ def bootstrap(
         shortlist.extend(index[np.argsort(-quick[index], kind="stable")[:count]].tolist())
     shortlist = sorted(set(shortlist))
     subset = sorted({int(f) for f in score_frames})
-    ranked = sorted(
-        shortlist, key=lambda i: (-support_of(pool[i], det, subset, gate_px, box_fraction, up).score, i)
-    )
+    support_of = SupportScorer(det, gate_px, box_fraction, up)
+    ranked = sorted(shortlist, key=lambda i: (-support_of(pool[i], subset).score, i))
     refined: list[tuple[Support, np.ndarray]] = []
-    all_frames = list(range(det.frames))
     for candidate in ranked[:12]:
         H, _ = _refine(pool[candidate], det, gate_px)
-        refined.append((support_of(H, det, all_frames, gate_px, box_fraction, up), H))
+        refined.append((support_of(H), H))
     refined.sort(key=lambda item: -item[0].score)
     best_support, best_H = refined[0]
     matched_xy = det.lidar_xy[[p[2] for p in best_support.pairs]] if best_support.pairs else det.lidar_xy

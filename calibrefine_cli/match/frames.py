@@ -28,6 +28,10 @@ class DetectionSet:
         default_factory=lambda: np.zeros((0, 4))
     )  # (Nl, 4) sx, sy, sz [m], points
 
+    def paired_frames(self) -> list[int]:
+        """The frames with detections in both sensors."""
+        return [f for f in range(self.frames) if len(self.camera_rows[f]) and len(self.lidar_rows[f])]
+
 
 def load_detections(work: Path) -> DetectionSet:
     camera = read_table(work / "detect" / "camera.parquet")

@@ -106,6 +106,14 @@ def lidar_up(work: Path) -> float:
     return -1.0 if isinstance(c, (int, float)) and np.isfinite(c) and c > 0 else 1.0
 
 
+def refusal_enforced(result: BootstrapResult) -> bool:
+    """Whether weak evidence refuses the result: when no object is tracked (fewer than two coexisting LiDAR /
+    camera track pairs) the geometric evidence is all there is, and it is what was measured to separate right
+    from wrong (docs/short_captures.md); on cluttered automatic detections of long bags it does not yet, so
+    there it is reported, not enforced."""
+    return result.candidate_track_pairs < 2
+
+
 def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
     """The evidence of the label-free search's own choice (no frame bootstrap: that is the refine stage's)."""
     return combine(
@@ -115,7 +123,7 @@ def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
         result.matches,
         None,
         det.image_size[0],
-        sum(1 for f in range(det.frames) if len(det.camera_rows[f]) and len(det.lidar_rows[f])),
+        len(det.paired_frames()),
         sum(len(r) for r in det.camera_rows),
     )
 
@@ -208,10 +216,8 @@ def match_stage(
                 up=lidar_up(work),
             )
             evidence = bootstrap_evidence(result, det)
-            if result.candidate_track_pairs < 2:
-                # no tracked objects: the geometric evidence is all there is, and it is what was measured to
-                # separate right from wrong (docs/short_captures.md); on cluttered automatic detections of long
-                # bags it does not yet, so there it is reported, not enforced
+            enforced = refusal_enforced(result)
+            if enforced:
                 refuse_unless_confident(evidence, config.min_confidence)
             write_alternatives(out_dir / "hypotheses.npz", result)
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
@@ -260,6 +266,7 @@ def match_stage(
                     "hypotheses": result.hypotheses,
                     "candidate_track_pairs": result.candidate_track_pairs,
                     "evidence": evidence.to_dict(),
+                    "refusal_enforced": enforced,
                     "gated_pairs": len(labelled),
                     "pseudo_positive_pairs": len(data.positives),
                     "ignored_pairs": len(data.ignored),

@@ -44,7 +44,8 @@ class CameraLimits:
 
 @dataclass(frozen=True)
 class CameraEstimate:
-    """Per homography (B,): focal [px], axis cosine, axis ratio, camera center (B, 3) [m], roll sine, down z."""
+    """Per homography (B,): focal [px], axis cosine, axis ratio, camera center (B, 3) [m], roll sine, down z,
+    and the scale of K^-1 H (projective depth / depth along the optical axis)."""
 
     focal_px: np.ndarray
     axis_cosine: np.ndarray
@@ -52,6 +53,7 @@ class CameraEstimate:
     center: np.ndarray
     roll_sine: np.ndarray
     down_z: np.ndarray
+    scale: np.ndarray
 
 
 def camera_of(H: np.ndarray, image_size: tuple[int, int], up: float = 1.0) -> CameraEstimate:
@@ -89,6 +91,7 @@ def camera_of(H: np.ndarray, image_size: tuple[int, int], up: float = 1.0) -> Ca
         center=center * np.array([1.0, 1.0, up]),
         roll_sine=rotation[:, 0, 2] * up,  # z of the image's right axis
         down_z=rotation[:, 1, 2] * up,  # z of the image's down axis
+        scale=length,
     )
 
 
@@ -251,8 +254,8 @@ def assignment_support(
     from calibrefine_cli.geometry.homography import project, projective_depth
     from calibrefine_cli.geometry.sampling import greedy_match
 
-    focal = float(camera_of(H[None], image_size, up).focal_px[0])
-    length = _plane_scale(H, image_size, focal) if np.isfinite(focal) else np.nan
+    camera = camera_of(H[None], image_size, up)
+    focal, scale = float(camera.focal_px[0]), float(camera.scale[0])
     width, height = image_size
     total = matched_weight = 0.0
     matches = misses = boxes = 0
@@ -280,8 +283,8 @@ def assignment_support(
         matched_lidar = np.zeros(len(xy), bool)
         for lidar_index, camera_index in greedy_match(relative, 1.0):
             weight = 1.0 - float(relative[lidar_index, camera_index])
-            if np.isfinite(length) and depth[lidar_index] > 0:
-                predicted = focal * length * lidar_heights[frame][lidar_index] / depth[lidar_index]
+            if np.isfinite(focal) and depth[lidar_index] > 0:
+                predicted = focal * scale * lidar_heights[frame][lidar_index] / depth[lidar_index]
                 weight *= float(
                     height_consistency(np.array([camera_heights[frame][camera_index] / predicted]))[0]
                 )
@@ -294,11 +297,3 @@ def assignment_support(
         misses += int((inside & ~matched_lidar).sum())
     total = matched_weight - miss_weight * misses - unexplained_weight * (boxes - matches)
     return Support(total, matches, matches / boxes if boxes else 0.0, misses, pairs)
-
-
-def _plane_scale(H: np.ndarray, image_size: tuple[int, int], focal: float) -> float:
-    """The scale of K^-1 H (principal point at the image center): projective depth / depth along the axis."""
-    width, height = image_size
-    shift = np.array([[1.0, 0.0, -width / 2.0], [0.0, 1.0, -height / 2.0], [0.0, 0.0, 1.0]])
-    M = np.diag([1.0 / focal, 1.0 / focal, 1.0]) @ shift @ H
-    return float(np.sqrt(np.linalg.norm(M[:, 0]) * np.linalg.norm(M[:, 1])))

@@ -17,6 +17,7 @@ from calibrefine_cli.match.train import (
     train_cfd,
     tune_threshold,
 )
+from tests.detections import detection_set
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
 
@@ -30,8 +31,6 @@ def moving_scene(frames: int, seed: int, objects: int = 12, camera_only: int = 2
         * rng.uniform(0.5, 1.2, (objects, 1))
         * rng.permutation(np.eye(2)[rng.integers(0, 2, objects)])
     )
-    camera_rows: list[np.ndarray] = []
-    lidar_rows: list[np.ndarray] = []
     uv_all: list[np.ndarray] = []
     xy_all: list[np.ndarray] = []
     for frame in range(frames):
@@ -40,22 +39,9 @@ def moving_scene(frames: int, seed: int, objects: int = 12, camera_only: int = 2
         depth = xy @ H_TRUE[2, :2] + H_TRUE[2, 2]
         inside = (depth > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
         seen = uv[inside] + rng.normal(0, 3.0, (inside.sum(), 2))
-        seen = np.vstack([seen, rng.uniform([0, 0], [1920, 1080], (camera_only, 2))])
-        lidar_rows.append(np.arange(len(xy)) + sum(len(x) for x in xy_all))
-        camera_rows.append(np.arange(len(seen)) + sum(len(u) for u in uv_all))
+        uv_all.append(np.vstack([seen, rng.uniform([0, 0], [1920, 1080], (camera_only, 2))]))
         xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
-        uv_all.append(seen)
-    xy = np.vstack(xy_all)
-    return DetectionSet(
-        frames,
-        camera_rows,
-        lidar_rows,
-        np.vstack(uv_all),
-        np.zeros((0, 4)),
-        xy,
-        np.column_stack([xy, np.zeros(len(xy))]),
-        (1920, 1080),
-    )
+    return detection_set(uv_all, xy_all)
 
 
 def test_label_free_bootstrap_recovers_the_true_homography() -> None:

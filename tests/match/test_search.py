@@ -7,11 +7,18 @@ import pytest
 
 from calibrefine_cli.errors import AmbiguousError
 from calibrefine_cli.geometry.homography import project, projective_depth
-from calibrefine_cli.match.bootstrap import bootstrap
+from calibrefine_cli.match.bootstrap import SupportScorer, bootstrap
 from calibrefine_cli.match.evidence import combine, refuse_unless_confident
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.run import bootstrap_evidence
-from calibrefine_cli.match.search import CameraLimits, camera_of, frame_hypotheses, plausible_cameras
+from calibrefine_cli.match.search import (
+    CameraLimits,
+    camera_of,
+    frame_hypotheses,
+    height_consistency,
+    plausible_cameras,
+)
+from tests.detections import detection_set
 
 WIDTH, HEIGHT = 1920, 1080
 
@@ -33,6 +40,9 @@ def camera_homography(
 H_TRUE = camera_homography(1150.0, (-20.0, -15.0, 6.0), 40.0, 15.0)
 
 
+OBJECT_HEIGHT_M = 1.5
+
+
 def sparse_scene(
     H: np.ndarray,
     frames: int,
@@ -41,16 +51,16 @@ def sparse_scene(
     false_boxes: int = 1,
     frame_homographies: list[np.ndarray] | None = None,
 ) -> DetectionSet:
-    """Objects at new random places in every frame (no tracks); LiDAR sees all of them, in the camera's view
-    or not, the camera those in view (3 px noise) plus `false_boxes` boxes of nothing."""
+    """Objects (1.5 m tall) at new random places in every frame (no tracks); LiDAR sees all of them, in the
+    camera's view or not, the camera those in view (3 px noise, box heights as the camera sees them) plus
+    `false_boxes` boxes of nothing."""
     rng = np.random.default_rng(seed)
-    camera_rows: list[np.ndarray] = []
-    lidar_rows: list[np.ndarray] = []
     uv_all: list[np.ndarray] = []
     boxes_all: list[np.ndarray] = []
     xy_all: list[np.ndarray] = []
     for frame in range(frames):
         frame_H = frame_homographies[frame] if frame_homographies else H
+        camera = camera_of(frame_H[None], (WIDTH, HEIGHT))
         xy = rng.uniform([-25, -20], [45, 45], (objects, 2))
         depth = projective_depth(frame_H, xy)
         uv = project(frame_H, xy)
@@ -62,37 +72,23 @@ def sparse_scene(
             & (uv[:, 1] < HEIGHT - 20)
         )
         seen = uv[inside] + rng.normal(0, 3.0, (int(inside.sum()), 2))
-        box_height = np.clip(
-            1150.0 * 1.5 / np.maximum(depth[inside] / depth[inside].min() * 10.0, 1.0), 10, 400
-        )
-        fake = rng.uniform([0, 300], [WIDTH, HEIGHT], (false_boxes, 2))
-        seen = np.vstack([seen, fake])
+        box_height = camera.focal_px[0] * camera.scale[0] * OBJECT_HEIGHT_M / depth[inside]
+        seen = np.vstack([seen, rng.uniform([0, 300], [WIDTH, HEIGHT], (false_boxes, 2))])
         box_height = np.concatenate([box_height, rng.uniform(20, 120, false_boxes)])
-        boxes = np.column_stack(
-            [
-                seen[:, 0] - box_height * 0.6,
-                seen[:, 1] - box_height / 2,
-                seen[:, 0] + box_height * 0.6,
-                seen[:, 1] + box_height / 2,
-            ]
-        )
-        camera_rows.append(np.arange(len(seen)) + sum(len(u) for u in uv_all))
-        lidar_rows.append(np.arange(len(xy)) + sum(len(x) for x in xy_all))
         uv_all.append(seen)
-        boxes_all.append(boxes)
+        boxes_all.append(
+            np.column_stack(
+                [
+                    seen[:, 0] - box_height,
+                    seen[:, 1] - box_height / 2,
+                    seen[:, 0] + box_height,
+                    seen[:, 1] + box_height / 2,
+                ]
+            )
+        )
         xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
-    xy = np.vstack(xy_all)
-    return DetectionSet(
-        frames,
-        camera_rows,
-        lidar_rows,
-        np.vstack(uv_all),
-        np.vstack(boxes_all),
-        xy,
-        np.column_stack([xy, np.zeros(len(xy))]),
-        (WIDTH, HEIGHT),
-        np.column_stack([np.full((len(xy), 2), 4.0), np.full(len(xy), np.nan), np.full(len(xy), 50.0)]),
-    )
+    heights = [np.full(len(xy), OBJECT_HEIGHT_M) for xy in xy_all]
+    return detection_set(uv_all, xy_all, (WIDTH, HEIGHT), boxes_all, heights)
 
 
 def in_view_error(H: np.ndarray, truth: np.ndarray) -> float:
@@ -117,6 +113,17 @@ def test_camera_of_recovers_focal_and_height() -> None:
     assert plausible_cameras(H_TRUE[None], (WIDTH, HEIGHT), CameraLimits())[0]
     mirrored = H_TRUE @ np.diag([1.0, -1.0, 1.0])  # the ground seen from below: no camera above it makes this
     assert not plausible_cameras(mirrored[None], (WIDTH, HEIGHT), CameraLimits())[0]
+
+
+def test_box_heights_that_no_camera_would_see_weaken_the_support() -> None:
+    det = sparse_scene(H_TRUE, 6, seed=4, false_boxes=0)
+    right = SupportScorer(det, 40.0, 0.5)(H_TRUE)
+    det.camera_boxes[:, 1] -= 3 * (det.camera_boxes[:, 3] - det.camera_boxes[:, 1])  # boxes 7x too tall
+    wrong = SupportScorer(det, 40.0, 0.5)(H_TRUE)
+    # the same centers: only the heights differ, and matches whose heights no camera would see count for nothing
+    assert right.matches > 50 and wrong.matches < right.matches / 2
+    assert right.score > 0.8 * right.matches and wrong.score < 0
+    np.testing.assert_allclose(height_consistency(np.array([1.0, 2.0, 0.5, 4.0, 8.0])), [1, 1, 1, 0, 0])
 
 
 def test_random_assignments_rarely_look_like_a_camera() -> None:

@@ -4,6 +4,7 @@ from calibrefine_cli.config import RefineConfig
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.refine.iterative import iterative_refinement
+from tests.detections import detection_set
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
 
@@ -11,8 +12,6 @@ H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 
 def synthetic(
     frames: int, rng: np.random.Generator, bump_frame: int | None = None, bump_px: float = 0.0
 ) -> DetectionSet:
-    camera_rows: list[np.ndarray] = []
-    lidar_rows: list[np.ndarray] = []
     uv_all: list[np.ndarray] = []
     xy_all: list[np.ndarray] = []
     for frame in range(frames):
@@ -24,21 +23,9 @@ def synthetic(
             uv = uv + np.array([bump_px, 0.0])
         extra = rng.uniform([0, 0], [1920, 1080], (2, 2))  # camera-only objects
         uv = np.vstack([uv, extra])
-        lidar_rows.append(np.arange(len(xy)) + sum(len(x) for x in xy_all))
-        camera_rows.append(np.arange(len(uv)) + sum(len(u) for u in uv_all))
         xy_all.append(xy)
         uv_all.append(uv)
-    xy = np.vstack(xy_all)
-    return DetectionSet(
-        frames,
-        camera_rows,
-        lidar_rows,
-        np.vstack(uv_all),
-        np.zeros((0, 4)),
-        xy,
-        np.column_stack([xy, np.zeros(len(xy))]),
-        (1920, 1080),
-    )
+    return detection_set(uv_all, xy_all)
 
 
 def truth_aed(H: np.ndarray) -> float:
