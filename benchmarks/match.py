@@ -76,7 +76,7 @@ def main() -> None:
         truth_labels(train_work, train_data)
         test_data = training_data(test_work)
         truth_labels(test_work, test_data)
-        settings = TrainSettings(epochs=args.epochs, time_budget_s=1e9)
+        settings = TrainSettings(epochs=args.epochs)
         model, training = train_cfd(train_data, settings, args.save_model)
         per_epoch = training["seconds"] / max(1, len(training["history"]))
         frames = list(range(test_data.detections.frames))

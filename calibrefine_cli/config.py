@@ -123,7 +123,6 @@ class MatchConfig:
     min_confidence: float = (
         0.25  # refuse (exit 4) a label-free search whose evidence is weaker (match/evidence.py)
     )
-    time_budget_s: float = 240.0  # wall-clock seconds of CFD training (checked after each epoch)
     pseudo_positive_px: float = 20.0  # pixels: bootstrap pairs this close are pseudo-positives; farther ones
     # (up to bootstrap_gate_px) are left out of the training loss, neither same nor differ
     prior_gate_px: float = 120.0  # pixels: label-free mode only matches pairs the bootstrap H puts this close
@@ -202,7 +201,6 @@ class AttentionConfig:
     # 0: +0.8 %, 5: -0.6 %, 10: -0.8 %)
     smooth_window_frames: int = 10
     every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)
-    time_budget_s: float = 240.0  # wall-clock seconds per training update (checked after each epoch)
     seed: int = 0
     device: str = "cpu"
 
@@ -259,3 +257,10 @@ def scaled_pixels(section: Any, image_width: int) -> Any:
         value = getattr(section, name)
         updates[name] = type(value)(round(value * factor)) if isinstance(value, int) else value * factor
     return dataclasses.replace(section, **updates)
+
+
+# keys older versions had, with what to do instead (a config file or a metrics.json block may still hold them)
+REMOVED_KEYS = {
+    "match.time_budget_s": "training now runs exactly match.epochs epochs, whatever the machine's speed; delete the key",
+    "attention.time_budget_s": "training now runs exactly attention.epochs epochs, whatever the machine's speed; delete the key",
+}

@@ -2,12 +2,39 @@
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
+from typing import ParamSpec, TypeVar
 
 import torch
 from torch import nn
 
 from calibrefine_cli.errors import ModelError
+
+TORCH_THREADS = 2  # intra-op threads of every training and inference run, whatever the machine has
+
+Parameters = ParamSpec("Parameters")
+Returned = TypeVar("Returned")
+
+
+def fixed_threads(function: Callable[Parameters, Returned]) -> Callable[Parameters, Returned]:
+    """Run `function` on TORCH_THREADS intra-op threads (restored afterwards).
+
+    torch splits float32 reductions by thread count, so a matcher trained on 1 thread differs in its last
+    bits from one trained on 2, and the matches can follow (measured on the README's sample). A fixed count
+    makes a result the same for the same input, options and seed on any number of cores or OMP_NUM_THREADS."""
+
+    @functools.wraps(function)
+    def wrapper(*args: Parameters.args, **kwargs: Parameters.kwargs) -> Returned:
+        previous = torch.get_num_threads()
+        torch.set_num_threads(TORCH_THREADS)
+        try:
+            return function(*args, **kwargs)
+        finally:
+            torch.set_num_threads(previous)
+
+    return wrapper
 
 
 def torch_device(name: str) -> torch.device:

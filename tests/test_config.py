@@ -19,8 +19,8 @@ def test_configured_values_reach_the_settings_and_the_rest_keep_their_defaults()
     assert settings.ema_decay == AttentionSettings().ema_decay
     model = narrowed(AttentionModelConfig, AttentionConfig(width=32, locality=0.1))
     assert (model.width, model.locality, model.correction_scale) == (32, 0.1, 0.05)
-    train = settings_of(MatchConfig(epochs=2, batch_frames=4, time_budget_s=9.0))
-    assert (train.epochs, train.batch_frames, train.time_budget_s) == (2, 4, 9.0)
+    train = settings_of(MatchConfig(epochs=2, batch_frames=4, seed=7))
+    assert (train.epochs, train.batch_frames, train.seed) == (2, 4, 7)
 
 
 def test_every_setting_but_the_fixed_ones_is_configurable_with_the_same_default() -> None:

@@ -385,7 +385,6 @@ def match_train(
         "cfd.pt"
     ),
     epochs: Annotated[int, typer.Option(help="Epochs.")] = 12,
-    time_budget: Annotated[float, typer.Option(help="Stop after this many seconds.")] = 600.0,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     force: ForceOption = False,
@@ -406,7 +405,7 @@ def match_train(
         data.positives = read_labels(Path(labels), data.detections)
     if not data.positives:
         raise InputError(f"{work}: no labelled pairs; the bag has too few objects seen by both sensors")
-    settings = TrainSettings(epochs=epochs, time_budget_s=time_budget, device=device, seed=seed)
+    settings = TrainSettings(epochs=epochs, device=device, seed=seed)
     with progress_bars(not quiet) as progress:
         _, report = train_cfd(data, settings, out, progress("train"))
     validation = report["validation"]

@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from calibrefine_cli.config import Config, with_updates
+from calibrefine_cli.config import REMOVED_KEYS, Config, with_updates
 from calibrefine_cli.errors import InputError
 
 CONFIG_FILE: list[Path] = []  # set by `calib --config FILE` (the root callback)
@@ -39,6 +39,8 @@ def read_config_file(path: Path) -> Config:
             raise InputError(f"{path}: section '{name}' must hold key: value lines")
         known = {field.name: field for field in dataclasses.fields(section)}
         for key, value in values.items():
+            if f"{name}.{key}" in REMOVED_KEYS:
+                raise InputError(f"{path}: '{name}.{key}' was removed: {REMOVED_KEYS[f'{name}.{key}']}")
             if key not in known:
                 raise InputError(f"{path}: unknown key '{name}.{key}'; see `calib config dump`")
             default = getattr(section, key)

@@ -23,7 +23,7 @@ from torch import nn
 from calibrefine_cli.config import MatchConfig, narrowed
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
-from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
+from calibrefine_cli.learning import ema_update, fixed_threads, learning_rate_scale, torch_device
 from calibrefine_cli.match.checkpoint_paths import resolve_model
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
@@ -61,7 +61,6 @@ class TrainSettings:
     ema_decay: float = _MATCH_DEFAULTS.ema_decay
     seed: int = _MATCH_DEFAULTS.seed
     device: str = _MATCH_DEFAULTS.device
-    time_budget_s: float = _MATCH_DEFAULTS.time_budget_s
     validation_every: int = 10  # every k-th frame is validation
 
 
@@ -145,6 +144,7 @@ def frame_logits(
     return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
 
 
+@fixed_threads
 def train_cfd(
     data: TrainingData,
     settings: TrainSettings,
@@ -223,8 +223,6 @@ def train_cfd(
             save_checkpoint(checkpoint, ema, config, det.image_size, history, model, optimizer, epoch + 1)
         if progress:
             progress(epoch + 1, settings.epochs)
-        if time.perf_counter() - started > settings.time_budget_s:
-            break
     if checkpoint is not None:
         save_checkpoint(
             checkpoint, ema, config, det.image_size, history, None, None, len(history), final=True
@@ -363,6 +361,7 @@ def encode_rows(
     return out
 
 
+@fixed_threads
 @torch.no_grad()
 def score_frames(
     model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,7 +34,7 @@ from torch import nn
 
 from calibrefine_cli.config import AttentionConfig
 from calibrefine_cli.errors import DegenerateError, ModelError
-from calibrefine_cli.learning import ema_update, learning_rate_scale, torch_device
+from calibrefine_cli.learning import ema_update, fixed_threads, learning_rate_scale, torch_device
 
 Progress = Callable[[int, int], None]
 FORMAT = "calibrefine-attention-3"
@@ -247,7 +246,6 @@ class AttentionSettings:
     ema_decay: float = 0.99
     seed: int = _DEFAULTS.seed
     device: str = _DEFAULTS.device
-    time_budget_s: float = _DEFAULTS.time_budget_s
     min_pairs: int = 20  # fewer matched points than this over the training frames: DegenerateError
 
 
@@ -296,6 +294,7 @@ def _pair_errors(H_star: torch.Tensor, batch: _Batch) -> torch.Tensor:
     return torch.where(batch.pair_mask, distance, torch.zeros_like(distance))
 
 
+@fixed_threads
 def train_attention(
     data: AttentionData,
     H: np.ndarray,
@@ -336,7 +335,6 @@ def train_attention(
     total = max(1, steps_per_epoch * settings.epochs)
     warmup = max(1, int(settings.warmup_ratio * total))
     history: list[dict[str, float]] = []
-    started = time.perf_counter()
     step = 0
     for epoch in range(settings.epochs):
         model.train()
@@ -371,11 +369,10 @@ def train_attention(
         )
         if progress:
             progress(epoch + 1, settings.epochs)
-        if time.perf_counter() - started > settings.time_budget_s:
-            break
     return ema.cpu().eval(), history
 
 
+@fixed_threads
 @torch.no_grad()
 def predict_homographies(
     model: AttentionRefiner,
