@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -541,6 +542,12 @@ def report(
     max_rmse: Annotated[
         float | None, typer.Option(help="CI gate: exit 1 when the final RMSE exceeds this, px.")
     ] = None,
+    min_confidence: Annotated[
+        float | None,
+        typer.Option(
+            help="CI gate: exit 1 when the result's confidence (0..1, docs/short_captures.md) is lower."
+        ),
+    ] = None,
     junit: Annotated[
         Path | None, typer.Option(help="Write a JUnit XML file (one test case per metric, per run).")
     ] = None,
@@ -559,7 +566,14 @@ def report(
     from calibrefine_cli.report.collect import collect
     from calibrefine_cli.report.render import compare_rows, gate_failures, junit_xml, render_markdown
 
-    bounds = {"aed_px": max_aed, "rmse_px": max_rmse}
+    for name, bound, low, high in (
+        ("--max-aed", max_aed, 0.0, math.inf),
+        ("--max-rmse", max_rmse, 0.0, math.inf),
+        ("--min-confidence", min_confidence, 0.0, 1.0),
+    ):
+        if bound is not None and not low <= bound <= high:
+            raise InputError(f"{name} {bound:g}: give a number from {low:g} to {high:g}")
+    bounds = {"aed_px": max_aed, "rmse_px": max_rmse, "confidence": min_confidence}
     if compare:
         targets = list(works or []) + ([work] if work else [])
         if len(targets) < 2:

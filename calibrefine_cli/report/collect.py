@@ -138,6 +138,9 @@ def collect(work: Path) -> dict[str, Any]:
         "common_pairs_definition": "every stage's H scored on the same pairs: the iterative stage's accumulated greedy matches",
         "truth": truth,
         "matcher": matcher,
+        # the evidence that H is the calibration (match/evidence.py); confidence None when the run predates it
+        "evidence": refine_metrics.get("evidence"),
+        "confidence": (refine_metrics.get("evidence") or {}).get("confidence"),
         "decalibration_flags": refine_metrics.get("decalibration_flags", []),
         "dismissed_flags": refine_metrics.get("dismissed_flags", []),
         "timings": timings,

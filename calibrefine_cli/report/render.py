@@ -9,7 +9,24 @@ import math
 from typing import Any
 from xml.etree import ElementTree
 
-GATED = ("aed_px", "rmse_px")
+# gated metric -> (comparison the value must pass, unit): AED/RMSE are upper bounds, the confidence a lower one
+GATES: dict[str, tuple[str, str]] = {
+    "aed_px": ("<=", " px"),
+    "rmse_px": ("<=", " px"),
+    "confidence": (">=", ""),
+}
+
+
+def _passes(value: float | None, comparison: str, bound: float) -> bool:
+    """A missing or NaN value fails every gate."""
+    if value is None or math.isnan(value):
+        return False
+    return value <= bound if comparison == "<=" else value >= bound
+
+
+def _value(metrics: dict[str, Any], name: str) -> float | None:
+    value = metrics.get(name)
+    return None if value is None else float(value)
 
 
 def _number(value: Any, digits: int = 2) -> str:
@@ -28,29 +45,34 @@ def gate_failures(metrics: dict[str, Any], bounds: dict[str, float | None]) -> l
     for name, bound in bounds.items():
         if bound is None:
             continue
-        value = float(metrics[name])
-        if not value <= bound:  # NaN fails too
-            failures.append(f"{name} {value:.3f} > {bound:g} ({metrics['work']})")
+        comparison, _ = GATES[name]
+        value = _value(metrics, name)
+        if not _passes(value, comparison, bound):
+            shown = "missing" if value is None else f"{value:.3f}"
+            failures.append(f"{name} {shown} is not {comparison} {bound:g} ({metrics['work']})")
     return failures
 
 
 def junit_xml(runs: list[dict[str, Any]], bounds: dict[str, float | None]) -> str:
-    """JUnit XML: one testsuite per run, one testcase per gated metric (failure when over its bound)."""
+    """JUnit XML: one testsuite per run, one testcase per gated metric (failure when it misses its bound)."""
     root = ElementTree.Element("testsuites", name="calibrefine")
     for metrics in runs:
         failures = 0
-        suite = ElementTree.SubElement(root, "testsuite", name=metrics["work"], tests=str(len(GATED)))
-        for name in GATED:
-            value = float(metrics[name])
+        suite = ElementTree.SubElement(root, "testsuite", name=metrics["work"], tests=str(len(GATES)))
+        for name, (comparison, unit) in GATES.items():
+            value = _value(metrics, name)
+            shown = "missing" if value is None else f"{value:.6f}"
             case = ElementTree.SubElement(suite, "testcase", classname="calibrefine.calibration", name=name)
             bound = bounds.get(name)
             ElementTree.SubElement(
                 case, "system-out"
-            ).text = f"{name} = {value:.6f} px (stage {metrics['stage']})"
-            if bound is not None and not value <= bound:
+            ).text = f"{name} = {shown}{unit} (stage {metrics['stage']})"
+            if bound is not None and not _passes(value, comparison, bound):
                 failures += 1
-                failure = ElementTree.SubElement(case, "failure", message=f"{name} {value:.3f} > {bound:g}")
-                failure.text = f"{metrics['work']}: {name} {value:.6f} exceeds the bound {bound:g}"
+                failure = ElementTree.SubElement(
+                    case, "failure", message=f"{name} {shown} is not {comparison} {bound:g}"
+                )
+                failure.text = f"{metrics['work']}: {name} {shown} is not {comparison} the bound {bound:g}"
         suite.set("failures", str(failures))
     ElementTree.indent(root)
     return '<?xml version="1.0" encoding="utf-8"?>\n' + ElementTree.tostring(root, encoding="unicode") + "\n"
@@ -95,6 +117,40 @@ def stage_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]]:
     return header, rows
 
 
+def evidence_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | None:
+    """The evidence table (measure, value, term in [0, 1]); None for a run without evidence."""
+    evidence = metrics.get("evidence")
+    if not evidence:
+        return None
+    terms = evidence.get("terms", {})
+    rows: list[list[Any]] = [["confidence (the weakest term)", evidence["confidence"], evidence["weakest"]]]
+    for key, label in (
+        ("support_advantage", "support advantage over the best distinct homography, per camera box"),
+        ("explained_fraction", "share of camera boxes explained"),
+        ("matches", "one-to-one matches"),
+        ("spread", "spread when frames are resampled, px"),
+    ):
+        value = evidence.get("spread_px" if key == "spread" else key)
+        rows.append(
+            [label, "none found" if value is None and key == "support_advantage" else value, terms.get(key)]
+        )
+    return ["measure", "value", "term"], rows
+
+
+def low_confidence_warning(metrics: dict[str, Any]) -> str | None:
+    """A sentence when the result's confidence is under 0.5 (or missing), else None."""
+    confidence = metrics.get("confidence")
+    if confidence is None:
+        return "This run carries no evidence measure (made by an older version); its confidence is unknown."
+    if confidence < 0.5:
+        weakest = (metrics.get("evidence") or {}).get("weakest", "")
+        return (
+            f"Low confidence ({confidence:.2f}, weakest: {weakest}): the detections support this H only weakly; "
+            "check the overlays, or record more frames with more moving objects."
+        )
+    return None
+
+
 def truth_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | None:
     truth = metrics.get("truth")
     if not truth:
@@ -134,7 +190,7 @@ def compare_rows(runs: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]
 STYLE = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem auto;max-width:1100px;color:#222;line-height:1.45;padding:0 1rem}
 h1{font-size:1.6rem;margin-bottom:.2rem}h2{font-size:1.2rem;border-bottom:1px solid #ddd;padding-bottom:.2rem;margin-top:2rem}
-.sub{color:#666;margin-top:0}table{border-collapse:collapse;margin:.6rem 0;font-size:.92rem}
+.warning{background:#fff4e5;border-left:4px solid #e8a33d;padding:.6rem .9rem}.sub{color:#666;margin-top:0}table{border-collapse:collapse;margin:.6rem 0;font-size:.92rem}
 th,td{border:1px solid #ddd;padding:.3rem .6rem;text-align:right}th{background:#f3f5f8}td:first-child,th:first-child{text-align:left}
 .cards{display:flex;gap:1rem;flex-wrap:wrap}.card{border:1px solid #ddd;border-radius:8px;padding:.7rem 1rem;min-width:10rem}
 .card b{display:block;font-size:1.5rem}img{max-width:100%;border:1px solid #eee;margin:.4rem 0}
@@ -184,6 +240,16 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
         " iterative stage's accumulated matches, so the rows compare.</p>"
     )
     parts.append(_table(*stage_rows(metrics)))
+    warning = low_confidence_warning(metrics)
+    if warning:
+        parts.append(f"<p class='warning'>{html.escape(warning)}</p>")
+    rows_e = evidence_rows(metrics)
+    if rows_e:
+        parts.append(
+            "<h2>Evidence</h2><p class='note'>How strongly the detections single out this H, without ground truth"
+            " (docs/short_captures.md): each measure maps to a term in [0, 1]; the confidence is the weakest.</p>"
+            + _table(*rows_e)
+        )
     rows = truth_rows(metrics)
     if rows:
         parts.append(
@@ -309,6 +375,12 @@ def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
         _markdown_table(*stage_rows(metrics)),
         "",
     ]
+    warning = low_confidence_warning(metrics)
+    if warning:
+        lines += [f"> **Warning.** {warning}", ""]
+    rows_e = evidence_rows(metrics)
+    if rows_e:
+        lines += ["Evidence (confidence = the weakest term):", "", _markdown_table(*rows_e), ""]
     rows = truth_rows(metrics)
     if rows:
         lines += [

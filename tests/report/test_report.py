@@ -33,6 +33,7 @@ def test_report_has_every_section_and_exports(finished_run: Path, tmp_path: Path
     html = (out / "report.html").read_text()
     for section in (
         "Stages",
+        "Evidence",
         "Against ground truth",
         "Overlays",
         "Trajectory image",
@@ -80,7 +81,7 @@ def test_gates_exit_1_when_exceeded_and_0_otherwise(finished_run: Path, tmp_path
     assert "aed_px" in failing.stderr and "Traceback" not in failing.stderr
     suites = ElementTree.parse(junit).getroot()
     cases = suites.findall("testsuite/testcase")
-    assert [c.get("name") for c in cases] == ["aed_px", "rmse_px"]
+    assert [c.get("name") for c in cases] == ["aed_px", "rmse_px", "confidence"]
     assert cases[0].find("failure") is not None and cases[1].find("failure") is None
     passing = calib(
         "report",
@@ -95,6 +96,30 @@ def test_gates_exit_1_when_exceeded_and_0_otherwise(finished_run: Path, tmp_path
         f"{metrics['rmse_px'] * 1.5:.4f}",
     )
     assert passing.returncode == 0, passing.stderr
+
+
+def test_min_confidence_gate_fails_below_and_passes_at_the_runs_confidence(
+    finished_run: Path, tmp_path: Path
+) -> None:
+    out = str(tmp_path / "r")
+    metrics = json.loads(
+        calib("report", "--work", str(finished_run), "--out", out, "--no-figures", "--json").stdout
+    )
+    confidence = metrics["confidence"]
+    assert 0.0 <= confidence <= 1.0 and metrics["evidence"]["confidence"] == confidence
+    assert (
+        json.loads((tmp_path / "r" / "metrics.json").read_text())["evidence"]["weakest"]
+        in metrics["evidence"]["terms"]
+    )
+    common = ("report", "--work", str(finished_run), "--out", out, "--no-figures", "--force")
+    passing = calib(*common, "--min-confidence", f"{max(0.0, confidence - 1e-4):.6f}")
+    assert passing.returncode == 0, passing.stderr
+    if confidence < 1.0:
+        failing = calib(*common, "--min-confidence", f"{min(1.0, confidence + 1e-3):.6f}")
+        assert failing.returncode == 1 and "confidence" in failing.stderr
+    for nonsense in ("1.5", "-0.1", "nan"):
+        wrong = calib(*common, "--min-confidence", nonsense)
+        assert wrong.returncode == 2 and "--min-confidence" in wrong.stderr, wrong.stderr
 
 
 def test_compare_writes_one_case_per_metric_per_run(finished_run: Path, tmp_path: Path) -> None:
