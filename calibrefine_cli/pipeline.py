@@ -245,9 +245,7 @@ def run_refine(
         det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
     evidence = final_evidence(work, det, result.H, result.pairs, config)
-    search = work / "match" / "bootstrap.json"  # the match stage decided whether weak evidence refuses
-    if search.is_file() and read_json(search).get("refusal_enforced", False):
-        refuse_unless_confident(evidence, config.match.min_confidence)
+    refuse_unless_confident(evidence, config.match.min_confidence)
     metrics = {
         "aed_px": aed(result.final_errors),
         "rmse_px": rmse(result.final_errors),
@@ -316,16 +314,14 @@ def final_evidence(work: Path, det: Any, H: Any, pairs: list[tuple[int, int, int
     matched_xy = det.lidar_xy[[p[2] for p in own.pairs]] if own.pairs else det.lidar_xy
     path = work / "match" / "hypotheses.npz"
     others = list(read_npz(path)["H"]) if path.is_file() else []
-    alternatives = [support_of(o).score for o in others if distinct_from(o, [H], matched_xy, gate)]
+    alternatives = [support_of(o) for o in others if distinct_from(o, [H], matched_xy, gate)]
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     pair_frames = np.array([p[0] for p in pairs], np.int64)
     spread = frame_bootstrap_spread(H, xy, uv, pair_frames, gate, seed=config.match.seed)
     return combine(
-        own.score,
+        own,
         alternatives,
-        own.explained,
-        own.matches,
         spread,
         det.image_size[0],
         len(det.paired_frames()),

@@ -17,6 +17,7 @@ The final gated matches are pseudo-labels (same); the other pairs of those frame
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -193,8 +194,7 @@ class Alternative:
     """A refined hypothesis and its support over all frames (see `search.assignment_support`)."""
 
     H: np.ndarray  # (3, 3)
-    support: float
-    matches: int
+    support: Support  # over all frames
 
 
 class SupportScorer:
@@ -204,7 +204,7 @@ class SupportScorer:
     gate and no height check."""
 
     def __init__(self, det: DetectionSet, gate_px: float, box_fraction: float, up: float = 1.0) -> None:
-        self.det, self.up = det, up
+        self.det, self.up, self.block_px = det, up, 2.0 * gate_px
         has_boxes = len(det.camera_boxes) == len(det.camera_uv)
         has_shape = len(det.lidar_shape) == len(det.lidar_xy)
         self.camera_uv = [det.camera_uv[rows] for rows in det.camera_rows]
@@ -236,11 +236,12 @@ class SupportScorer:
             det.image_size,
             list(range(det.frames)) if frames is None else frames,
             up=self.up,
+            block_px=self.block_px,
         )
         pairs = [
             (f, int(det.camera_rows[f][c]), int(det.lidar_rows[f][lidar])) for f, c, lidar in support.pairs
         ]
-        return Support(support.score, support.matches, support.explained, support.misses, pairs)
+        return dataclasses.replace(support, pairs=pairs)
 
 
 def distinct_from(H: np.ndarray, others: list[np.ndarray], xy: np.ndarray, distance_px: float) -> bool:
@@ -325,10 +326,10 @@ def bootstrap(
     refined.sort(key=lambda item: -item[0].score)
     best_support, best_H = refined[0]
     matched_xy = det.lidar_xy[[p[2] for p in best_support.pairs]] if best_support.pairs else det.lidar_xy
-    alternatives = [Alternative(best_H, best_support.score, best_support.matches)]
+    alternatives = [Alternative(best_H, best_support)]
     for support, H in refined[1:]:
         if distinct_from(H, [a.H for a in alternatives], matched_xy, gate_px):
-            alternatives.append(Alternative(H, support.score, support.matches))
+            alternatives.append(Alternative(H, support))
     pairs = gated_matches(best_H, det, gate_px)
     return BootstrapResult(
         best_H,

@@ -1,12 +1,16 @@
 """Evidence that a homography is the calibration, readable without ground truth.
 
 Four measures, each mapped to a term in [0, 1]; the confidence is the weakest term:
-- support advantage: how much better H explains the detections than the best hypothesis of the label-free
-  search that is distinct from H (moves the matched LiDAR points by more than the gate): the difference of
-  their supports (`search.assignment_support`, a log-likelihood-like sum in which every unexplained box
-  counts against) per camera box; 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1). A
-  difference, not a ratio: boxes no hypothesis can explain (camera-only objects, false boxes) shift every
-  support alike and cancel;
+- margin: how much better H explains the detections than the best hypothesis of the label-free search that
+  is distinct from H (moves the matched LiDAR points by more than the gate), by the better of two measures:
+  - support advantage: the difference of their supports (`search.assignment_support`, a log-likelihood-like
+    sum in which every unexplained box counts against) per camera box. A difference, not a ratio: boxes no
+    hypothesis can explain (camera-only objects, false boxes) shift every support alike and cancel. It is
+    blind to static clutter: a false box and a cluster that stand in one place count in every frame;
+  - coverage advantage: the difference of their block coverages (matches per image block, at most 3 per
+    block over all frames) as a share of H's. It is blind where few boxes fill few blocks (sparse frames),
+    and sees through static clutter, which counts once.
+  Each maps 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1); the margin is the larger;
 - explained fraction: the share of the camera boxes (in frames with LiDAR detections) that H matches one to
   one; 0.1 -> 0.25, 0.4 or more -> 1 (low limits: automatic detectors make many boxes no LiDAR object
   explains; on the README's sample the true H explains 22 % of them);
@@ -24,12 +28,14 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.errors import AmbiguousError, DegenerateError
+from calibrefine_cli.match.search import Support
 
 
 @dataclass(frozen=True)
 class Evidence:
     confidence: float  # the weakest of the terms, in [0, 1]
     support_advantage: float | None  # per camera box; None: no distinct alternative was found
+    coverage_advantage: float | None  # share of H's block coverage; None: no distinct alternative
     explained_fraction: float
     matches: int
     spread_px: float | None  # None: not measured (the label-free search's own check)
@@ -43,10 +49,10 @@ class Evidence:
     def reason(self) -> str:
         """What the weakest term says, in words."""
         weakest = self.weakest()
-        if weakest == "support_advantage":
+        if weakest == "margin":
             return (
-                "two different homographies explain the detections almost equally well "
-                f"(support advantage {self.support_advantage:.2f} per camera box)"
+                "two different homographies explain the detections almost equally well (support advantage "
+                f"{self.support_advantage:.2f} per camera box, coverage advantage {self.coverage_advantage:.2f})"
             )
         if weakest == "explained_fraction":
             return (
@@ -57,12 +63,16 @@ class Evidence:
         return f"H moves by {self.spread_px:.0f} px when frames are left out"
 
     def to_dict(self) -> dict[str, Any]:
+        def rounded(value: float | None, digits: int) -> float | None:
+            return None if value is None else round(value, digits)
+
         return {
             "confidence": round(self.confidence, 4),
-            "support_advantage": None if self.support_advantage is None else round(self.support_advantage, 4),
+            "support_advantage": rounded(self.support_advantage, 4),
+            "coverage_advantage": rounded(self.coverage_advantage, 4),
             "explained_fraction": round(self.explained_fraction, 4),
             "matches": self.matches,
-            "spread_px": None if self.spread_px is None else round(self.spread_px, 2),
+            "spread_px": rounded(self.spread_px, 2),
             "frames": self.frames,
             "camera_boxes": self.camera_boxes,
             "terms": {k: round(v, 4) for k, v in self.terms.items()},
@@ -75,34 +85,47 @@ def _ramp(value: float, zero: float, one: float) -> float:
     return float(np.clip((value - zero) / (one - zero), 0.0, 1.0))
 
 
+def advantage_term(advantage: float | None) -> float:
+    """0 at no advantage, 0.25 at 0.15, 1 at 0.45 or more; 1 without an alternative (None)."""
+    if advantage is None:
+        return 1.0
+    if advantage >= 0.15:
+        return 0.25 + 0.75 * _ramp(advantage, 0.15, 0.45)
+    return 0.25 * _ramp(advantage, 0.0, 0.15)
+
+
 def combine(
-    support: float,
-    alternatives: list[float],
-    explained: float,
-    matches: int,
+    own: Support,
+    alternatives: list[Support],
     spread_px: float | None,
     image_width: int,
     frames: int,
     camera_boxes: int,
 ) -> Evidence:
-    """The evidence terms and confidence (see the module doc)."""
-    advantage = (support - max(alternatives)) / max(camera_boxes, 1) if alternatives else None
-    if advantage is None:
-        advantage_term = 1.0
-    elif advantage >= 0.15:
-        advantage_term = 0.25 + 0.75 * _ramp(advantage, 0.15, 0.45)
-    else:
-        advantage_term = 0.25 * _ramp(advantage, 0.0, 0.15)
+    """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc)."""
+    support_advantage = coverage_advantage = None
+    if alternatives:
+        support_advantage = (own.score - max(a.score for a in alternatives)) / max(camera_boxes, 1)
+        coverage_advantage = (own.coverage - max(a.coverage for a in alternatives)) / max(own.coverage, 1.0)
     terms = {
-        "support_advantage": advantage_term,
-        "explained_fraction": _ramp(explained, 0.0, 0.4),
-        "matches": _ramp(matches, 0.0, 40.0),
+        # either measure may single H out: each is blind where the other sees (module doc)
+        "margin": max(advantage_term(support_advantage), advantage_term(coverage_advantage)),
+        "explained_fraction": _ramp(own.explained, 0.0, 0.4),
+        "matches": _ramp(own.matches, 0.0, 40.0),
     }
     if spread_px is not None:
         limit = 0.05 * image_width
         terms["spread"] = _ramp(-spread_px, -limit, 0.0) if np.isfinite(spread_px) else 0.0
     return Evidence(
-        min(terms.values()), advantage, explained, matches, spread_px, frames, camera_boxes, terms
+        min(terms.values()),
+        support_advantage,
+        coverage_advantage,
+        own.explained,
+        own.matches,
+        spread_px,
+        frames,
+        camera_boxes,
+        terms,
     )
 
 

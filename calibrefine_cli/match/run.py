@@ -106,21 +106,11 @@ def lidar_up(work: Path) -> float:
     return -1.0 if isinstance(c, (int, float)) and np.isfinite(c) and c > 0 else 1.0
 
 
-def refusal_enforced(result: BootstrapResult) -> bool:
-    """Whether weak evidence refuses the result: when no object is tracked (fewer than two coexisting LiDAR /
-    camera track pairs) the geometric evidence is all there is, and it is what was measured to separate right
-    from wrong (docs/short_captures.md); on cluttered automatic detections of long bags it does not yet, so
-    there it is reported, not enforced."""
-    return result.candidate_track_pairs < 2
-
-
 def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
     """The evidence of the label-free search's own choice (no frame bootstrap: that is the refine stage's)."""
     return combine(
         result.alternatives[0].support,
         [a.support for a in result.alternatives[1:]],
-        result.explained,
-        result.matches,
         None,
         det.image_size[0],
         len(det.paired_frames()),
@@ -129,13 +119,14 @@ def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
 
 
 def write_alternatives(path: Path, result: BootstrapResult) -> None:
-    """The chosen H and its distinct alternatives (K, 3, 3) with their supports (K,) and matches (K,)."""
+    """The chosen H and its distinct alternatives (K, 3, 3) with their supports, coverages and matches (K,)."""
     write_npz(
         path,
         {
             "H": np.stack([a.H for a in result.alternatives]),
-            "support": np.array([a.support for a in result.alternatives], float),
-            "matches": np.array([a.matches for a in result.alternatives], np.int64),
+            "support": np.array([a.support.score for a in result.alternatives], float),
+            "coverage": np.array([a.support.coverage for a in result.alternatives], float),
+            "matches": np.array([a.support.matches for a in result.alternatives], np.int64),
         },
     )
 
@@ -216,9 +207,7 @@ def match_stage(
                 up=lidar_up(work),
             )
             evidence = bootstrap_evidence(result, det)
-            enforced = refusal_enforced(result)
-            if enforced:
-                refuse_unless_confident(evidence, config.min_confidence)
+            refuse_unless_confident(evidence, config.min_confidence)
             write_alternatives(out_dir / "hypotheses.npz", result)
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
             # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
@@ -266,7 +255,6 @@ def match_stage(
                     "hypotheses": result.hypotheses,
                     "candidate_track_pairs": result.candidate_track_pairs,
                     "evidence": evidence.to_dict(),
-                    "refusal_enforced": enforced,
                     "gated_pairs": len(labelled),
                     "pseudo_positive_pairs": len(data.positives),
                     "ignored_pairs": len(data.ignored),

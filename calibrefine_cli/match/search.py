@@ -228,6 +228,9 @@ class Support:
     explained: float  # share of the camera boxes (in frames with LiDAR detections) matched
     misses: int  # LiDAR objects projected well inside the image with no camera box left to match
     pairs: list[tuple[int, int, int]]  # (frame, camera row, lidar row)
+    coverage: (
+        float  # matches counted per image block with a cap (a static false box counts once, not per frame)
+    )
 
 
 def assignment_support(
@@ -242,12 +245,16 @@ def assignment_support(
     miss_weight: float = 0.25,
     unexplained_weight: float = 0.5,
     up: float = 1.0,
+    block_px: float = 80.0,
+    block_cap: int = 3,
 ) -> Support:
     """Support of H (3, 3) over `frames`: greedy one-to-one matches of projected LiDAR centers to camera box
     centers within each box's gate (pixels), each weighted by closeness (1 - d / gate) and by how well the
     box height (pixels) agrees with the object's height (m) seen by the camera H implies; minus
     `miss_weight` per LiDAR object projected inside the image (a 5 % margin) that no box explains and
     `unexplained_weight` per camera box (in a frame with LiDAR detections) that no LiDAR object explains.
+    `coverage` counts the matched boxes per block_px x block_px image block, at most `block_cap` per block
+    over all frames: a false box and a cluster that stand in one place count once, moving objects all over.
 
     Per frame f: camera_uv[f] (C, 2), camera_heights[f] (C,), gates[f] (C,), lidar_xy[f] (L, 2), lidar_heights[f] (L,).
     Rows in the returned pairs are positions within each frame's arrays."""
@@ -260,6 +267,7 @@ def assignment_support(
     total = matched_weight = 0.0
     matches = misses = boxes = 0
     pairs: list[tuple[int, int, int]] = []
+    matched_uv: list[np.ndarray] = []
     for frame in frames:
         uv, xy = camera_uv[frame], lidar_xy[frame]
         if len(xy) == 0:
@@ -294,6 +302,23 @@ def assignment_support(
             matches += 1
             matched_lidar[lidar_index] = True
             pairs.append((frame, camera_index, lidar_index))
+            matched_uv.append(uv[camera_index])
         misses += int((inside & ~matched_lidar).sum())
     total = matched_weight - miss_weight * misses - unexplained_weight * (boxes - matches)
-    return Support(total, matches, matches / boxes if boxes else 0.0, misses, pairs)
+    return Support(
+        total,
+        matches,
+        matches / boxes if boxes else 0.0,
+        misses,
+        pairs,
+        block_coverage(matched_uv, block_px, block_cap),
+    )
+
+
+def block_coverage(points: list[np.ndarray], block_px: float, cap: int) -> float:
+    """Points (each (2,) px) counted per block_px image block, at most `cap` per block."""
+    if not points:
+        return 0.0
+    blocks = np.floor(np.array(points) / block_px).astype(np.int64)
+    _, counts = np.unique(blocks, axis=0, return_counts=True)
+    return float(np.minimum(counts, cap).sum())

@@ -124,16 +124,20 @@ def evidence_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] 
         return None
     terms = evidence.get("terms", {})
     rows: list[list[Any]] = [["confidence (the weakest term)", evidence["confidence"], evidence["weakest"]]]
+    margin = [evidence.get("support_advantage"), evidence.get("coverage_advantage")]
+    rows.append(
+        [
+            "margin over the best distinct homography: support advantage per camera box / coverage advantage",
+            "no distinct homography found" if margin[0] is None else f"{margin[0]:.2f} / {margin[1]:.2f}",
+            terms.get("margin"),
+        ]
+    )
     for key, label in (
-        ("support_advantage", "support advantage over the best distinct homography, per camera box"),
         ("explained_fraction", "share of camera boxes explained"),
         ("matches", "one-to-one matches"),
         ("spread", "spread when frames are resampled, px"),
     ):
-        value = evidence.get("spread_px" if key == "spread" else key)
-        rows.append(
-            [label, "none found" if value is None and key == "support_advantage" else value, terms.get(key)]
-        )
+        rows.append([label, evidence.get("spread_px" if key == "spread" else key), terms.get(key)])
     return ["measure", "value", "term"], rows
 
 

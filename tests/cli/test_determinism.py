@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.conftest import RefinedSite
+
 BUSY = "import time\nend = time.time() + 600\nwhile time.time() < end: pass\n"
 
 
@@ -35,12 +37,15 @@ def calibrate(bag: Path, work: Path, environment: dict[str, str]) -> list[list[f
 
 
 def test_one_bag_twice_under_load_and_other_thread_counts_gives_the_same_H(
-    small_bag: Path, tmp_path: Path
+    refined_site: RefinedSite, tmp_path: Path
 ) -> None:
-    quiet = calibrate(small_bag, tmp_path / "quiet", {})
+    bag = (
+        refined_site.bag
+    )  # 80 frames that determine H (the 24-frame small bag is rightly refused: 319 px off)
+    quiet = calibrate(bag, tmp_path / "quiet", {})
     hogs = [subprocess.Popen([sys.executable, "-c", BUSY]) for _ in range(2)]  # two busy cores beside the run
     try:
-        loaded = calibrate(small_bag, tmp_path / "loaded", {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
+        loaded = calibrate(bag, tmp_path / "loaded", {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"})
     finally:
         for hog in hogs:
             hog.kill()

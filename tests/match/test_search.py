@@ -13,6 +13,7 @@ from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.run import bootstrap_evidence
 from calibrefine_cli.match.search import (
     CameraLimits,
+    Support,
     camera_of,
     frame_hypotheses,
     height_consistency,
@@ -49,17 +50,18 @@ def sparse_scene(
     seed: int,
     objects: int = 12,
     false_boxes: int = 1,
-    frame_homographies: list[np.ndarray] | None = None,
+    lidar_frames: list[np.ndarray] | None = None,
 ) -> DetectionSet:
     """Objects (1.5 m tall) at new random places in every frame (no tracks); LiDAR sees all of them, in the
     camera's view or not, the camera those in view (3 px noise, box heights as the camera sees them) plus
-    `false_boxes` boxes of nothing."""
+    `false_boxes` boxes of nothing. lidar_frames: per frame, a 3x3 ground transform applied to the LiDAR's
+    positions (the LiDAR reporting in another frame), so that H @ inverse(transform) explains that frame."""
     rng = np.random.default_rng(seed)
     uv_all: list[np.ndarray] = []
     boxes_all: list[np.ndarray] = []
     xy_all: list[np.ndarray] = []
     for frame in range(frames):
-        frame_H = frame_homographies[frame] if frame_homographies else H
+        frame_H = H
         camera = camera_of(frame_H[None], (WIDTH, HEIGHT))
         xy = rng.uniform([-25, -20], [45, 45], (objects, 2))
         depth = projective_depth(frame_H, xy)
@@ -86,6 +88,8 @@ def sparse_scene(
                 ]
             )
         )
+        if lidar_frames is not None:
+            xy = (np.column_stack([xy, np.ones(len(xy))]) @ lidar_frames[frame].T)[:, :2]
         xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
     heights = [np.full(len(xy), OBJECT_HEIGHT_M) for xy in xy_all]
     return detection_set(uv_all, xy_all, (WIDTH, HEIGHT), boxes_all, heights)
@@ -145,10 +149,17 @@ def test_single_frames_without_tracks_give_the_true_homography(frames: int) -> N
 
 
 def test_two_equally_supported_homographies_are_refused() -> None:
-    other = camera_homography(1150.0, (25.0, 30.0, 6.0), 220.0, 15.0)  # a camera facing the other way
-    homographies = [H_TRUE if frame % 2 == 0 else other for frame in range(16)]
-    det = sparse_scene(H_TRUE, 16, seed=5, frame_homographies=homographies)
+    # odd frames: the LiDAR reports in a frame turned by 90 degrees and shifted 40 m; H_TRUE explains the even
+    # frames, H_TRUE @ inverse(turn) the odd ones, each as well as the other
+    angle = np.pi / 2
+    turn = np.array([[np.cos(angle), -np.sin(angle), 40.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1.0]])
+    frames = [np.eye(3) if frame % 2 == 0 else turn for frame in range(16)]
+    det = sparse_scene(H_TRUE, 16, seed=5, lidar_frames=frames)
     result = bootstrap(det, frame_samples=400_000, seed=0)
+    found = [
+        in_view_error(a.H, H) for a in result.alternatives for H in (H_TRUE, H_TRUE @ np.linalg.inv(turn))
+    ]
+    assert min(found) < 10.0  # the search finds at least one of the two
     evidence = bootstrap_evidence(result, det)
     with pytest.raises(AmbiguousError, match="two different homographies explain the detections"):
         refuse_unless_confident(evidence, 0.25)
@@ -160,12 +171,22 @@ def test_too_few_detections_are_refused_not_answered() -> None:
         refuse_unless_confident(bootstrap_evidence(bootstrap(det, frame_samples=100_000), det), 0.25)
 
 
+def support(score: float, coverage: float, explained: float = 0.9, matches: int = 80) -> Support:
+    return Support(score, matches, explained, 0, [], coverage)
+
+
 def test_confidence_is_the_weakest_term_at_its_documented_limits() -> None:
-    limits = combine(30.0, [24.0], 0.1, 10, 0.0375 * WIDTH, WIDTH, 8, 40)
-    assert limits.support_advantage == pytest.approx(0.15)
-    for term in ("support_advantage", "explained_fraction", "matches", "spread"):
+    limits = combine(support(30.0, 20.0, 0.1, 10), [support(24.0, 17.0)], 0.0375 * WIDTH, WIDTH, 8, 40)
+    assert limits.support_advantage == pytest.approx(0.15) and limits.coverage_advantage == pytest.approx(
+        0.15
+    )
+    for term in ("margin", "explained_fraction", "matches", "spread"):
         assert limits.terms[term] == pytest.approx(0.25)
     # boxes nobody explains shift every support alike: the advantage, not the sign, decides
-    offset = combine(-60.0, [-120.0], 0.6, 80, 2.0, WIDTH, 30, 200)
+    offset = combine(support(-60.0, 50.0, 0.6), [support(-120.0, 49.0)], 2.0, WIDTH, 30, 200)
     assert offset.support_advantage == pytest.approx(0.3) and offset.confidence > 0.6
-    assert combine(10.0, [9.0], 0.9, 80, 2.0, WIDTH, 30, 300).confidence < 0.05
+    # static clutter: supports alike, but the alternative's matches pile up in few blocks
+    clutter = combine(support(10.0, 150.0), [support(9.0, 90.0)], 2.0, WIDTH, 30, 300)
+    assert clutter.coverage_advantage == pytest.approx(0.4) and clutter.confidence > 0.8
+    ambiguous = combine(support(10.0, 100.0), [support(9.0, 98.0)], 2.0, WIDTH, 30, 300)
+    assert ambiguous.confidence < 0.05 and ambiguous.weakest() == "margin"
