@@ -78,6 +78,12 @@ def upstream(work: Path, *stages: str) -> dict[str, str]:
     return {stage: stage_run_id(work / stage) for stage in stages}
 
 
+def default_work_dir(bag: Path) -> Path:
+    """`<bag>.calib` beside the bag (its .bag / .mcap / .db3 suffix dropped)."""
+    stem = bag.name[: -len(bag.suffix)] if bag.suffix in (".bag", ".mcap", ".db3") else bag.name
+    return bag.parent / f"{stem}.calib"
+
+
 def bag_path_of(work: Path) -> Path | None:
     manifest = load_manifest(work / "extract")
     if manifest is None or "bag_path" not in manifest:
@@ -355,6 +361,79 @@ def preload_in_background(modules: tuple[str, ...] = LATER_STAGE_MODULES) -> thr
     return thread
 
 
+def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[StageResult]:
+    """Pool the detections of several captures of one site (finished work dirs) into `work`, as one
+    extract + detect: frames renumbered one capture after another, each frame remembering its capture
+    (`capture` column; the blobs stay in the captures' extract dirs, `extract/captures.json`). The match,
+    coarse and refine stages then fit one H to all of them."""
+    import numpy as np
+
+    from calibrefine_cli.io.artifacts import (
+        read_json,
+        read_npz,
+        read_table,
+        write_json,
+        write_npz,
+        write_table,
+    )
+    from calibrefine_cli.io.extract import CAPTURES_FILE
+
+    sources = [capture.resolve() for capture in captures]
+    if work.resolve() in sources:
+        raise InputError(
+            f"{work}: the joint work directory must not be one of the captures; choose another --work"
+        )
+    inputs = {}
+    for index, source in enumerate(sources):
+        inputs[f"capture{index}_extract"] = stage_run_id(source / "extract")
+        inputs[f"capture{index}_detect"] = stage_run_id(source / "detect")
+    params = {"captures": [str(source) for source in sources]}
+    extract_dir, detect_dir = work / "extract", work / "detect"
+    if (
+        not force
+        and stage_is_current(extract_dir, params, inputs)
+        and stage_is_current(detect_dir, params, inputs)
+    ):
+        return [_finished(extract_dir, "extract", True), _finished(detect_dir, "detect", True)]
+    frames = [read_table(source / "extract" / "frames.parquet") for source in sources]
+    sizes = {(int(f["image_width"][0]), int(f["image_height"][0])) for f in frames if len(f["frame"])}
+    if len(sizes) > 1:
+        raise InputError(
+            f"the captures have different image sizes ({', '.join(f'{w}x{h}' for w, h in sorted(sizes))}); "
+            "a joint calibration needs one camera at one resolution"
+        )
+    offsets = np.concatenate([[0], np.cumsum([len(f["frame"]) for f in frames])]).astype(np.int64)
+    extract_run = begin_stage(extract_dir, "extract", params, inputs)
+    pooled = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+    pooled["frame"] = np.arange(offsets[-1], dtype=np.int64)
+    pooled["capture"] = np.repeat(np.arange(len(frames)), np.diff(offsets)).astype(np.int64)
+    write_table(extract_dir / "frames.parquet", pooled)
+    write_json(extract_dir / CAPTURES_FILE, {"extract_dirs": [str(s / "extract") for s in sources]})
+    extract_run.finish(
+        ["frames.parquet", CAPTURES_FILE], {"frames": int(offsets[-1]), "captures": len(sources)}
+    )
+    detect_run = begin_stage(detect_dir, "detect", params, inputs)
+    for name in ("camera.parquet", "lidar.parquet"):
+        tables = [read_table(source / "detect" / name) for source in sources]
+        table = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+        table["frame"] = np.concatenate(
+            [t["frame"] + offset for t, offset in zip(tables, offsets, strict=False)]
+        )
+        write_table(detect_dir / name, table)
+    for name, key in (("crops.npz", "crops"), ("points.npz", "points")):
+        write_npz(
+            detect_dir / name, {key: np.concatenate([read_npz(s / "detect" / name)[key] for s in sources])}
+        )
+    grounds = [read_json(source / "detect" / "ground.json") for source in sources]
+    ground = {k: float(np.mean([g[k] for g in grounds])) for k in ("a", "b", "c")}
+    write_json(detect_dir / "ground.json", {"equation": grounds[0]["equation"], **ground})
+    detect_run.finish(
+        ["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"],
+        {"frames": int(offsets[-1]), "captures": len(sources)},
+    )
+    return [_finished(extract_dir, "extract", False), _finished(detect_dir, "detect", False)]
+
+
 def run_pipeline(
     bag: Path | None,
     work: Path,
@@ -362,8 +441,13 @@ def run_pipeline(
     force: bool = False,
     progress: ProgressFactory = _no_progress,
     on_stage: Callable[[StageResult], None] | None = None,
+    captures: list[Path] | None = None,
 ) -> dict[str, Any]:
-    """Every stage the final calibration needs, each skipped when up to date; returns the summary."""
+    """Every stage the final calibration needs, each skipped when up to date; returns the summary.
+
+    captures: several captures of one site for one joint H, each a bag (extracted and detected into its own
+    default work dir, `default_work_dir`) or a work dir with a finished detect stage; their detections are
+    pooled into `work` (`run_pool`) before matching."""
     from calibrefine_cli.io.artifacts import read_json
 
     results: list[StageResult] = []
@@ -375,12 +459,25 @@ def run_pipeline(
 
     preloads: list[threading.Thread] = []
     try:
-        if bag is not None:
+        if captures:
+            capture_works = []
+            for capture in captures:
+                if (capture / "detect" / "manifest.json").is_file():
+                    capture_works.append(capture)  # a finished work dir (e.g. detected with box files)
+                    continue
+                capture_work = default_work_dir(capture)
+                record(run_extract(capture, capture_work, config, force, progress))
+                record(run_detect(capture_work, config, False, progress, preloads))
+                capture_works.append(capture_work)
+            for result in run_pool(work, capture_works, force):
+                record(result)
+        elif bag is not None:
             record(run_extract(bag, work, config, force, progress))
             record(run_detect(work, config, False, progress, preloads))
+        if captures or bag is not None:
             record(run_match(work, config, False, progress))
             record(run_coarse(work, config, False, progress))
-        record(run_refine(work, config, force if bag is None else False, progress))
+        record(run_refine(work, config, force if bag is None and not captures else False, progress))
     finally:
         for thread in preloads:  # never leave the interpreter with an import half done
             thread.join(timeout=10.0)

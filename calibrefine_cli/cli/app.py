@@ -440,8 +440,12 @@ def coarse(
 
 @app.command()
 def refine(
-    bag: Annotated[
-        Path | None, typer.Argument(help="A bag: run every stage it needs (cached). Omit to refine --work.")
+    bags: Annotated[
+        list[Path] | None,
+        typer.Argument(
+            help="A bag: run every stage it needs (cached). Several bags or work dirs of one site: one joint H "
+            "in --work. Omit to refine --work."
+        ),
     ] = None,
     work: Annotated[
         Path | None,
@@ -480,14 +484,22 @@ def refine(
     """Iterative refinement (Algorithm 1), then optionally attention; given a bag, runs every stage it needs."""
     from calibrefine_cli.cli.options import build_config
     from calibrefine_cli.errors import InputError
-    from calibrefine_cli.pipeline import run_pipeline
+    from calibrefine_cli.pipeline import default_work_dir, run_pipeline
 
-    if bag is None and work is None:
+    inputs = list(bags or [])
+    if not inputs and work is None:
         raise InputError("give a bag (calib refine BAG) or a work directory (calib refine --work DIR)")
+    if len(inputs) > 1 and work is None:
+        raise InputError(
+            f"{len(inputs)} captures calibrate jointly into one work directory: add --work DIR (e.g. --work site.calib)"
+        )
+    if len(inputs) > 1 and attention:
+        raise InputError("--attention calibrates one capture; run the joint calibration without it")
+    bag = inputs[0] if len(inputs) == 1 else None
+    captures = inputs if len(inputs) > 1 else None
     if work is None:
         assert bag is not None
-        stem = bag.name[: -len(bag.suffix)] if bag.suffix in (".bag", ".mcap", ".db3") else bag.name
-        work = bag.parent / f"{stem}.calib"
+        work = default_work_dir(bag)
     config = build_config(
         work,
         extract={"time_offset_s": time_offset, "max_dt_s": max_dt},
@@ -502,7 +514,7 @@ def refine(
         },
     )
     with progress_bars(not quiet) as progress:
-        summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line)
+        summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line, captures=captures)
     console.print(
         f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px; saved {summary['calibration_file']}"
     )

@@ -242,9 +242,12 @@ class FrameStore:
     def __init__(self, extract_dir: Path) -> None:
         self.directory = extract_dir
         self.table = read_table(extract_dir / "frames.parquet")
-        self._images = _map(extract_dir / "images.bin")
-        self._clouds = _map(extract_dir / "clouds.bin")
-        info_path = extract_dir / "camera_info.json"
+        # a pooled work dir (several captures of one site) keeps each capture's blobs where they are
+        sources = capture_sources(extract_dir)
+        self._images = [_map(source / "images.bin") for source in sources]
+        self._clouds = [_map(source / "clouds.bin") for source in sources]
+        self._capture = np.asarray(self.table.get("capture", np.zeros(len(self.table["frame"]), np.int64)))
+        info_path = sources[0] / "camera_info.json"
         self.camera_info = read_json(info_path) if info_path.exists() else None
 
     def __len__(self) -> int:
@@ -257,7 +260,8 @@ class FrameStore:
 
     def image_bytes(self, frame: int) -> bytes:
         start = int(self.table["image_offset"][frame])
-        return bytes(self._images[start : start + int(self.table["image_size"][frame])])
+        images = self._images[int(self._capture[frame])]
+        return bytes(images[start : start + int(self.table["image_size"][frame])])
 
     def image(self, frame: int, reduction: int = 1) -> np.ndarray:
         """(H, W, 3) uint8 BGR; with `reduction` 2, 4 or 8, about that many times smaller per side."""
@@ -283,7 +287,20 @@ class FrameStore:
         count = int(self.table["cloud_points"][frame])
         if count == 0:
             return np.zeros((0, 5), np.float32)
-        return np.frombuffer(self._clouds, np.float32, count * 5, start).reshape(count, 5)
+        clouds = self._clouds[int(self._capture[frame])]
+        return np.frombuffer(clouds, np.float32, count * 5, start).reshape(count, 5)
+
+
+CAPTURES_FILE = "captures.json"  # in a pooled extract dir: {"extract_dirs": [...]}, one per capture
+
+
+def capture_sources(extract_dir: Path) -> list[Path]:
+    """The extract dirs whose blobs a frame table's `capture` column indexes: the dir itself, or the captures
+    a pooled dir lists."""
+    listing = extract_dir / CAPTURES_FILE
+    if not listing.is_file():
+        return [extract_dir]
+    return [Path(entry) for entry in read_json(listing)["extract_dirs"]]
 
 
 def _map(path: Path) -> Any:
