@@ -288,21 +288,23 @@ def assignment_support(
         distance = np.linalg.norm(projected[:, None, :] - uv[None, :, :], axis=2)
         distance = np.where(np.isfinite(distance), distance, np.inf)
         relative = distance / gates[frame][None, :]
+        matched = np.array(greedy_match(relative, 1.0), np.int64).reshape(-1, 2)
+        lidar_index, camera_index = matched[:, 0], matched[:, 1]
+        weight = 1.0 - relative[lidar_index, camera_index]  # matched pairs are in front: depth > 0
+        if np.isfinite(focal):
+            predicted = focal * scale * lidar_heights[frame][lidar_index] / depth[lidar_index]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                weight = weight * height_consistency(camera_heights[frame][camera_index] / predicted)
+        kept = weight > 0
+        matched_weight += float(weight[kept].sum())
+        matches += int(kept.sum())
         matched_lidar = np.zeros(len(xy), bool)
-        for lidar_index, camera_index in greedy_match(relative, 1.0):
-            weight = 1.0 - float(relative[lidar_index, camera_index])
-            if np.isfinite(focal) and depth[lidar_index] > 0:
-                predicted = focal * scale * lidar_heights[frame][lidar_index] / depth[lidar_index]
-                weight *= float(
-                    height_consistency(np.array([camera_heights[frame][camera_index] / predicted]))[0]
-                )
-            if weight <= 0:
-                continue
-            matched_weight += weight
-            matches += 1
-            matched_lidar[lidar_index] = True
-            pairs.append((frame, camera_index, lidar_index))
-            matched_uv.append(uv[camera_index])
+        matched_lidar[lidar_index[kept]] = True
+        pairs.extend(
+            (frame, int(c), int(lidar))
+            for c, lidar in zip(camera_index[kept], lidar_index[kept], strict=True)
+        )
+        matched_uv.extend(uv[camera_index[kept]])
         misses += int((inside & ~matched_lidar).sum())
     total = matched_weight - miss_weight * misses - unexplained_weight * (boxes - matches)
     return Support(
