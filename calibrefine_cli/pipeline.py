@@ -223,6 +223,7 @@ def run_refine(
     from calibrefine_cli.io.artifacts import read_json, read_table, write_table
     from calibrefine_cli.match.evidence import refuse_unless_confident
     from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.match.run import automatic_detectors
     from calibrefine_cli.refine.files import calibration_document, write_calibration
     from calibrefine_cli.refine.iterative import iterative_refinement
 
@@ -251,7 +252,7 @@ def run_refine(
         det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
     evidence = final_evidence(work, det, result.H, result.pairs, config)
-    refuse_unless_confident(evidence, config.match.min_confidence)
+    refuse_unless_confident(evidence, config.match.min_confidence, automatic_detectors(work))
     metrics = {
         "aed_px": aed(result.final_errors),
         "rmse_px": rmse(result.final_errors),

@@ -443,8 +443,9 @@ def refine(
     bags: Annotated[
         list[Path] | None,
         typer.Argument(
+            metavar="BAG",
             help="A bag: run every stage it needs (cached). Several bags or work dirs of one site: one joint H "
-            "in --work. Omit to refine --work."
+            "in --work. Omit to refine --work.",
         ),
     ] = None,
     work: Annotated[

@@ -165,11 +165,20 @@ def frame_bootstrap_spread(
     return float(np.percentile(moves, 90))
 
 
-def refuse_unless_confident(evidence: Evidence, min_confidence: float) -> None:
-    """Raise AmbiguousError (exit 4) when the evidence is below `min_confidence`."""
+AUTOMATIC_DETECTORS_ADVICE = (
+    "; the automatic detectors learn the empty road from the bag itself, so a capture of a few seconds or of "
+    "stopped traffic may need box files (calib detect --camera-detections FILE --lidar-detections FILE)"
+)
+
+
+def refuse_unless_confident(
+    evidence: Evidence, min_confidence: float, automatic_detectors: bool = False
+) -> None:
+    """Raise AmbiguousError (exit 4) when the evidence is below `min_confidence`; with automatic detectors the
+    line also says what they need."""
     if evidence.confidence < min_confidence:
         raise AmbiguousError(
             f"{evidence.frames} frames and {evidence.camera_boxes} camera boxes do not determine H: "
             f"{evidence.reason()} (confidence {evidence.confidence:.2f} < {min_confidence:.2f}); record more "
-            "frames or more moving objects"
+            "frames or more moving objects" + (AUTOMATIC_DETECTORS_ADVICE if automatic_detectors else "")
         )

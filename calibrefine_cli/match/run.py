@@ -106,6 +106,16 @@ def lidar_up(work: Path) -> float:
     return -1.0 if isinstance(c, (int, float)) and np.isfinite(c) and c > 0 else 1.0
 
 
+def automatic_detectors(work: Path) -> bool:
+    """Whether the detect stage ran a detector that learns from the bag (a background model) on either side;
+    for a joint work dir, in any of its captures."""
+    manifest = work / "detect" / "manifest.json"
+    params = read_json(manifest).get("params", {}) if manifest.is_file() else {}
+    if "captures" in params:
+        return any(automatic_detectors(Path(capture)) for capture in params["captures"])
+    return any((params.get(side) or {}).get("detector") == "background" for side in ("camera", "lidar"))
+
+
 def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
     """The evidence of the label-free search's own choice (no frame bootstrap: that is the refine stage's)."""
     return combine(
@@ -207,7 +217,7 @@ def match_stage(
                 up=lidar_up(work),
             )
             evidence = bootstrap_evidence(result, det)
-            refuse_unless_confident(evidence, config.min_confidence)
+            refuse_unless_confident(evidence, config.min_confidence, automatic_detectors(work))
             write_alternatives(out_dir / "hypotheses.npz", result)
             # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
             # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"

@@ -21,6 +21,7 @@ def test_three_short_captures_of_one_site_give_one_H_near_truth(small_bag: Path,
         simulate(SimConfig(seed=seed, **SMALL), bags[-1])
     alone = run_calib("refine", str(bags[1]), "--work", str(tmp_path / "alone"), "--json", "-q")
     assert alone.returncode == 4 and "do not determine H" in alone.stderr  # 24 frames alone: refused
+    assert "--camera-detections" in alone.stderr  # and told what the automatic detectors need
     joint = tmp_path / "site.calib"
     result = run_calib("refine", *map(str, bags), "--work", str(joint), "--json", "-q")
     assert result.returncode == 0, result.stderr
