@@ -10,7 +10,10 @@ how it was made. `calib config dump` prints the whole object as YAML.
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 if TYPE_CHECKING:
@@ -34,6 +37,12 @@ class CameraDetectConfig:
     weights: str | None = None  # Ultralytics weights file for detector=yolo
     detections_file: str | None = None  # CSV/Parquet of boxes for detector=import
     background_frames: int = 40  # frames sampled over the bag for the median background
+    # the background detector learns the empty road from the capture itself; shorter captures are refused (exit 4)
+    # before they give misleading boxes. Measured camera precision (recall) on two unseen 10 Hz seeds, 1080p:
+    # 6 frames 0.07-0.35 (0.08-0.30), 12 frames 0.36-0.42 (0.44-0.53), 20 frames 0.46-0.71 (0.59-0.78),
+    # 32 frames 0.54 (0.70), 120 frames 0.8 (0.8) (docs/short_captures.md)
+    min_background_frames: int = 16
+    min_background_seconds: float = 1.5  # s of capture (first to last image stamp) the frames must span
     # share of the sampled frames within 16 levels (each channel) of a pixel's median for the median to be its background;
     # below it (traffic covers the spot most of the time) the most populated grey window's median is (0: median)
     background_support: float = 0.5
@@ -165,11 +174,14 @@ class RefineConfig:
     score_cap_px: float = 40.0  # pixels: truncation of the fair selection score
     block_px: int = 40  # pixels: blocks of the block-based sampling (per frame and of the accumulated set)
     block_stride: int = 0
-    monitor_window: int = 20  # frames in the decalibration monitor's window
-    monitor_cell_px: int = 80  # pixels: image cells that count as independent samples for the monitor's z
-    monitor_z: float = 8.0  # z-score of the residual shift that flags a decalibration
-    monitor_min_shift_px: float = 7.5  # pixels: smallest mean residual shift that can flag
-    monitor_persist: int = 5  # frames with matches in a row that must show the shift before it flags
+    # decalibration monitor (refine/monitor.py): a window's mean residual shift against the baseline field, in
+    # spreads of the same statistic measured on the run's own stable baseline, whole image and regions
+    monitor_window: int = 20  # frames in the tested window
+    monitor_baseline_frames: int = 200  # most frames of the baseline before the window
+    monitor_threshold: float = 6.0  # spreads (Mahalanobis, per axis) of the window's shift that flag a change
+    monitor_regions: int = 2  # regions x regions parts of the image that must agree on the shift's direction
+    monitor_min_shift_px: float = 7.5  # pixels: a smaller window shift never flags; re-convergence threshold
+    monitor_persist: int = 15  # frames with matches in a row over the threshold before it flags
     monitor_refit_pairs: int = 40  # pairs gathered after a flag before it is verified (or 3 windows)
 
 
@@ -242,7 +254,6 @@ PIXEL_FIELDS = {
         "gate_px",
         "score_cap_px",
         "block_px",
-        "monitor_cell_px",
         "monitor_min_shift_px",
     ),
     "AttentionConfig": ("gate_px", "balance_block_px"),
@@ -263,4 +274,258 @@ def scaled_pixels(section: Any, image_width: int) -> Any:
 REMOVED_KEYS = {
     "match.time_budget_s": "training now runs exactly match.epochs epochs, whatever the machine's speed; delete the key",
     "attention.time_budget_s": "training now runs exactly attention.epochs epochs, whatever the machine's speed; delete the key",
+    "refine.monitor_z": "the monitor's test is now calibrated on the run's own frames: use refine.monitor_threshold (spreads)",
+    "refine.monitor_cell_px": "the monitor now measures its spread on the run's own frames; delete the key",
 }
+
+
+@dataclass(frozen=True)
+class Limit:
+    """The valid values of one parameter: a closed or open numeric range, or a set of names."""
+
+    low: float = -math.inf
+    high: float = math.inf
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    pattern: str | None = None  # a regular expression the whole value matches (e.g. cuda:1)
+
+    def allows(self, value: Any) -> bool:
+        if self.choices or self.pattern:
+            return isinstance(value, str) and (
+                value in self.choices
+                or (self.pattern is not None and re.fullmatch(self.pattern, value) is not None)
+            )
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            return False
+        above = value > self.low if self.low_open else value >= self.low
+        below = value < self.high if self.high_open else value <= self.high
+        return above and below
+
+    def describe(self, integer: bool) -> str:
+        if self.choices or self.pattern:
+            names = list(self.choices) + ([self.pattern_hint] if self.pattern else [])
+            return "one of " + ", ".join(names)
+        kind = "an integer" if integer else "a number"
+        if math.isfinite(self.low) and math.isfinite(self.high) and not (self.low_open or self.high_open):
+            return f"{kind} from {self.low:g} to {self.high:g}"
+        low = f"{'>' if self.low_open else '>='} {self.low:g}" if math.isfinite(self.low) else ""
+        high = f"{'<' if self.high_open else '<='} {self.high:g}" if math.isfinite(self.high) else ""
+        return f"{kind} {' and '.join(part for part in (low, high) if part)}".rstrip()
+
+    @property
+    def pattern_hint(self) -> str:
+        return "cuda:N" if self.pattern and "cuda" in self.pattern else str(self.pattern)
+
+
+def _positive() -> Limit:
+    return Limit(0.0, low_open=True)
+
+
+def _at_least(low: float) -> Limit:
+    return Limit(low)
+
+
+def _share() -> Limit:
+    return Limit(0.0, 1.0)
+
+
+DEVICE = Limit(choices=("cpu", "cuda", "mps"), pattern=r"cuda:\d+")
+PIXELS = _positive()
+METRES = _positive()
+COUNT = _at_least(1)
+NON_NEGATIVE = _at_least(0)
+
+# every numeric or named parameter's valid values, checked once (`validate_config`) for config files and options
+LIMITS: dict[str, Limit] = {
+    "extract.max_dt_s": Limit(0.0, 10.0, low_open=True),
+    "extract.time_offset_s": Limit(-3600.0, 3600.0),
+    "extract.max_frames": COUNT,
+    "camera.detector": Limit(choices=("background", "yolo", "import")),
+    "camera.background_frames": COUNT,
+    "camera.min_background_frames": COUNT,
+    "camera.min_background_seconds": NON_NEGATIVE,
+    "camera.background_support": _share(),
+    "camera.scale": Limit(0.0, 1.0, low_open=True),
+    "camera.diff_threshold": Limit(0.0, 255.0, low_open=True),
+    "camera.mono_diff_threshold": Limit(0.0, 255.0, low_open=True),
+    "camera.min_box_px": COUNT,
+    "camera.min_area_px": COUNT,
+    "camera.crop_px": Limit(8, 512),
+    "camera.merge_gap_px": NON_NEGATIVE,
+    "camera.split_chroma": NON_NEGATIVE,
+    "camera.split_min_fraction": Limit(0.0, 0.5),
+    "lidar.detector": Limit(choices=("background", "import")),
+    "lidar.background_frames": COUNT,
+    "lidar.azimuth_bins": Limit(16, 100_000),
+    "lidar.foreground_margin_m": NON_NEGATIVE,
+    "lidar.ground_margin_m": NON_NEGATIVE,
+    "lidar.min_range_m": NON_NEGATIVE,
+    "lidar.max_range_m": METRES,
+    "lidar.eps_m": METRES,
+    "lidar.min_points": COUNT,
+    "lidar.z_scale": NON_NEGATIVE,
+    "lidar.voxel_m": NON_NEGATIVE,
+    "lidar.min_cluster_points": COUNT,
+    "lidar.split_width_m": NON_NEGATIVE,
+    "lidar.split_min_eps_m": METRES,
+    "lidar.split_small_length_m": NON_NEGATIVE,
+    "lidar.split_small_eps_m": METRES,
+    "lidar.fragment_gap_m": NON_NEGATIVE,
+    "lidar.fragment_min_rise_m": NON_NEGATIVE,
+    "lidar.fragment_line_min_rise_m": NON_NEGATIVE,
+    "lidar.fragment_azimuth_overlap": _share(),
+    "lidar.fragment_max_width_m": METRES,
+    "lidar.fragment_max_length_m": METRES,
+    "lidar.max_cluster_extent_m": METRES,
+    "lidar.sample_points": Limit(1, 4096),
+    "lidar.footprint_size_percentile": Limit(0.0, 100.0),
+    "lidar.parallel_min_frames": _at_least(-1),
+    "match.threshold": _share(),
+    "match.label_free_threshold": _share(),
+    "match.epochs": COUNT,
+    "match.batch_frames": COUNT,
+    "match.learning_rate": Limit(0.0, 1.0, low_open=True),
+    "match.weight_decay": _share(),
+    "match.warmup_ratio": _share(),
+    "match.ema_decay": Limit(0.0, 1.0, high_open=True),
+    "match.seed": Limit(0, 2**32 - 1),
+    "match.device": DEVICE,
+    "match.bootstrap_gate_px": PIXELS,
+    "match.bootstrap_hypotheses": COUNT,
+    "match.bootstrap_frame_samples": COUNT,
+    "match.support_box_fraction": NON_NEGATIVE,
+    "match.min_confidence": _share(),
+    "match.pseudo_positive_px": PIXELS,
+    "match.prior_gate_px": PIXELS,
+    "match.pseudo_positive_box_fraction": NON_NEGATIVE,
+    "match.uncertain_box_fraction": NON_NEGATIVE,
+    "match.prior_gate_box_fraction": NON_NEGATIVE,
+    "match.track_window_frames": NON_NEGATIVE,
+    "match.track_own_weight": _share(),
+    "match.geometry_weight": NON_NEGATIVE,
+    "match.geometry_unit_px": PIXELS,
+    "coarse.ransac_threshold_px": PIXELS,
+    "coarse.ransac_iterations": COUNT,
+    "coarse.block_px": COUNT,
+    "coarse.block_stride": NON_NEGATIVE,
+    "coarse.min_sampled": _at_least(4),
+    "coarse.min_score": _share(),
+    "refine.interval_frames": COUNT,
+    "refine.gate_px": PIXELS,
+    "refine.score_cap_px": PIXELS,
+    "refine.block_px": COUNT,
+    "refine.block_stride": NON_NEGATIVE,
+    "refine.monitor_window": _at_least(2),
+    "refine.monitor_baseline_frames": _at_least(20),
+    "refine.monitor_threshold": _positive(),
+    "refine.monitor_regions": Limit(1, 8),
+    "refine.monitor_min_shift_px": NON_NEGATIVE,
+    "refine.monitor_persist": COUNT,
+    "refine.monitor_refit_pairs": _at_least(4),
+    "attention.image_size": Limit(16, 2048),
+    "attention.patch": COUNT,
+    "attention.width": COUNT,
+    "attention.depth": COUNT,
+    "attention.heads": COUNT,
+    "attention.tokens": COUNT,
+    "attention.locality": NON_NEGATIVE,
+    "attention.offset_scale": _positive(),
+    "attention.epochs": COUNT,
+    "attention.batch_size": COUNT,
+    "attention.learning_rate": Limit(0.0, 1.0, low_open=True),
+    "attention.gate_px": PIXELS,
+    "attention.balance_block_px": NON_NEGATIVE,
+    "attention.holdout_every": _at_least(2),
+    "attention.keep_margin": _share(),
+    "attention.smooth_window_frames": NON_NEGATIVE,
+    "attention.every_k_frames": NON_NEGATIVE,
+    "attention.seed": Limit(0, 2**32 - 1),
+    "attention.device": DEVICE,
+}
+
+# parameters that name files the user gives (checked to exist; `default` names the shipped CFD)
+FILE_KEYS = (
+    "camera.weights",
+    "camera.detections_file",
+    "lidar.detections_file",
+    "match.labels",
+    "match.model",
+)
+
+
+def field_kind(section: object, key: str) -> tuple[type, bool]:
+    """(the field's base type, whether it may be None) from a config section's annotation."""
+    annotation = next(f.type for f in dataclasses.fields(section) if f.name == key)  # type: ignore[arg-type]
+    text = str(annotation)
+    base = {"int": int, "float": float, "str": str, "bool": bool}[text.split("|")[0].strip()]
+    return base, "None" in text
+
+
+def value_problem(key: str, value: Any, config: Config | None = None) -> str | None:
+    """Why `value` is not valid for the parameter `key` ("section.name"), or None when it is."""
+    section_name, name = key.split(".", 1)
+    section = getattr(config or Config(), section_name)
+    base, optional = field_kind(section, name)
+    if value is None:
+        return None if optional else f"must be {_kind_text(key, base)}, not null"
+    integer = base is int
+    if base is bool:
+        return None if isinstance(value, bool) else "must be true or false"
+    if base is str:
+        if not isinstance(value, str):
+            return f"must be a name (text), not {value!r}"
+    elif (
+        isinstance(value, bool)
+        or not isinstance(value, int | float)
+        or (integer and not isinstance(value, int))
+    ):
+        return f"must be {_kind_text(key, base)}, not {value!r}"
+    limit = LIMITS.get(key)
+    if limit is not None and not limit.allows(value):
+        return f"must be {limit.describe(integer)}, not {value!r}"
+    return None
+
+
+def _kind_text(key: str, base: type) -> str:
+    limit = LIMITS.get(key)
+    if limit is not None:
+        return limit.describe(base is int)
+    return {int: "an integer", float: "a number", str: "a name (text)", bool: "true or false"}[base]
+
+
+def config_problems(config: Config) -> list[tuple[str, str]]:
+    """(key, why) for every invalid parameter of `config`, including the ones that only fail together."""
+    problems = []
+    for section_field in dataclasses.fields(config):
+        section = getattr(config, section_field.name)
+        for item in dataclasses.fields(section):
+            key = f"{section_field.name}.{item.name}"
+            problem = value_problem(key, getattr(section, item.name), config)
+            if problem:
+                problems.append((key, problem))
+    if not problems:
+        if config.lidar.min_range_m >= config.lidar.max_range_m:
+            problems.append(
+                ("lidar.max_range_m", f"must be larger than lidar.min_range_m ({config.lidar.min_range_m:g})")
+            )
+        if config.attention.image_size % config.attention.patch:
+            problems.append(
+                ("attention.patch", f"must divide attention.image_size ({config.attention.image_size})")
+            )
+        if config.attention.width % config.attention.heads:
+            problems.append(("attention.heads", f"must divide attention.width ({config.attention.width})"))
+        if config.camera.detector == "import" and config.camera.detections_file is None:
+            problems.append(("camera.detections_file", "must name a box file when camera.detector is import"))
+        if config.lidar.detector == "import" and config.lidar.detections_file is None:
+            problems.append(("lidar.detections_file", "must name a box file when lidar.detector is import"))
+    for key in FILE_KEYS:
+        section_name, name = key.split(".")
+        value = getattr(getattr(config, section_name), name)
+        if isinstance(value, str) and not (key == "match.model" and value == "default"):
+            path = Path(value)
+            if not path.exists():
+                problems.append((key, f"names {value}, which does not exist"))
+            elif path.is_dir():
+                problems.append((key, f"names {value}, a directory, not a file"))
+    return problems

@@ -5,12 +5,13 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from typing import ParamSpec, TypeVar
+from pathlib import Path
+from typing import Any, ParamSpec, TypeVar
 
 import torch
 from torch import nn
 
-from calibrefine_cli.errors import ModelError
+from calibrefine_cli.errors import ArtifactError, ModelError
 
 TORCH_THREADS = 2  # intra-op threads of every training and inference run, whatever the machine has
 
@@ -35,6 +36,24 @@ def fixed_threads(function: Callable[Parameters, Returned]) -> Callable[Paramete
             torch.set_num_threads(previous)
 
     return wrapper
+
+
+def save_torch_payload(payload: dict[str, Any], path: Path) -> None:
+    """torch.save `payload` to `path` atomically; a failed write (a full disk: torch reports it as
+    "unexpected pos") is an ArtifactError naming the file, and nothing is left at `path`."""
+    import shutil
+
+    from calibrefine_cli.io.artifacts import atomic_path
+
+    try:
+        with atomic_path(path) as temporary:
+            torch.save(payload, temporary)
+    except (RuntimeError, OSError) as error:
+        free = shutil.disk_usage(path.parent).free if path.parent.exists() else 0
+        reason = f"{free // 2**20} MiB free on its disk" if free < 2**30 else str(error).splitlines()[0][:120]
+        raise ArtifactError(
+            f"{path}: cannot write the checkpoint ({reason}); free space or choose another --work"
+        ) from error
 
 
 def torch_device(name: str) -> torch.device:

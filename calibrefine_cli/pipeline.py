@@ -20,6 +20,7 @@ from calibrefine_cli.errors import ArtifactError, InputError, ModelError
 from calibrefine_cli.io.artifacts import (
     begin_stage,
     file_fingerprint,
+    holds_work_lock,
     load_manifest,
     stage_is_current,
     stage_run_id,
@@ -46,6 +47,7 @@ def _finished(stage_dir: Path, stage: str, skipped: bool) -> StageResult:
     return StageResult(stage, skipped, manifest)
 
 
+@holds_work_lock
 def run_extract(
     bag: Path, work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
 ) -> StageResult:
@@ -91,6 +93,7 @@ def bag_path_of(work: Path) -> Path | None:
     return Path(manifest["bag_path"])
 
 
+@holds_work_lock
 def run_detect(
     work: Path,
     config: Config,
@@ -122,6 +125,7 @@ def run_detect(
     return _finished(stage_dir, "detect", False)
 
 
+@holds_work_lock
 def run_match(
     work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
 ) -> StageResult:
@@ -161,6 +165,7 @@ def run_match(
     return _finished(stage_dir, "match", False)
 
 
+@holds_work_lock
 def run_coarse(
     work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
 ) -> StageResult:
@@ -213,6 +218,7 @@ def run_coarse(
     return _finished(stage_dir, "coarse", False)
 
 
+@holds_work_lock
 def run_refine(
     work: Path, config: Config, force: bool = False, progress: ProgressFactory = _no_progress
 ) -> StageResult:
@@ -220,11 +226,11 @@ def run_refine(
 
     from calibrefine_cli.evaluation import truth_errors
     from calibrefine_cli.geometry.homography import aed, rmse
-    from calibrefine_cli.io.artifacts import read_json, read_table, write_table
+    from calibrefine_cli.io.artifacts import read_table, write_table
     from calibrefine_cli.match.evidence import refuse_unless_confident
     from calibrefine_cli.match.frames import load_detections
     from calibrefine_cli.match.run import automatic_detectors
-    from calibrefine_cli.refine.files import calibration_document, write_calibration
+    from calibrefine_cli.refine.files import calibration_document, read_calibration, write_calibration
     from calibrefine_cli.refine.iterative import iterative_refinement
 
     stage_dir = work / "refine"
@@ -233,8 +239,7 @@ def run_refine(
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "refine", True)
     run = begin_stage(stage_dir, "refine", params, inputs)
-    coarse = read_json(work / "coarse" / "calibration.json")
-    H0 = np.array(coarse["H_pixel_from_lidar_ground"])
+    H0, coarse = read_calibration(work / "coarse" / "calibration.json")
     det = load_detections(work)
     from calibrefine_cli.config import scaled_pixels
 
@@ -251,7 +256,26 @@ def run_refine(
     result = iterative_refinement(
         det, H0, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), initial
     )
-    evidence = final_evidence(work, det, result.H, result.pairs, config)
+    # each segment (the frames one H holds for, split at verified decalibration flags) with its own evidence;
+    # the result's evidence is the last segment's: the final H is judged on the frames it holds for
+    segments = []
+    for segment in result.segments:
+        first, last, H = segment.first_frame, segment.last_frame, segment.H
+        own = [p for p in result.pairs if first <= p[0] <= last] if segment is result.segments[-1] else []
+        part = det.within(first, last)
+        segment_evidence = final_evidence(work, part, H, own or _segment_pairs(part, H, config), config)
+        errors = _segment_errors(part, H, config)
+        segments.append(
+            {
+                "first_frame": first,
+                "last_frame": last,
+                "H": (H / abs(H[2, 2])).tolist(),
+                "aed_px": aed(errors) if len(errors) else None,
+                "matches": len(errors),
+                "confidence": segment_evidence.confidence,
+            }
+        )
+    evidence = segment_evidence
     refuse_unless_confident(evidence, config.match.min_confidence, automatic_detectors(work))
     metrics = {
         "aed_px": aed(result.final_errors),
@@ -262,6 +286,7 @@ def run_refine(
         "updates": sum(bool(r["updated"]) for r in result.evolution),
         "decalibration_flags": [f for f in result.flags if not f.get("dismissed")],
         "dismissed_flags": [f for f in result.flags if f.get("dismissed")],
+        "segments": segments,
     }
     evolution = result.evolution or [
         {
@@ -298,9 +323,44 @@ def run_refine(
     write_calibration(stage_dir, document)
     run.finish(
         ["calibration.json", "calibration.yaml", "evolution.parquet", "monitor.parquet", "pairs.parquet"],
-        {k: v for k, v in metrics.items() if k not in ("decalibration_flags", "dismissed_flags", "evidence")},
+        {
+            k: v
+            for k, v in metrics.items()
+            if k not in ("decalibration_flags", "dismissed_flags", "evidence", "segments")
+        },
     )
     return _finished(stage_dir, "refine", False)
+
+
+def _segment_pairs(det: Any, H: Any, config: Config) -> list[tuple[int, int, int]]:
+    """(frame, camera row, lidar row) of H's greedy matches in every frame of `det` (refine gate)."""
+    from calibrefine_cli.config import scaled_pixels
+    from calibrefine_cli.refine.iterative import frame_matches
+
+    gate = scaled_pixels(config.refine, det.image_size[0]).gate_px
+    pairs: list[tuple[int, int, int]] = []
+    for frame in range(det.frames):
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        lidar_index, camera_index = frame_matches(
+            H, det.lidar_xy[lidar_rows], det.camera_uv[camera_rows], gate
+        )
+        pairs.extend(
+            (frame, int(camera_rows[c]), int(lidar_rows[lidar]))
+            for lidar, c in zip(lidar_index, camera_index, strict=True)
+        )
+    return pairs
+
+
+def _segment_errors(det: Any, H: Any, config: Config) -> Any:
+    """(K,) pixel errors of H on its greedy matches in the frames of `det`."""
+    import numpy as np
+
+    from calibrefine_cli.geometry.homography import reprojection_errors
+
+    pairs = _segment_pairs(det, H, config)
+    if not pairs:
+        return np.zeros(0)
+    return reprojection_errors(H, det.lidar_xy[[p[2] for p in pairs]], det.camera_uv[[p[1] for p in pairs]])
 
 
 def final_evidence(work: Path, det: Any, H: Any, pairs: list[tuple[int, int, int]], config: Config) -> Any:
@@ -362,6 +422,7 @@ def preload_in_background(modules: tuple[str, ...] = LATER_STAGE_MODULES) -> thr
     return thread
 
 
+@holds_work_lock
 def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[StageResult]:
     """Pool the detections of several captures of one site (finished work dirs) into `work`, as one
     extract + detect: frames renumbered one capture after another, each frame remembering its capture
@@ -435,6 +496,7 @@ def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[Stag
     return [_finished(extract_dir, "extract", False), _finished(detect_dir, "detect", False)]
 
 
+@holds_work_lock
 def run_pipeline(
     bag: Path | None,
     work: Path,

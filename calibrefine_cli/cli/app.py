@@ -161,10 +161,13 @@ def extract(
     cloud_topic: Annotated[
         str | None, typer.Option(help="PointCloud2 topic (default: the only one).")
     ] = None,
-    max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
+    max_dt: Annotated[
+        float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s (default 0.05).")
+    ] = None,
     time_offset: Annotated[
-        float, typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock.")
-    ] = 0.0,
+        float | None,
+        typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock (default 0)."),
+    ] = None,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many pairs.")] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
@@ -199,7 +202,9 @@ def extract(
 @app.command()
 def detect(
     work: WorkOption = Path("work"),
-    camera_detector: Annotated[str, typer.Option(help="background | yolo | import.")] = "background",
+    camera_detector: Annotated[
+        str | None, typer.Option(help="background | yolo | import (default background).")
+    ] = None,
     weights: Annotated[
         Path | None, typer.Option(help="Ultralytics YOLO weights for --camera-detector yolo.")
     ] = None,
@@ -247,9 +252,9 @@ def detect(
 
 
 def camera_options(
-    detector: str, weights: Path | None, detections: Path | None, min_box: int | None
+    detector: str | None, weights: Path | None, detections: Path | None, min_box: int | None
 ) -> dict[str, object]:
-    if detections is not None and detector == "background":
+    if detections is not None and detector in (None, "background"):
         detector = "import"
     return {
         "detector": detector,
@@ -393,9 +398,14 @@ def match_train(
     quiet: QuietOption = False,
 ) -> None:
     """Train a CFD checkpoint from labelled pairs; an unfinished checkpoint at --out is resumed."""
+    from calibrefine_cli.cli.options import check_option
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.match.run import read_labels, training_data, truth_labels
     from calibrefine_cli.match.train import TrainSettings, train_cfd
+
+    check_option("match.epochs", epochs)
+    check_option("match.device", device)
+    check_option("match.seed", seed, "--seed")
 
     if out.exists() and force:
         out.unlink()
@@ -455,18 +465,23 @@ def refine(
     interval: Annotated[int | None, typer.Option(help="Recalibrate every N frames.")] = None,
     gate: Annotated[float | None, typer.Option(help="Greedy-match gate, pixels.")] = None,
     time_offset: Annotated[
-        float, typer.Option(help="Seconds added to image stamps (camera clock correction).")
-    ] = 0.0,
-    max_dt: Annotated[float, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = 0.05,
+        float | None, typer.Option(help="Seconds added to image stamps (camera clock correction; default 0).")
+    ] = None,
+    max_dt: Annotated[
+        float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s (default 0.05).")
+    ] = None,
     model: Annotated[
         Path | None,
         typer.Option(help="CFD checkpoint for this site, or `default` (skips label-free training)."),
     ] = None,
     epochs: Annotated[int | None, typer.Option(help="CFD training epochs (label-free).")] = None,
     attention: Annotated[
-        bool,
-        typer.Option("--attention/--no-attention", help="Run the attention refinement after Algorithm 1."),
-    ] = False,
+        bool | None,
+        typer.Option(
+            "--attention/--no-attention",
+            help="Run the attention refinement after Algorithm 1 (default: attention.enabled, off).",
+        ),
+    ] = None,
     attention_epochs: Annotated[int | None, typer.Option(help="Attention training epochs.")] = None,
     attention_every: Annotated[
         int | None,
@@ -477,7 +492,9 @@ def refine(
     tokens: Annotated[
         int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")
     ] = None,
-    device: Annotated[str, typer.Option(help="cpu or cuda for the learned stages.")] = "cpu",
+    device: Annotated[
+        str | None, typer.Option(help="cpu, cuda or cuda:N for the learned stages (default cpu).")
+    ] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
     quiet: QuietOption = False,
@@ -494,8 +511,6 @@ def refine(
         raise InputError(
             f"{len(inputs)} captures calibrate jointly into one work directory: add --work DIR (e.g. --work site.calib)"
         )
-    if len(inputs) > 1 and attention:
-        raise InputError("--attention calibrates one capture; run the joint calibration without it")
     bag = inputs[0] if len(inputs) == 1 else None
     captures = inputs if len(inputs) > 1 else None
     if work is None:
@@ -514,6 +529,8 @@ def refine(
             "tokens": tokens,
         },
     )
+    if captures and config.attention.enabled:
+        raise InputError("--attention calibrates one capture; run the joint calibration without it")
     with progress_bars(not quiet) as progress:
         summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line, captures=captures)
     console.print(
@@ -663,6 +680,8 @@ def _dispatch() -> None:
         exceptions = importlib.import_module("click.exceptions")
     ClickException = exceptions.ClickException
 
+    from rich.markup import escape
+
     debug = "--debug" in sys.argv[1:]
     try:
         # with standalone_mode=False Typer returns an exit code instead of exiting: Ctrl-C becomes a
@@ -673,12 +692,12 @@ def _dispatch() -> None:
         if isinstance(returned, int) and not isinstance(returned, bool) and returned != 0:
             sys.exit(returned)
     except QualityGateError as error:
-        console.print(f"[red]gate failed:[/red] {error}")
+        console.print(f"[red]gate failed:[/red] {escape(str(error))}", soft_wrap=True)
         sys.exit(1)
     except CalibError as error:
         if debug:
             raise
-        console.print(f"[red]error:[/red] {error}", soft_wrap=True)
+        console.print(f"[red]error:[/red] {escape(str(error))}", soft_wrap=True)
         sys.exit(error.exit_code)
     except typer.Exit as exit_request:
         sys.exit(exit_request.exit_code)
@@ -691,13 +710,39 @@ def _dispatch() -> None:
     except KeyboardInterrupt:
         console.print("[red]interrupted[/red]; rerun the same command to resume (finished stages are cached)")
         sys.exit(130)
+    except OSError as error:  # the machine, not the tool: a full disk, a permission, a path under a file
+        if debug:
+            raise
+        console.print(f"[red]error:[/red] {escape(os_error_line(error))}", soft_wrap=True)
+        sys.exit(2)
     except Exception as error:
         if debug:
             raise
+        text = escape(" ".join(str(error).split())[:300])
         console.print(
-            f"[red]internal error:[/red] {type(error).__name__}: {error} (rerun with --debug for a traceback)"
+            f"[red]internal error:[/red] {type(error).__name__}: {text} (a bug in calib: rerun with --debug "
+            "and report the traceback)",
+            soft_wrap=True,
         )
         sys.exit(3)
+
+
+def os_error_line(error: OSError) -> str:
+    """One line for an operating-system error: the file, what went wrong, what to do."""
+    import errno
+
+    advice = {
+        errno.ENOSPC: "the disk is full: free space or choose another --work",
+        errno.EDQUOT: "the disk quota is used up: free space or choose another --work",
+        errno.EACCES: "no permission: choose a writable path or fix its permissions",
+        errno.EPERM: "not permitted: choose a writable path or fix its permissions",
+        errno.EROFS: "a read-only file system: choose a writable path",
+        errno.ENOTDIR: "a part of the path is a file, not a directory: choose another path",
+        errno.EISDIR: "it is a directory, not a file: choose a file path",
+        errno.ENOENT: "no such file or directory: check the path",
+    }.get(error.errno or 0, "check the path and the disk")
+    where = f"{error.filename}: " if error.filename else ""
+    return f"{where}{error.strerror or error} ({advice})"
 
 
 if __name__ == "__main__":

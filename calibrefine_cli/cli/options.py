@@ -1,5 +1,5 @@
 """Assemble the effective configuration: defaults, then a config file (`calib --config FILE`), then
-the command-line options."""
+the command-line options; every value is checked against its valid range (`config.LIMITS`) once."""
 
 from __future__ import annotations
 
@@ -7,24 +7,69 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from calibrefine_cli.config import REMOVED_KEYS, Config, with_updates
+from calibrefine_cli.config import REMOVED_KEYS, Config, config_problems, value_problem, with_updates
 from calibrefine_cli.errors import InputError
 
 CONFIG_FILE: list[Path] = []  # set by `calib --config FILE` (the root callback)
+
+# the command-line option that sets a parameter, for messages about a value given on the command line
+OPTION_FLAGS = {
+    "extract.image_topic": "--image-topic",
+    "extract.cloud_topic": "--cloud-topic",
+    "extract.max_dt_s": "--max-dt",
+    "extract.time_offset_s": "--time-offset",
+    "extract.max_frames": "--max-frames",
+    "camera.detector": "--camera-detector",
+    "camera.weights": "--weights",
+    "camera.detections_file": "--camera-detections",
+    "camera.min_box_px": "--min-box",
+    "lidar.detections_file": "--lidar-detections",
+    "lidar.eps_m": "--eps",
+    "lidar.min_points": "--min-points",
+    "lidar.ground_margin_m": "--ground-margin",
+    "lidar.max_range_m": "--max-range",
+    "match.model": "--model",
+    "match.labels": "--labels",
+    "match.threshold": "--threshold",
+    "match.epochs": "--epochs",
+    "match.device": "--device",
+    "coarse.ransac_threshold_px": "--threshold",
+    "coarse.block_px": "--block",
+    "refine.interval_frames": "--interval",
+    "refine.gate_px": "--gate",
+    "attention.enabled": "--attention",
+    "attention.device": "--device",
+    "attention.epochs": "--attention-epochs",
+    "attention.every_k_frames": "--attention-every",
+    "attention.tokens": "--tokens",
+}
 
 
 def read_config_file(path: Path) -> Config:
     """Defaults updated by a YAML file shaped like `calib config dump` (any subset of its keys).
 
-    Unknown sections or keys and values of the wrong type are errors naming the file and the key."""
+    Unknown sections or keys and invalid values are errors naming the file, the key and the valid range."""
     import yaml
 
     try:
-        document = yaml.safe_load(path.read_text())
+        text = path.read_text()
+    except IsADirectoryError as error:
+        raise InputError(f"{path}: is a directory, not a config file; give a YAML file") from error
     except OSError as error:
         raise InputError(f"{path}: cannot read the config file ({error.strerror})") from error
+    except UnicodeDecodeError as error:
+        raise InputError(
+            f"{path}: not a text file, so not a YAML config; start from `calib config dump`"
+        ) from error
+    try:
+        document = yaml.safe_load(text)
     except yaml.YAMLError as error:
-        raise InputError(f"{path}: not valid YAML ({error}); start from `calib config dump`") from error
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or "cannot be parsed"
+        raise InputError(
+            f"{path}: not valid YAML{where} ({problem}); start from `calib config dump`"
+        ) from error
     config = Config()
     if document is None:
         return config
@@ -37,32 +82,54 @@ def read_config_file(path: Path) -> Config:
         section = getattr(config, name)
         if not isinstance(values, dict):
             raise InputError(f"{path}: section '{name}' must hold key: value lines")
-        known = {field.name: field for field in dataclasses.fields(section)}
+        known = {field.name for field in dataclasses.fields(section)}
         for key, value in values.items():
             if f"{name}.{key}" in REMOVED_KEYS:
                 raise InputError(f"{path}: '{name}.{key}' was removed: {REMOVED_KEYS[f'{name}.{key}']}")
             if key not in known:
                 raise InputError(f"{path}: unknown key '{name}.{key}'; see `calib config dump`")
-            default = getattr(section, key)
-            if value is not None and default is not None and not _same_kind(default, value):
-                raise InputError(f"{path}: '{name}.{key}' must be {type(default).__name__}, not {value!r}")
+            problem = value_problem(f"{name}.{key}", value)
+            if problem:
+                raise InputError(f"{path}: '{name}.{key}' {problem}")
         sections[name] = dataclasses.replace(section, **values)
     return dataclasses.replace(config, **sections)
 
 
-def _same_kind(default: Any, value: Any) -> bool:
-    if isinstance(default, bool) or isinstance(value, bool):
-        return isinstance(default, bool) and isinstance(value, bool)
-    if isinstance(default, float):
-        return isinstance(value, int | float)
-    return isinstance(value, type(default))
+def check_option(key: str, value: Any, flag: str | None = None) -> None:
+    """An InputError naming the option when `value` is outside `key`'s valid range (`config.LIMITS`)."""
+    problem = value_problem(key, value)
+    if problem:
+        raise InputError(
+            f"{flag or OPTION_FLAGS.get(key, key)} {_shown(value)}: {problem.split(', not ')[0]}"
+        )
+
+
+def _shown(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def build_config(work: Path | None = None, **sections: dict[str, Any]) -> Config:
     """The config file's values (or the defaults), updated by the non-None options given per
-    section (e.g. extract={...})."""
+    section (e.g. extract={...}); an invalid option or file value is an InputError naming it and its range."""
     config = read_config_file(CONFIG_FILE[0]) if CONFIG_FILE else Config()
+    given = set()
+    for name, values in sections.items():
+        for key, value in values.items():
+            if value is not None:
+                check_option(f"{name}.{key}", value)
+                given.add(f"{name}.{key}")
     updates = {}
     for name, values in sections.items():
         updates[name] = with_updates(getattr(config, name), **values)
-    return dataclasses.replace(config, **updates)
+    merged = dataclasses.replace(config, **updates)
+    problems = config_problems(merged)
+    if problems:
+        key, problem = problems[0]
+        if key in given:
+            source = OPTION_FLAGS.get(key, key)
+        elif CONFIG_FILE:
+            source = f"{CONFIG_FILE[0]}: '{key}'"
+        else:
+            source = f"'{key}'"
+        raise InputError(f"{source} {problem}")
+    return merged

@@ -15,7 +15,7 @@ from calibrefine_cli.detect.camera import BackgroundModel, CameraDetections, Yol
 from calibrefine_cli.detect.footprint import complete_footprints
 from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign_frames, read_detection_table
 from calibrefine_cli.detect.lidar import Clusters, RangeBackground, clusters_from_boxes
-from calibrefine_cli.errors import InputError
+from calibrefine_cli.errors import AmbiguousError, InputError
 from calibrefine_cli.io.artifacts import rows_by_frame, write_json, write_npz, write_table
 from calibrefine_cli.io.extract import FrameStore
 
@@ -108,6 +108,28 @@ class _LidarRunner:
             self.worker.close()
 
 
+def capture_span_s(store: FrameStore) -> float:
+    """Seconds from the first to the last image stamp, summed over the captures of a pooled store."""
+    stamps = np.asarray(store.table["image_stamp_ns"], np.int64)
+    captures = np.asarray(store.table.get("capture", np.zeros(len(stamps), np.int64)))
+    return (
+        float(sum(np.ptp(stamps[captures == c]) for c in np.unique(captures)) / 1e9) if len(stamps) else 0.0
+    )
+
+
+def require_background_capture(store: FrameStore, camera: CameraDetectConfig) -> None:
+    """Refuse (exit 4) a capture too short for the camera background detector to learn the empty road."""
+    frames, span = len(store), capture_span_s(store)
+    if frames >= camera.min_background_frames and span >= camera.min_background_seconds:
+        return
+    raise AmbiguousError(
+        f"{store.directory.parent}: {frames} frames over {span:.1f} s are too few for the camera background detector, "
+        f"which learns the empty road from the capture itself (it needs {camera.min_background_frames} frames "
+        f"over {camera.min_background_seconds:g} s of moving traffic); record longer, or give the camera's boxes "
+        f"(calib detect -w {store.directory.parent} --camera-detections FILE; docs/short_captures.md)"
+    )
+
+
 def detect_frames(
     store: FrameStore,
     out_dir: Path,
@@ -142,6 +164,8 @@ def detect_frames(
         imported_camera, unmatched_camera_rows = _import_camera(Path(camera.detections_file), store)
     elif camera.detector not in ("yolo", "background"):
         raise InputError(f"unknown camera detector '{camera.detector}'; choose background, yolo or import")
+    if camera.detector == "background":
+        require_background_capture(store, camera)
     in_worker = 0 <= lidar.parallel_min_frames <= count
     # the background detector works at half size or less: decode large JPEGs at half size (DCT scaling,
     # ~2x cheaper). Crops then come from the half-size image too, which costs matching accuracy below
@@ -324,9 +348,32 @@ def _append_clusters(rows: dict[str, list[Any]], frame: int, clusters: Clusters)
         rows["score"].append(float(clusters.scores[index]))
 
 
+def require_rows_on_frames(
+    path: Path, table: dict[str, np.ndarray], frames: np.ndarray, frame_stamps: np.ndarray, kind: str
+) -> None:
+    """An InputError when a detections table has no rows, or none of them lands on a frame of this capture."""
+    if len(frames) == 0:
+        raise InputError(f"{path}: holds no boxes (a header only); give one row per detected object")
+    if np.all(frames < 0):
+        stamps = np.asarray(table["stamp_ns"], np.int64)
+        raise InputError(
+            f"{path}: none of its {len(stamps)} rows has a stamp within 1 ms of a paired {kind} "
+            f"(rows {stamps.min()}..{stamps.max()} ns, {kind}s {int(frame_stamps.min())}..{int(frame_stamps.max())} ns); "
+            f"stamp_ns must be the {kind} message's header stamp in nanoseconds, from this capture"
+        )
+
+
 def _import_camera(path: Path, store: FrameStore) -> tuple[dict[int, CameraDetections], int]:
     table = read_detection_table(path, CAMERA_COLUMNS)
     frames = assign_frames(np.asarray(table["stamp_ns"], np.int64), store.table["image_stamp_ns"])
+    require_rows_on_frames(path, table, frames, store.table["image_stamp_ns"], "image")
+    width, height = store.image_size
+    x0, y0, x1, y1 = (np.asarray(table[k], float) for k in ("x0", "y0", "x1", "y1"))
+    if not np.any((x1 > 0) & (x0 < width) & (y1 > 0) & (y0 < height)):
+        raise InputError(
+            f"{path}: none of its {len(x0)} boxes overlaps the {width} x {height} image; the boxes must be in "
+            "pixels of this camera's full-resolution image (x0, y0 the top-left corner)"
+        )
     out: dict[int, CameraDetections] = {}
     labels = table.get("label")
     scores = table.get("score")
@@ -352,6 +399,7 @@ def _import_lidar(
 ) -> tuple[dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]], int]:
     table = read_detection_table(path, LIDAR_COLUMNS)
     frames = assign_frames(np.asarray(table["stamp_ns"], np.int64), store.table["cloud_stamp_ns"])
+    require_rows_on_frames(path, table, frames, store.table["cloud_stamp_ns"], "sweep")
     labels = table.get("label")
     scores = table.get("score")
     out: dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]] = {}

@@ -3,7 +3,8 @@
 Every stage writes its outputs to temporary files and renames them into place, then writes
 `manifest.json` last. A stage without a manifest (killed, failed) is stale, so nothing half-written
 ever looks valid. The manifest records the stage parameters, its inputs' fingerprints, the tool
-version, timings and counts; `stage_is_current` compares all of these.
+version, timings, counts and each output's size and SHA-1; `stage_is_current` compares all of these, and a
+stage reading an upstream stage's outputs (`stage_run_id`) refuses ones that changed since they were written.
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 import numpy as np
 
@@ -30,7 +31,12 @@ MANIFEST = "manifest.json"
 @contextlib.contextmanager
 def atomic_path(target: Path) -> Iterator[Path]:
     """Yield a temporary path beside `target`; rename it onto `target` only if the block succeeds."""
-    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as error:
+        raise ArtifactError(
+            f"{target}: cannot create its folder, {error.filename} is a file, not a directory; choose another path"
+        ) from error
     handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(handle)
     temp_path = Path(temporary)
@@ -69,6 +75,12 @@ def read_json(path: Path) -> dict[str, Any]:
             data = json.load(stream)
     except FileNotFoundError as error:
         raise ArtifactError(f"{path}: missing; run the stage that writes it first") from error
+    except IsADirectoryError as error:
+        raise ArtifactError(
+            f"{path}: is a directory, not a JSON file; remove it and rerun its stage"
+        ) from error
+    except UnicodeDecodeError as error:
+        raise ArtifactError(f"{path}: not a text (JSON) file; rerun its stage with --force") from error
     except json.JSONDecodeError as error:
         raise ArtifactError(f"{path}: not valid JSON ({error}); rerun its stage with --force") from error
     if not isinstance(data, dict):
@@ -185,12 +197,13 @@ class StageRun:
     def finish(
         self, outputs: list[str], counts: Mapping[str, Any], extra: Mapping[str, Any] | None = None
     ) -> str:
-        sizes = {}
+        sizes, digests = {}, {}
         for name in outputs:
             path = self.stage_dir / name
             if not path.exists():
                 raise ArtifactError(f"{path}: stage {self.stage} did not write it")
             sizes[name] = path.stat().st_size
+            digests[name] = content_digest(path)
         run_id = params_digest(
             {"params": self.params, "inputs": self.inputs, "sizes": sizes, "t": time.time()}
         )
@@ -202,6 +215,7 @@ class StageRun:
             "params_digest": params_digest(self.params),
             "inputs": self.inputs,
             "outputs": sizes,
+            "digests": digests,
             "counts": dict(counts),
             "seconds": round(time.perf_counter() - self.started, 3),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -224,19 +238,27 @@ def begin_stage(stage_dir: Path, stage: str, params: dict[str, Any], inputs: dic
             f"{stage_dir}: cannot write the work directory ({error.strerror}); choose a writable --work"
         ) from error
     manifest = stage_dir / MANIFEST
-    if manifest.exists():
+    if manifest.is_dir():
+        raise ArtifactError(f"{manifest}: is a directory, not a stage manifest; remove it and rerun")
+    if manifest.exists() or manifest.is_symlink():
         manifest.unlink()
     return StageRun(stage_dir, stage, params, inputs, time.perf_counter())
 
 
 def load_manifest(stage_dir: Path) -> dict[str, Any] | None:
     path = stage_dir / MANIFEST
-    if not path.exists():
+    if not path.is_file():
         return None
     try:
-        return read_json(path)
+        manifest = read_json(path)
     except ArtifactError:
         return None
+    # a manifest without what every stage writes (emptied, edited) is no record of a finished stage
+    if not {"stage", "run_id", "outputs", "inputs"} <= manifest.keys() or not isinstance(
+        manifest["outputs"], dict
+    ):
+        return None
+    return manifest
 
 
 def stage_is_current(stage_dir: Path, params: dict[str, Any], inputs: dict[str, str]) -> bool:
@@ -248,11 +270,36 @@ def stage_is_current(stage_dir: Path, params: dict[str, Any], inputs: dict[str, 
         return False
     if manifest.get("params_digest") != params_digest(params) or manifest.get("inputs") != inputs:
         return False
+    return damaged_output(stage_dir, manifest) is None
+
+
+_DIGESTS: dict[tuple[str, int, int], str] = {}  # (path, size, mtime ns) -> digest, for files this process saw
+
+
+def content_digest(path: Path) -> str:
+    """SHA-1 of a file's whole content (about 1 GB/s; the 300-sweep bag's blobs take ~0.3 s), remembered for
+    as long as the file's size and modification time stay the same in this process."""
+    status = path.stat()
+    key = (str(path.resolve()), status.st_size, status.st_mtime_ns)
+    if key not in _DIGESTS:
+        with open(path, "rb") as stream:
+            _DIGESTS[key] = hashlib.file_digest(stream, "sha1").hexdigest()
+    return _DIGESTS[key]
+
+
+def damaged_output(stage_dir: Path, manifest: Mapping[str, Any]) -> str | None:
+    """Why one of the stage's outputs is not what its manifest recorded (missing, resized, other content),
+    or None when all are intact."""
+    digests = manifest.get("digests", {})
     for name, size in manifest.get("outputs", {}).items():
         path = stage_dir / name
-        if not path.exists() or path.stat().st_size != size:
-            return False
-    return True
+        if not path.is_file():
+            return f"{path} is missing"
+        if path.stat().st_size != size:
+            return f"{path} has {path.stat().st_size} bytes, not the {size} its stage wrote"
+        if name in digests and content_digest(path) != digests[name]:
+            return f"{path} changed since its stage wrote it (same size, other content)"
+    return None
 
 
 def stage_run_id(stage_dir: Path) -> str:
@@ -262,4 +309,85 @@ def stage_run_id(stage_dir: Path) -> str:
         raise ArtifactError(
             f"{stage_dir}: no finished '{stage_dir.name}' stage here; run `calib {stage_dir.name}` first"
         )
+    damage = damaged_output(stage_dir, manifest)
+    if damage:
+        raise ArtifactError(f"{damage}; rerun `calib {manifest['stage']} --force` (or delete {stage_dir})")
     return str(manifest["run_id"])
+
+
+LOCK_FILE = ".calib.lock"
+_HELD_LOCKS: dict[str, tuple[int, int]] = {}  # resolved work dir -> (file descriptor, depth)
+
+
+@contextlib.contextmanager
+def work_lock(work: Path) -> Iterator[None]:
+    """Hold the work directory's lock (an flock on `work/.calib.lock`) for the block; re-entrant in one process.
+
+    Two runs writing one work directory would mix their stages (one run returning the other's calibration),
+    so a second process is refused at once with an ArtifactError naming the holder's pid."""
+    import fcntl
+
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        key = str(work.resolve())
+    except OSError as error:
+        raise ArtifactError(
+            f"{work}: cannot create the work directory ({error.strerror}); choose a writable --work"
+        ) from error
+    if key in _HELD_LOCKS:
+        descriptor, depth = _HELD_LOCKS[key]
+        _HELD_LOCKS[key] = (descriptor, depth + 1)
+        try:
+            yield
+        finally:
+            descriptor, depth = _HELD_LOCKS[key]
+            _HELD_LOCKS[key] = (descriptor, depth - 1)
+        return
+    path = work / LOCK_FILE
+    try:
+        descriptor = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as error:
+        raise ArtifactError(
+            f"{work}: cannot write the work directory ({error.strerror}); choose a writable --work"
+        ) from error
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(descriptor, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(descriptor)
+        raise ArtifactError(
+            f"{work}: another calib run (pid {holder}) is using this work directory; wait for it to finish "
+            "or choose another --work"
+        ) from None
+    os.ftruncate(descriptor, 0)
+    os.pwrite(descriptor, f"{os.getpid()}\n".encode(), 0)
+    _HELD_LOCKS[key] = (descriptor, 1)
+    try:
+        yield
+    finally:
+        _, depth = _HELD_LOCKS[key]
+        if depth <= 1:
+            del _HELD_LOCKS[key]
+            fcntl.flock(descriptor, fcntl.LOCK_UN)
+            os.close(descriptor)
+        else:
+            _HELD_LOCKS[key] = (descriptor, depth - 1)
+
+
+Function = TypeVar("Function", bound=Callable[..., Any])
+
+
+def holds_work_lock(function: Function) -> Function:
+    """Run `function` holding the lock (`work_lock`) of its `work` argument."""
+    import functools
+    import inspect
+
+    signature = inspect.signature(function)
+
+    @functools.wraps(function)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        work = Path(signature.bind(*args, **kwargs).arguments["work"])
+        with work_lock(work):
+            return function(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.config import ExtractConfig
-from calibrefine_cli.errors import BagError, InputError
+from calibrefine_cli.errors import ArtifactError, BagError, InputError
 from calibrefine_cli.io.artifacts import atomic_open, read_json, read_table, write_json, write_table
 from calibrefine_cli.io.bag import find_topics, iter_messages, open_bag, stamp_ns
 from calibrefine_cli.io.images import (
@@ -136,6 +136,14 @@ def extract_bag(
             raise BagError(f"{bag}: topic {topics.image} has no messages; the bag holds no images")
         clouds = np.asarray(cloud_stamps, np.int64)
         images = np.asarray(image_stamps, np.int64)
+        for topic, stamps in ((topics.cloud, clouds), (topics.image, images)):
+            distinct = np.unique(stamps).size
+            if stamps.size > 1 and distinct * 2 <= stamps.size:
+                raise BagError(
+                    f"{bag}: topic {topic}: {stamps.size - distinct} of its {stamps.size} messages repeat another's "
+                    f"header stamp (first {int(stamps[0])} ns); sweeps and images are paired by header stamp, so the "
+                    "driver must stamp each message with its capture time: fix the stamps and re-record"
+                )
         nearest = pair_stamps(clouds, images, config.time_offset_s, config.max_dt_s)
         paired = np.flatnonzero(nearest >= 0)
         if config.max_frames is not None:
@@ -170,7 +178,12 @@ def extract_bag(
                     cloud_frame = frame_of_cloud.get(cloud_index)
                     if cloud_frame is None:
                         continue
-                    points, dropped = cloud_to_array(message)
+                    try:
+                        points, dropped = cloud_to_array(message)
+                    except InputError as error:
+                        raise BagError(
+                            f"{bag}: topic {topics.cloud}, message {cloud_index}: {error}"
+                        ) from error
                     cloud_stream.write(points.astype(np.float32).tobytes())
                     cloud_slot[cloud_frame] = (cloud_position, points.shape[0], dropped)
                     cloud_position += points.shape[0]
@@ -247,8 +260,27 @@ class FrameStore:
         self._images = [_map(source / "images.bin") for source in sources]
         self._clouds = [_map(source / "clouds.bin") for source in sources]
         self._capture = np.asarray(self.table.get("capture", np.zeros(len(self.table["frame"]), np.int64)))
+        self._check_blobs(sources)
         info_path = sources[0] / "camera_info.json"
         self.camera_info = read_json(info_path) if info_path.exists() else None
+
+    def _check_blobs(self, sources: list[Path]) -> None:
+        """An ArtifactError when a blob is shorter than the frame table says (truncated after extract)."""
+        for index, source in enumerate(sources):
+            rows = self._capture == index
+            if not rows.any():
+                continue
+            image_end = int((self.table["image_offset"][rows] + self.table["image_size"][rows]).max())
+            cloud_end = int((self.table["cloud_offset"][rows] + self.table["cloud_points"][rows]).max()) * 20
+            for name, blob, end in (
+                ("images.bin", self._images[index], image_end),
+                ("clouds.bin", self._clouds[index], cloud_end),
+            ):
+                if len(blob) < end:
+                    raise ArtifactError(
+                        f"{source / name}: {len(blob)} bytes, but its frame table needs {end}; the file was "
+                        "truncated after extract: rerun `calib extract --force`"
+                    )
 
     def __len__(self) -> int:
         return int(self.table["frame"].shape[0])

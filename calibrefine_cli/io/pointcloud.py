@@ -17,15 +17,28 @@ def cloud_dtype(fields: list[Any], point_step: int, big_endian: bool) -> np.dtyp
     """The structured dtype of one point from a message's `fields` (names, offsets, datatypes)."""
     order = ">" if big_endian else "<"
     names, formats, offsets = [], [], []
+    if point_step <= 0:
+        raise InputError(f"PointCloud2 point_step is {point_step}; a point needs at least one byte")
     for item in fields:
         if item.datatype not in DATATYPES:
             raise InputError(f"PointCloud2 field '{item.name}' has unknown datatype {item.datatype}")
+        if item.name in names:
+            raise InputError(f"PointCloud2 names the field '{item.name}' twice")
         count = max(int(getattr(item, "count", 1) or 1), 1)
         code = order + DATATYPES[item.datatype]
+        end = int(item.offset) + count * np.dtype(code).itemsize
+        if item.offset < 0 or end > point_step:
+            raise InputError(
+                f"PointCloud2 field '{item.name}' spans bytes {item.offset}-{end} of a {point_step}-byte point "
+                "(point_step smaller than its fields): the driver's cloud layout is inconsistent"
+            )
         names.append(item.name)
         formats.append(code if count == 1 else (code, (count,)))
         offsets.append(item.offset)
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    try:
+        return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    except ValueError as error:  # overlapping fields
+        raise InputError(f"PointCloud2 fields do not fit a {point_step}-byte point ({error})") from error
 
 
 def cloud_to_array(message: Any) -> tuple[np.ndarray, int]:
@@ -41,13 +54,27 @@ def cloud_to_array(message: Any) -> tuple[np.ndarray, int]:
         return np.zeros((0, 5), np.float32), 0
     dtype = cloud_dtype(list(message.fields), int(message.point_step), bool(message.is_bigendian))
     data = np.asarray(message.data, dtype=np.uint8)
-    row_step = int(message.row_step) or int(message.point_step) * int(message.width)
-    if message.height > 1 and row_step != message.point_step * message.width:
-        rows = data.reshape(int(message.height), row_step)[:, : message.point_step * message.width]
+    width, height, point_step = int(message.width), int(message.height), int(message.point_step)
+    row_step = int(message.row_step) or point_step * width
+    if row_step < point_step * width:
+        raise InputError(
+            f"PointCloud2 row_step {row_step} is shorter than a row of {width} points of {point_step} bytes: "
+            "the driver's cloud layout is inconsistent"
+        )
+    if height > 1 and row_step != point_step * width:
+        if data.size < height * row_step:
+            raise InputError(
+                f"PointCloud2 holds {data.size} bytes, {height * row_step} expected for {height} rows of "
+                f"{row_step} bytes: the message is truncated or its height/row_step are wrong"
+            )
+        rows = data[: height * row_step].reshape(height, row_step)[:, : point_step * width]
         data = np.ascontiguousarray(rows).reshape(-1)
     needed = count * dtype.itemsize
     if data.size < needed:
-        raise InputError(f"PointCloud2 holds {data.size} bytes, {needed} expected for {count} points")
+        raise InputError(
+            f"PointCloud2 holds {data.size} bytes, {needed} expected for {width} x {height} points of "
+            f"{point_step} bytes: the message is truncated or its width/height are wrong"
+        )
     points = np.frombuffer(data[:needed].tobytes(), dtype=dtype, count=count)
     names = dtype.names or ()
     for axis in ("x", "y", "z"):

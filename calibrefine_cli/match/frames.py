@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,16 @@ class DetectionSet:
     lidar_shape: np.ndarray = field(
         default_factory=lambda: np.zeros((0, 4))
     )  # (Nl, 4) sx, sy, sz [m], points
+
+    def within(self, first: int, last: int) -> DetectionSet:
+        """The same detections with every frame outside [first, last] emptied (a segment of the recording)."""
+        empty = np.zeros(0, np.int64)
+        keep = [first <= frame <= last for frame in range(self.frames)]
+        return dataclasses.replace(
+            self,
+            camera_rows=[rows if k else empty for rows, k in zip(self.camera_rows, keep, strict=True)],
+            lidar_rows=[rows if k else empty for rows, k in zip(self.lidar_rows, keep, strict=True)],
+        )
 
     def paired_frames(self) -> list[int]:
         """The frames with detections in both sensors."""

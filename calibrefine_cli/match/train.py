@@ -23,7 +23,13 @@ from torch import nn
 from calibrefine_cli.config import MatchConfig, narrowed
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
-from calibrefine_cli.learning import ema_update, fixed_threads, learning_rate_scale, torch_device
+from calibrefine_cli.learning import (
+    ema_update,
+    fixed_threads,
+    learning_rate_scale,
+    save_torch_payload,
+    torch_device,
+)
 from calibrefine_cli.match.checkpoint_paths import resolve_model
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
@@ -492,7 +498,6 @@ def save_checkpoint(
     finished_epochs: int,
     final: bool = False,
 ) -> None:
-    from calibrefine_cli.io.artifacts import atomic_path
 
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -505,8 +510,7 @@ def save_checkpoint(
         "finished_epochs": finished_epochs,
         "final": final,
     }
-    with atomic_path(path) as temporary:
-        torch.save(payload, temporary)
+    save_torch_payload(payload, path)
 
 
 CHECKPOINT_FORMAT = "calibrefine-cfd-2"  # 2: the model holds its reference homography

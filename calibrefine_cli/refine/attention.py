@@ -34,7 +34,13 @@ from torch import nn
 
 from calibrefine_cli.config import AttentionConfig
 from calibrefine_cli.errors import DegenerateError, ModelError
-from calibrefine_cli.learning import ema_update, fixed_threads, learning_rate_scale, torch_device
+from calibrefine_cli.learning import (
+    ema_update,
+    fixed_threads,
+    learning_rate_scale,
+    save_torch_payload,
+    torch_device,
+)
 
 Progress = Callable[[int, int], None]
 FORMAT = "calibrefine-attention-3"
@@ -409,7 +415,6 @@ def save_attention(
     image_size: tuple[int, int],
     history: list[dict[str, float]],
 ) -> None:
-    from calibrefine_cli.io.artifacts import atomic_path
 
     payload = {
         "format": FORMAT,
@@ -420,8 +425,7 @@ def save_attention(
         "image_size": list(image_size),
         "history": history,
     }
-    with atomic_path(path) as temporary:
-        torch.save(payload, temporary)
+    save_torch_payload(payload, path)
 
 
 def load_attention(path: Path) -> tuple[AttentionRefiner, dict[str, Any]]:

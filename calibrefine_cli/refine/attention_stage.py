@@ -23,6 +23,7 @@ from calibrefine_cli.config import AttentionConfig, Config, narrowed, scaled_pix
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
 from calibrefine_cli.geometry.sampling import block_balance_weights
+from calibrefine_cli.io.artifacts import holds_work_lock
 from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.refine.iterative import frame_matches
 
@@ -256,14 +257,15 @@ def refine_with_attention(
     }
 
 
+@holds_work_lock
 def run_attention(work: Path, config: Config, force: bool = False, progress: Any = None) -> Any:
     """The cached attention stage over a work directory whose refine stage is done."""
     from calibrefine_cli.evaluation import truth_errors
-    from calibrefine_cli.io.artifacts import begin_stage, read_json, stage_is_current, write_npz, write_table
+    from calibrefine_cli.io.artifacts import begin_stage, stage_is_current, write_npz, write_table
     from calibrefine_cli.match.frames import load_detections
     from calibrefine_cli.pipeline import _finished, _no_progress, upstream
     from calibrefine_cli.refine.attention import save_attention
-    from calibrefine_cli.refine.files import calibration_document, write_calibration
+    from calibrefine_cli.refine.files import calibration_document, read_calibration, write_calibration
 
     progress = progress or _no_progress
     stage_dir = work / "attention"
@@ -272,8 +274,7 @@ def run_attention(work: Path, config: Config, force: bool = False, progress: Any
     if not force and stage_is_current(stage_dir, params, inputs):
         return _finished(stage_dir, "attention", True)
     run = begin_stage(stage_dir, "attention", params, inputs)
-    refine = read_json(work / "refine" / "calibration.json")
-    H = np.array(refine["H_pixel_from_lidar_ground"], float)
+    H, refine = read_calibration(work / "refine" / "calibration.json")
     det = load_detections(work)
     attention = scaled_pixels(config.attention, det.image_size[0])
     data = build_attention_data(work, det, H, attention, attention.gate_px)
@@ -309,7 +310,7 @@ def run_attention(work: Path, config: Config, force: bool = False, progress: Any
     truth = truth_errors(
         work,
         {
-            "coarse": np.array(read_json(work / "coarse" / "calibration.json")["H_pixel_from_lidar_ground"]),
+            "coarse": read_calibration(work / "coarse" / "calibration.json")[0],
             "iterative": H,
             "attention": outcome["global_H"],
         },

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli import __version__
+from calibrefine_cli.errors import CalibError, DegenerateError
 from calibrefine_cli.io.artifacts import atomic_open, write_json
 
 DIRECTION = (
@@ -50,9 +51,41 @@ def write_calibration(directory: Path, document: dict[str, Any]) -> tuple[Path, 
 
     json_path = directory / "calibration.json"
     yaml_path = directory / "calibration.yaml"
+    try:
+        calibration_matrix(document, json_path)
+    except CalibError as error:
+        raise DegenerateError(
+            f"the {document.get('stage', 'calibration')} fit is not a finite, invertible homography; the "
+            "correspondences do not determine one (record more frames or more moving objects)"
+        ) from error
     write_json(json_path, document)
     plain = json.loads(json_text(document))
     with atomic_open(yaml_path, "w") as stream:
         stream.write(f"# {DIRECTION}\n")
         yaml.safe_dump(plain, stream, sort_keys=False, default_flow_style=None)
     return json_path, yaml_path
+
+
+def calibration_matrix(document: dict[str, Any], path: Path) -> np.ndarray:
+    """H (3, 3) float64 of a calibration document, checked: present, 3 x 3, finite and invertible."""
+    from calibrefine_cli.errors import ArtifactError
+
+    value = document.get("H_pixel_from_lidar_ground")
+    try:
+        H = np.asarray(value, float)
+    except (TypeError, ValueError):
+        H = np.zeros(0)
+    if H.shape != (3, 3) or not np.isfinite(H).all() or abs(np.linalg.det(H)) < 1e-300 or H[2, 2] == 0:
+        reason = (
+            "has no 'H_pixel_from_lidar_ground'" if value is None else "holds no finite, invertible 3 x 3 H"
+        )
+        raise ArtifactError(f"{path}: {reason}; rerun the stage that wrote it with --force")
+    return H
+
+
+def read_calibration(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """(H (3, 3), the whole document) of a saved calibration.json, checked (`calibration_matrix`)."""
+    from calibrefine_cli.io.artifacts import read_json
+
+    document = read_json(path)
+    return calibration_matrix(document, path), document

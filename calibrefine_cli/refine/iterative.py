@@ -10,14 +10,15 @@ own greedy matches, as a truncated mean over all camera detections: min(distance
 unmatched detection counting cap. The denominator is the same for both, so neither gains by
 matching fewer pairs. H_new replaces H_best only if its score is lower.
 
-Monitor: the median difference between the last W frames' residuals and the baseline residuals at
-the same image places (nearest baseline matches); a shift larger than `monitor_min_shift_px` and
-`monitor_z` standard errors, held over `monitor_persist` frames with matches in a row, flags a decalibration. The projection is
-then shifted by the measured offset and pairs are re-acquired from the flag on. Once a window of
-frames (and `monitor_refit_pairs` pairs) has passed, the flag is verified: the matrix before the flag,
-the shifted one and a refit from the new pairs compete by the fair score on the frames since the flag.
-If the old matrix wins, the flag was a false alarm: it is marked dismissed and the old state restored.
-Re-convergence is the first frame whose window residual is back under the threshold with the new H.
+Monitor (`refine/monitor.py`): a windowed change test on the residuals of new matches against the baseline
+residual field under the same H, in units of the spread the same statistic has on the run's own stable
+frames, over the whole image and in its regions; `monitor_persist` frames with matches in a row over
+`monitor_threshold` flag a decalibration. The projection is then shifted by the measured offset and pairs are
+re-acquired from the flag on. Once a window of frames (and `monitor_refit_pairs` pairs) has passed, the flag is
+verified: the matrix before the flag, the shifted one and a refit from the new pairs compete by the fair score
+on the frames since the flag. If the old matrix wins, the flag was a false alarm: it is marked dismissed and the
+old state restored. Re-convergence is the first frame whose window residual is back under
+`monitor_min_shift_px` with the new H. The result lists its segments: the frames each H holds for.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from calibrefine_cli.geometry.homography import (
 from calibrefine_cli.geometry.sampling import block_sample, match_points
 from calibrefine_cli.match.bootstrap import project_in_front
 from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.refine.monitor import ChangeMonitor, Entry, MonitorSettings
 
 
 def frame_matches(
@@ -73,6 +75,15 @@ def fair_score(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float,
     return total / count if count else float("inf")
 
 
+@dataclass(frozen=True)
+class Segment:
+    """The frames one H holds for: a new segment starts at each verified decalibration flag."""
+
+    first_frame: int
+    last_frame: int
+    H: np.ndarray  # (3, 3)
+
+
 @dataclass
 class RefineResult:
     H: np.ndarray
@@ -83,6 +94,7 @@ class RefineResult:
         default_factory=list
     )  # accumulated (frame, camera row, lidar row)
     final_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    segments: list[Segment] = field(default_factory=list)
 
 
 def iterative_refinement(
@@ -98,15 +110,15 @@ def iterative_refinement(
     accumulated set A (dropped, like every accumulated pair, when a decalibration is flagged)."""
     H_best = H0.copy()
     accumulated: list[tuple[int, int, int]] = list(initial_pairs or [])
-    residual_log: list[
-        tuple[int, np.ndarray, np.ndarray]
-    ] = []  # (frame, camera points, residual vectors) under the H in force
+    residual_log: list[Entry] = []  # per frame: camera points and residual vectors under the H in force
+    monitor = ChangeMonitor(monitor_settings(config), det.image_size)
     result = RefineResult(H_best)
     start_frame = 0  # first frame of the current accumulation (moves on a decalibration flag)
     adopted_frame = 0  # frame from which the H in force has been used
     recovering_since: int | None = None
     prior_H, prior_accumulated, prior_start, prior_adopted = H_best, accumulated, 0, 0
     persisted = 0
+    segment_start = 0  # first frame of the H in force (moves on at a verified flag)
     for frame in range(det.frames):
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         uv = det.camera_uv[camera_rows]
@@ -120,13 +132,14 @@ def iterative_refinement(
             accumulated.extend(
                 (frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept
             )
-        residual_log.append((frame, uv[camera_index] if len(lidar_index) else np.zeros((0, 2)), residuals))
-        shift, z_score, offset = _monitor(
-            residual_log, frame, adopted_frame, config.monitor_window, config.monitor_cell_px
+        residual_log.append(
+            Entry(frame, uv[camera_index] if len(lidar_index) else np.zeros((0, 2)), residuals)
         )
+        verdict = monitor.test([e for e in residual_log if e.frame >= adopted_frame], frame)
+        offset = verdict.global_shift
         flagged = False
         exceeded = (
-            recovering_since is None and shift > config.monitor_min_shift_px and z_score > config.monitor_z
+            recovering_since is None and verdict.tested and verdict.statistic > config.monitor_threshold
         )
         if not exceeded:
             persisted = 0
@@ -147,6 +160,7 @@ def iterative_refinement(
             H_best = translation @ H_best
             H_best /= abs(H_best[2, 2])
             adopted_frame = frame + 1
+            monitor.reset()
             accumulated = []
             start_frame = frame + 1
         elif recovering_since is not None and (
@@ -177,8 +191,9 @@ def iterative_refinement(
                 # a false alarm: the old matrix still explains the new frames best; restore its state
                 result.flags[-1]["dismissed"] = True
                 H_best, start_frame = prior_H, prior_start
-                adopted_frame = max(prior_adopted, frame + 1 - 10 * config.monitor_window)
+                adopted_frame = max(prior_adopted, frame + 1 - config.monitor_baseline_frames)
                 residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
+                monitor.reset()
                 accumulated = prior_accumulated + accumulated
             else:
                 result.flags[-1]["dismissed"] = False
@@ -187,9 +202,12 @@ def iterative_refinement(
                     with contextlib.suppress(DegenerateError):
                         candidates["refit"] = recalibrate(det, accumulated, config)
                 H_best = candidates[winner]
+                result.segments.append(Segment(segment_start, start_frame - 1, prior_H))
+                segment_start = start_frame
                 # the monitor's baseline: the frames since the flag, re-matched under the new matrix
                 adopted_frame = start_frame
                 residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
+                monitor.reset()
         elif (
             result.flags
             and not result.flags[-1].get("dismissed")
@@ -205,8 +223,9 @@ def iterative_refinement(
             {
                 "frame": frame,
                 "matches": len(lidar_index),
-                "shift_px": shift,
-                "z": z_score,
+                "shift_px": float(np.hypot(*verdict.shift)),
+                "statistic": verdict.statistic,
+                "region": verdict.region,
                 "flagged": flagged,
                 "recovering": recovering_since is not None,
             }
@@ -216,11 +235,15 @@ def iterative_refinement(
             H_best = _recalibration_step(det, H_best, accumulated, start_frame, frame, config, result)
             if H_best is not previous:
                 # re-match the recent frames under the new matrix so the monitor keeps a baseline (no blind warm-up)
-                adopted_frame = max(start_frame, frame + 1 - 10 * config.monitor_window)
+                adopted_frame = max(
+                    start_frame, frame + 1 - config.monitor_baseline_frames - config.monitor_window
+                )
                 residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
+                monitor.reset()
         if callable(progress):
             progress(frame + 1, det.frames)
     result.H = H_best
+    result.segments.append(Segment(segment_start, det.frames - 1, H_best))
     result.pairs = accumulated
     if accumulated:
         xy = det.lidar_xy[[p[2] for p in accumulated]]
@@ -229,73 +252,33 @@ def iterative_refinement(
     return result
 
 
-def _residual_entries(
-    H: np.ndarray, det: DetectionSet, frames: range, gate: float
-) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """(frame, matched camera points (K, 2), residuals (K, 2) px) of `frames` under H, for the monitor's log."""
+def monitor_settings(config: RefineConfig) -> MonitorSettings:
+    return MonitorSettings(
+        window=config.monitor_window,
+        baseline_frames=config.monitor_baseline_frames,
+        threshold=config.monitor_threshold,
+        min_shift_px=config.monitor_min_shift_px,
+        regions=config.monitor_regions,
+        persist=config.monitor_persist,
+    )
+
+
+def _residual_entries(H: np.ndarray, det: DetectionSet, frames: range, gate: float) -> list[Entry]:
+    """The monitor's log entries of `frames` under H: matched camera points (K, 2) and residuals (K, 2), px."""
     entries = []
     for frame in frames:
         uv = det.camera_uv[det.camera_rows[frame]]
         xy = det.lidar_xy[det.lidar_rows[frame]]
         lidar_index, camera_index = frame_matches(H, xy, uv, gate)
         if len(lidar_index):
-            entries.append((frame, uv[camera_index], uv[camera_index] - project(H, xy[lidar_index])))
+            entries.append(Entry(frame, uv[camera_index], uv[camera_index] - project(H, xy[lidar_index])))
         else:
-            entries.append((frame, np.zeros((0, 2)), np.zeros((0, 2))))
+            entries.append(Entry(frame, np.zeros((0, 2)), np.zeros((0, 2))))
     return entries
 
 
-def _monitor(
-    log: list[tuple[int, np.ndarray, np.ndarray]],
-    frame: int,
-    adopted_frame: int,
-    window: int,
-    cell_px: float,
-) -> tuple[float, float, np.ndarray]:
-    """Shift (px) of the last window's residuals from the baseline residual field, its z, and the shift vector.
-
-    Residuals of a homography vary over the image (the model's bias differs by place), so each recent
-    residual is compared with the median residual of its nearest baseline matches in the image; a bump
-    moves all of them the same way, a stable camera leaves the differences centred on zero. Residuals of
-    consecutive frames come from the same objects, so the standard error counts the distinct image cells
-    (cell_px squares) the recent matches fall in, not the matches; fewer than 5 cells decide nothing.
-    """
-    recent = [
-        (points, residuals) for f, points, residuals in log if f > frame - window and f >= adopted_frame
-    ]
-    baseline = [(points, residuals) for f, points, residuals in log if adopted_frame <= f <= frame - window]
-    if len(recent) < window or len(baseline) < window:
-        return 0.0, 0.0, np.zeros(2)
-    current_points = np.vstack([p for p, _ in recent])
-    current = np.vstack([r for _, r in recent])
-    reference_points = np.vstack([p for p, _ in baseline[-10 * window :]])
-    reference = np.vstack([r for _, r in baseline[-10 * window :]])
-    if len(current) < 10 or len(reference) < 10:
-        return 0.0, 0.0, np.zeros(2)
-    neighbours = min(7, len(reference))
-    # squared distances by one matrix product (the nearest neighbours are the same as by distance)
-    squared = (
-        (current_points**2).sum(1)[:, None]
-        + (reference_points**2).sum(1)[None, :]
-        - 2.0 * current_points @ reference_points.T
-    )
-    nearest = np.argpartition(squared, neighbours - 1, axis=1)[:, :neighbours]
-    expected = np.median(reference[nearest], axis=1)
-    difference = current - expected
-    offset = np.median(difference, axis=0)
-    spread = 1.4826 * np.median(np.abs(difference - offset), axis=0).mean() + 1e-6
-    effective = len(np.unique(np.floor(current_points / cell_px).astype(np.int64), axis=0))
-    if effective < 5:
-        return 0.0, 0.0, np.zeros(2)
-    return (
-        float(np.linalg.norm(offset)),
-        float(np.linalg.norm(offset) / (spread / np.sqrt(effective))),
-        offset,
-    )
-
-
-def _window_median_norm(log: list[tuple[int, np.ndarray, np.ndarray]], frame: int, window: int) -> float:
-    recent = [r for f, _, r in log if f > frame - window]
+def _window_median_norm(log: list[Entry], frame: int, window: int) -> float:
+    recent = [e.residuals for e in log if e.frame > frame - window]
     stacked = np.vstack(recent) if recent else np.zeros((0, 2))
     return float(np.linalg.norm(np.median(stacked, axis=0))) if len(stacked) >= 5 else float("inf")
 

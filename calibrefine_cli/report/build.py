@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.errors import ArtifactError
-from calibrefine_cli.io.artifacts import atomic_open, read_json, write_json
+from calibrefine_cli.io.artifacts import atomic_open, holds_work_lock, read_json, write_json
 from calibrefine_cli.report.collect import STAGE_NAMES, collect, stage_matrices, stage_pairs
 
 MARKER = ".calibrefine-report"
@@ -73,6 +73,7 @@ def _truth_pairs(work: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
     return (frames, xy, uv) if len(xy) else None
 
 
+@holds_work_lock
 def build_report(
     work: Path, out: Path, camera_info: Path | None = None, force: bool = False, figures: bool = True
 ) -> dict[str, Any]:

@@ -10,6 +10,7 @@ import numpy as np
 from calibrefine_cli import __version__
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import load_manifest, read_json, read_table
+from calibrefine_cli.refine.files import read_calibration
 
 STAGES = ("coarse", "refine", "attention")
 STAGE_NAMES = {"coarse": "Coarse", "refine": "Iterative", "attention": "Attention"}
@@ -43,9 +44,7 @@ def stage_matrices(work: Path) -> dict[str, np.ndarray]:
     out = {}
     for stage in STAGES:
         if is_current(work, stage):
-            out[stage] = np.array(
-                read_json(work / stage / "calibration.json")["H_pixel_from_lidar_ground"], float
-            )
+            out[stage] = read_calibration(work / stage / "calibration.json")[0]
     return out
 
 

@@ -60,10 +60,16 @@ class Agent:
     size: tuple[float, float, float]
     reflectivity: float
     color: tuple[int, int, int]
+    # a vehicle standing in a queue: it stands at arc length `hold_distance` (m) until `hold_until` (s), then drives
+    hold_distance: float | None = None
+    hold_until: float = 0.0
 
     def state(self, time: float) -> tuple[float, float, float] | None:
         """(x, y, yaw) at `time`, or None when the agent is not in the scene."""
-        distance = (time - self.start_time) * self.speed
+        if self.hold_distance is not None:
+            distance = self.hold_distance + max(0.0, time - self.hold_until) * self.speed
+        else:
+            distance = (time - self.start_time) * self.speed
         if distance < 0 or distance > self.cumulative[-1]:
             return None
         segment = int(np.clip(np.searchsorted(self.cumulative, distance) - 1, 0, len(self.route) - 2))
@@ -144,8 +150,16 @@ def _rotate(points: np.ndarray, quarter_turns: int) -> np.ndarray:
     return points @ rotation.T
 
 
-def make_agents(rng: np.random.Generator, duration_s: float, mean_objects: int) -> list[Agent]:
-    """Agents whose schedule keeps about `mean_objects` in the scene over [0, duration_s]."""
+def make_agents(
+    rng: np.random.Generator,
+    duration_s: float,
+    mean_objects: int,
+    queued_vehicles: int = 0,
+    queue_release_s: float = float("inf"),
+) -> list[Agent]:
+    """Agents whose schedule keeps about `mean_objects` in the scene over [0, duration_s], plus `queued_vehicles`
+    cars standing in queues at the four stop bars from the start until `queue_release_s` (s), when they drive on
+    (stopped traffic at a red light; inf: they stand through the whole recording)."""
     base = _eastbound_routes()
     lane_of = {
         "straight_inner": "inner",
@@ -157,12 +171,44 @@ def make_agents(rng: np.random.Generator, duration_s: float, mean_objects: int) 
     lane_speed: dict[tuple[int, str], float] = {}
     lane_free_at: dict[tuple[int, str], float] = {}
     agents: list[Agent] = []
+    queue_length: dict[tuple[int, str], float] = {}
+    for index in range(queued_vehicles):  # round robin over the arms' two straight lanes
+        arm, name = index % 4, ("straight_inner", "straight_outer")[(index // 4) % 2]
+        lane = (arm, lane_of[name])
+        route = _rotate(base[name], arm)
+        cumulative = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+        size = tuple(float(value * rng.uniform(0.92, 1.08)) for value in CLASS_SIZE["car"])
+        ahead = queue_length.get(lane, 0.0)
+        # the front bumper of the first car 1.5 m before the crosswalk; the route point is the car's centre
+        stop = SCENE_HALF_EXTENT - ROAD_HALF_WIDTH - 5.0 - 1.5 - ahead - size[0] / 2
+        queue_length[lane] = ahead + size[0] + 2.0
+        speed = float(rng.uniform(8.0, 11.5))
+        color = tuple(int(c) for c in rng.integers(30, 230, 3))
+        agents.append(
+            Agent(
+                len(agents),
+                "car",
+                route,
+                cumulative,
+                -1e9,
+                speed,
+                (size[0], size[1], size[2]),
+                float(rng.uniform(0.2, 0.8)),
+                (color[0], color[1], color[2]),
+                hold_distance=stop,
+                hold_until=queue_release_s,
+            )
+        )
+        # moving traffic in a queued lane waits until the queue has driven off
+        lane_free_at[lane] = max(
+            lane_free_at.get(lane, -1e9), queue_release_s + queue_length[lane] / speed + 1.0
+        )
     preroll = 14.0
     # mean dwell of an agent in the scene (s), for the arrival rate that keeps mean_objects present
     mean_dwell = 13.0
     rate = mean_objects / mean_dwell
     time = -preroll
-    identifier = 0
+    identifier = len(agents)
     while time < duration_s:
         time += float(rng.exponential(1.0 / rate))
         kind = str(rng.choice(CLASSES, p=[CLASS_MIX[c] for c in CLASSES]))

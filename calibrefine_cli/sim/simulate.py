@@ -77,6 +77,8 @@ class SimConfig:
     seed: int = 0
     frames: int = 300  # LiDAR sweeps
     objects: int = 14  # mean number of moving objects in the scene
+    queued_vehicles: int = 0  # cars standing in queues at the stop bars (stopped traffic)
+    queue_release_s: float = float("inf")  # s: when the queues drive off (inf: never)
     width: int = 1920
     height: int = 1080
     channels: int = 32
@@ -308,8 +310,25 @@ def simulate(
         )
     if config.image_format == "yuv422" and config.width % 2:
         raise InputError(f"--image-format yuv422 needs an even --width, not {config.width}")
-    if config.frames < 1:
-        raise InputError("--frames must be at least 1")
+    for option, value, low, high in (
+        ("--frames", config.frames, 1, 1_000_000),
+        ("--objects", config.objects, 0, 500),
+        ("--width", config.width, 32, 16384),
+        ("--height", config.height, 32, 16384),
+        ("--channels", config.channels, 2, 512),
+        ("--azimuth-steps", config.azimuth_steps, 16, 100_000),
+        ("--lidar-rate", config.lidar_rate_hz, 0.1, 100.0),
+        ("--camera-rate", config.camera_rate_hz, 0.1, 1000.0),
+        ("--camera-height", config.camera_height, 0.5, 200.0),
+        ("--focal", config.focal_px, 10.0, 100_000.0),
+        ("--jpeg-quality", config.jpeg_quality, 1, 100),
+        ("--bump-deg", config.bump_deg, -90.0, 90.0),
+        ("--clock-offset", config.clock_offset_s, -3600.0, 3600.0),
+    ):
+        if not low <= value <= high:  # NaN fails too
+            raise InputError(f"{option} {value:g}: give a value from {low:g} to {high:g}")
+    if config.lidar_min_elevation_deg >= config.lidar_max_elevation_deg:
+        raise InputError("--min-elevation must be below --max-elevation")
     truth_file, objects_file = truth_paths(out)
     if out.exists() or out.is_symlink():  # a dangling link too: the bag writer would refuse it
         if not force:
@@ -336,7 +355,7 @@ def simulate(
     K = camera.intrinsics()
     D = camera.distortion()
     duration = config.frames / config.lidar_rate_hz
-    agents = make_agents(rng, duration, config.objects)
+    agents = make_agents(rng, duration, config.objects, config.queued_vehicles, config.queue_release_s)
     statics = static_boxes()
     texture, texture_to_world = ground_texture()
     renderer = Renderer(camera, texture, texture_to_world, config.seed)

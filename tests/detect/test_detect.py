@@ -108,13 +108,18 @@ def test_lidar_worker_process_gives_the_same_tables_as_one_process(small_bag: Pa
     np.testing.assert_array_equal(one_points, two_points)
 
 
-def test_lidar_worker_error_reaches_the_user_as_one_line(small_bag: Path, tmp_path: Path) -> None:
-    run_extract(small_bag, tmp_path, Config())
+def test_lidar_worker_error_reaches_the_user_as_one_line(tmp_path: Path) -> None:
+    from tests.bags import handmade_bag
+
+    stamps = [2_000_000_000 + i * 100_000_000 for i in range(20)]
+    bag = handmade_bag(tmp_path / "no_points", stamps, stamps, points=0)  # every sweep empty
+    work = tmp_path / "w"
+    assert run_calib("extract", str(bag), "--work", str(work), "-q").returncode == 0
     config = tmp_path / "site.yaml"
-    config.write_text("lidar:\n  parallel_min_frames: 0\n  background_frames: 0\n")
-    result = run_calib("--config", str(config), "detect", "--work", str(tmp_path), "-q")
+    config.write_text("lidar:\n  parallel_min_frames: 0\n")  # LiDAR detection in the worker process
+    result = run_calib("--config", str(config), "detect", "--work", str(work), "-q")
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-    assert "LiDAR sweep" in result.stderr
+    assert "LiDAR sweep" in result.stderr and len(result.stderr.strip().splitlines()) == 1
 
 
 def test_nan_percentile_matches_numpy() -> None:
@@ -330,3 +335,24 @@ def test_a_mono8_bag_is_detected_about_as_well_as_its_colour_twin(tmp_path: Path
         )
     colour, mono = scores["jpeg"], scores["mono8"]
     assert mono.camera_recall >= colour.camera_recall - 0.2 and mono.camera_precision > 0.7
+
+
+def test_a_capture_too_short_for_the_camera_background_is_refused_with_what_it_needs(tmp_path: Path) -> None:
+    from tests.conftest import make_bag
+
+    bag = make_bag(tmp_path, "short", frames=10, seed=8)
+    work = tmp_path / "work"
+    assert run_calib("extract", str(bag), "--work", str(work), "-q").returncode == 0
+    result = run_calib("detect", "--work", str(work), "-q")
+    assert result.returncode == 4 and "Traceback" not in result.stderr, result.stderr
+    assert "10 frames over 0.9 s" in result.stderr and "--camera-detections" in result.stderr
+    assert not (work / "detect" / "manifest.json").exists()
+    # the camera's own boxes lift the refusal: the LiDAR background needs no long capture
+    frames = read_table(work / "extract" / "frames.parquet")
+    boxes = tmp_path / "boxes.csv"
+    boxes.write_text(
+        "stamp_ns,x0,y0,x1,y1\n"
+        + "".join(f"{int(stamp)},100,100,140,130\n" for stamp in frames["image_stamp_ns"])
+    )
+    result = run_calib("detect", "--work", str(work), "--camera-detections", str(boxes), "-q")
+    assert result.returncode == 0, result.stderr

@@ -58,3 +58,55 @@ def test_bump_is_flagged_and_recovered() -> None:
     uv = project(bumped, grid)
     inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
     assert reprojection_errors(result.H, grid[inside], uv[inside]).mean() < 2.5
+
+
+def tracked_traffic(
+    frames: int, rng: np.random.Generator, bump_frame: int | None = None, bump_px: float = 0.0
+) -> DetectionSet:
+    """Objects that cross the scene over 50-130 frames, each with its own lasting box-center bias (a tall truck's
+    center sits higher than a car's): residuals that are correlated from frame to frame, as on a real site."""
+    objects: list[
+        tuple[int, int, np.ndarray, np.ndarray, np.ndarray]
+    ] = []  # start, end, start xy, velocity, bias
+    for start in range(-130, frames, 6):
+        life = int(rng.integers(50, 130))
+        begin = rng.uniform([8, -25], [45, 25])
+        velocity = rng.normal(0, 0.25, 2)
+        bias = np.array([rng.normal(0, 2.0), -abs(rng.normal(0, 5.0))])
+        objects.append((start, start + life, begin, velocity, bias))
+    uv_all: list[np.ndarray] = []
+    xy_all: list[np.ndarray] = []
+    for frame in range(frames):
+        present = [o for o in objects if o[0] <= frame < o[1]]
+        xy = np.array([o[2] + (frame - o[0]) * o[3] for o in present]).reshape(-1, 2)
+        uv = project(H_TRUE, xy) + np.array([o[4] for o in present]).reshape(-1, 2)
+        uv = uv + rng.normal(0, 2.0, uv.shape)
+        if bump_frame is not None and frame >= bump_frame:
+            uv = uv + np.array([bump_px, 0.0])
+        inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
+        uv_all.append(uv[inside])
+        xy_all.append(xy)
+    return detection_set(uv_all, xy_all)
+
+
+def test_the_monitor_stays_silent_on_a_stable_camera_whose_traffic_biases_the_residuals() -> None:
+    for seed in (3, 4):
+        det = tracked_traffic(700, np.random.default_rng(seed))
+        result = iterative_refinement(det, H_TRUE, RefineConfig())
+        assert result.flags == [], result.flags
+        assert len(result.segments) == 1 and result.segments[0].last_frame == 699
+        assert any(m["statistic"] > 0 for m in result.monitor)  # it was testing, not blind
+
+
+def test_a_bump_in_biased_traffic_is_flagged_and_splits_the_recording_into_segments() -> None:
+    det = tracked_traffic(600, np.random.default_rng(5), bump_frame=300, bump_px=12.0)
+    result = iterative_refinement(det, H_TRUE, RefineConfig())
+    kept = [f for f in result.flags if not f.get("dismissed")]
+    assert len(kept) == 1 and 300 <= kept[0]["flagged_frame"] <= 350, result.flags
+    first, last = result.segments
+    assert first.first_frame == 0 and last.first_frame == first.last_frame + 1 == kept[0]["flagged_frame"] + 1
+    assert last.last_frame == 599
+    # the second segment's H is the first's moved by the bump
+    grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
+    moved = (project(last.H, grid) - project(first.H, grid)).mean(axis=0)
+    assert abs(moved[0] - 12.0) < 4.0 and abs(moved[1]) < 4.0, moved
