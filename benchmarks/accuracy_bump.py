@@ -96,7 +96,7 @@ def main() -> None:
                 delay = first["flagged_frame"] - args.bump_at if first else None
                 reconverged = (
                     first["reconverged_frame"] - args.bump_at
-                    if first and first["reconverged_frame"] >= 0
+                    if first and first.get("reconverged_frame") is not None
                     else None
                 )
                 early = [f["flagged_frame"] for f in flags if f["flagged_frame"] < args.bump_at]

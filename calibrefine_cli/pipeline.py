@@ -544,29 +544,36 @@ def run_pipeline(
     finally:
         for thread in preloads:  # never leave the interpreter with an import half done
             thread.join(timeout=10.0)
-    final_dir = work / "refine"
     if config.attention.enabled:
         from calibrefine_cli.refine.attention_stage import run_attention
 
         record(run_attention(work, config, False, progress))
-        final_dir = work / "attention"
-    document = read_json(final_dir / "calibration.json")
+    from calibrefine_cli.report.collect import stage_choice
+
+    chosen, scores = stage_choice(work)
+    document = read_json(work / chosen / "calibration.json")
     coarse = read_json(work / "coarse" / "calibration.json")
     refine = read_json(work / "refine" / "calibration.json")
     stages = {"coarse": coarse["metrics"], "iterative": refine["metrics"]}
     if config.attention.enabled:
-        stages["attention"] = document["metrics"]
+        stages["attention"] = read_json(work / "attention" / "calibration.json")["metrics"]
     return {
         "H": document["H_pixel_from_lidar_ground"],
         "H_direction": document["direction"],
         "stage": document["stage"],
         "aed_px": document["metrics"]["aed_px"],
         "rmse_px": document["metrics"]["rmse_px"],
+        "pairs": scores[chosen].matched_boxes,
+        "coverage": scores[chosen].coverage,
+        "stage_scores": {name: score.to_dict() for name, score in scores.items()},
         "evidence": refine["metrics"].get("evidence"),
         "stages": stages,
-        "truth": document.get("truth"),
-        "calibration_file": str((final_dir / "calibration.json").resolve()),
-        "calibration_yaml": str((final_dir / "calibration.yaml").resolve()),
+        # every stage's truth-pair errors (the last stage's document holds them all)
+        "truth": read_json(
+            work / ("attention" if config.attention.enabled else "refine") / "calibration.json"
+        ).get("truth"),
+        "calibration_file": str((work / chosen / "calibration.json").resolve()),
+        "calibration_yaml": str((work / chosen / "calibration.yaml").resolve()),
         "work": str(work.resolve()),
         "skipped": [r.stage for r in results if r.skipped],
         "seconds": {r.stage: r.manifest.get("seconds") for r in results},

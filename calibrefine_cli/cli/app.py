@@ -536,6 +536,14 @@ def refine(
     console.print(
         f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px; saved {summary['calibration_file']}"
     )
+    scores = summary["stage_scores"]
+    last = "attention" if "attention" in scores else "refine"
+    if summary["stage"] != {"refine": "iterative"}.get(last, last):
+        console.print(
+            f"[yellow]note:[/yellow] the {last} stage explains the frames worse than the {summary['stage']} one "
+            f"(score {scores[last]['score_px']:.2f} against the chosen {min(s['score_px'] for s in scores.values()):.2f} px, "
+            "refine/choice.py), so the result is the earlier H"
+        )
     truth = summary.get("truth")
     if truth:
         parts = [
@@ -578,6 +586,16 @@ def report(
             help="CI gate: exit 1 when the result's confidence (0..1, docs/short_captures.md) is lower."
         ),
     ] = None,
+    min_pairs: Annotated[
+        int | None,
+        typer.Option(help="CI gate: exit 1 when the chosen H matches fewer camera boxes (scored frames)."),
+    ] = None,
+    min_coverage: Annotated[
+        float | None,
+        typer.Option(
+            help="CI gate: exit 1 when the chosen H's matches cover a smaller share of the image (0..1, cells 1/8 of its width)."
+        ),
+    ] = None,
     junit: Annotated[
         Path | None, typer.Option(help="Write a JUnit XML file (one test case per metric, per run).")
     ] = None,
@@ -600,10 +618,18 @@ def report(
         ("--max-aed", max_aed, 0.0, math.inf),
         ("--max-rmse", max_rmse, 0.0, math.inf),
         ("--min-confidence", min_confidence, 0.0, 1.0),
+        ("--min-pairs", min_pairs, 0.0, math.inf),
+        ("--min-coverage", min_coverage, 0.0, 1.0),
     ):
         if bound is not None and not low <= bound <= high:
             raise InputError(f"{name} {bound:g}: give a number from {low:g} to {high:g}")
-    bounds = {"aed_px": max_aed, "rmse_px": max_rmse, "confidence": min_confidence}
+    bounds = {
+        "aed_px": max_aed,
+        "rmse_px": max_rmse,
+        "confidence": min_confidence,
+        "pairs": None if min_pairs is None else float(min_pairs),
+        "coverage": min_coverage,
+    }
     if compare:
         targets = list(works or []) + ([work] if work else [])
         if len(targets) < 2:

@@ -43,6 +43,10 @@ def atomic_path(target: Path) -> Iterator[Path]:
     try:
         yield temp_path
         os.replace(temp_path, target)
+    except OSError as error:
+        if error.filename is None or str(error.filename) == str(temp_path):  # name the file the user knows
+            raise OSError(error.errno, error.strerror, str(target)) from error
+        raise
     finally:
         if temp_path.exists():
             temp_path.unlink()

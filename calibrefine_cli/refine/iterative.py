@@ -89,7 +89,7 @@ class RefineResult:
     H: np.ndarray
     evolution: list[dict[str, float | int | bool]] = field(default_factory=list)
     monitor: list[dict[str, float | int | bool]] = field(default_factory=list)
-    flags: list[dict[str, int]] = field(default_factory=list)
+    flags: list[dict[str, int | bool | None]] = field(default_factory=list)
     pairs: list[tuple[int, int, int]] = field(
         default_factory=list
     )  # accumulated (frame, camera row, lidar row)
@@ -148,7 +148,7 @@ def iterative_refinement(
         if exceeded and persisted >= config.monitor_persist:
             flagged = True
             recovering_since = frame
-            result.flags.append({"flagged_frame": frame, "reconverged_frame": -1})
+            result.flags.append({"flagged_frame": frame, "reconverged_frame": None})
             # first-order recovery: move the projection by the measured image shift, then re-acquire pairs
             prior_H, prior_accumulated, prior_start, prior_adopted = (
                 H_best,
@@ -211,7 +211,7 @@ def iterative_refinement(
         elif (
             result.flags
             and not result.flags[-1].get("dismissed")
-            and result.flags[-1]["reconverged_frame"] < 0
+            and result.flags[-1]["reconverged_frame"] is None
             and recovering_since is None
         ) and (
             frame - adopted_frame >= config.monitor_window // 2

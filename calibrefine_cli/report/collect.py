@@ -10,6 +10,7 @@ import numpy as np
 from calibrefine_cli import __version__
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import load_manifest, read_json, read_table
+from calibrefine_cli.refine.choice import StageScore
 from calibrefine_cli.refine.files import read_calibration
 
 STAGES = ("coarse", "refine", "attention")
@@ -30,13 +31,48 @@ def is_current(work: Path, stage: str) -> bool:
 
 
 def final_stage(work: Path) -> str:
-    """The last calibration stage that is current: attention, refine or coarse."""
-    for stage in reversed(STAGES):
-        if is_current(work, stage):
-            return stage
-    raise InputError(
-        f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first"
-    )
+    """The stage whose H is the result: of the current calibration stages, the best by the common score
+    (`refine/choice.py`), never a later stage that explains the frames worse than an earlier one."""
+    return stage_choice(work)[0]
+
+
+def current_stages(work: Path) -> list[str]:
+    """The calibration stages (of STAGES, in order) that finished on their upstream's present result."""
+    return [stage for stage in STAGES if is_current(work, stage)]
+
+
+def stage_choice(work: Path) -> tuple[str, dict[str, StageScore]]:
+    """(the chosen stage directory, every current stage's common scores) of a finished work directory."""
+    from calibrefine_cli.config import RefineConfig, scaled_pixels
+    from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.refine.choice import choose_stage, score_stage
+
+    current = current_stages(work)
+    if not current:
+        raise InputError(
+            f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first"
+        )
+    det = load_detections(work)
+    params = (load_manifest(work / "refine") or {}).get("params") if "refine" in current else None
+    known = {f for f in RefineConfig.__dataclass_fields__}
+    refine = RefineConfig(**{k: v for k, v in (params or {}).items() if k in known})
+    refine = scaled_pixels(refine, det.image_size[0])
+    frames = list(range(det.frames))
+    if "refine" in current:  # the frames the final H holds for: the refine stage's last segment
+        segments = read_json(work / "refine" / "calibration.json")["metrics"].get("segments") or []
+        if segments:
+            frames = list(range(int(segments[-1]["first_frame"]), int(segments[-1]["last_frame"]) + 1))
+    scores = {
+        stage: score_stage(
+            read_calibration(work / stage / "calibration.json")[0],
+            det,
+            frames,
+            refine.gate_px,
+            refine.score_cap_px,
+        )
+        for stage in current
+    }
+    return choose_stage(scores, current), scores
 
 
 def stage_matrices(work: Path) -> dict[str, np.ndarray]:
@@ -77,7 +113,7 @@ def collect(work: Path) -> dict[str, Any]:
 
     if not work.is_dir():
         raise InputError(f"{work}: no such work directory; run `calib refine BAG --work {work}` first")
-    final = final_stage(work)
+    final, scores = stage_choice(work)
     document = read_json(work / final / "calibration.json")
     matrices = stage_matrices(work)
     frames, xy, uv = stage_pairs(work)
@@ -100,9 +136,11 @@ def collect(work: Path) -> dict[str, Any]:
                 "common_rmse_px": rmse(errors),
                 "common_pairs": len(errors),
                 "frames": frame_count,
+                **scores[stage].to_dict(),
             }
         )
-    truth = document.get("truth")
+    # every stage's truth-pair errors: the last current stage's document holds them all
+    truth = read_json(work / current_stages(work)[-1] / "calibration.json").get("truth")
     timings = {}
     for stage in TIMED:
         manifest = load_manifest(work / stage)
@@ -135,6 +173,9 @@ def collect(work: Path) -> dict[str, Any]:
         "frames": frame_count,
         "stages": table,
         "common_pairs_definition": "every stage's H scored on the same pairs: the iterative stage's accumulated greedy matches",
+        "stage_choice": "the stage with the lowest score_px (refine/choice.py: the fair truncated mean over every camera box of the frames the final H holds for); a tie goes to the later stage",
+        "pairs": scores[final].matched_boxes,
+        "coverage": scores[final].coverage,
         "truth": truth,
         "matcher": matcher,
         # the evidence that H is the calibration (match/evidence.py); confidence None when the run predates it

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.io.artifacts import read_table
+from calibrefine_cli.report.render import reconverged
 
 STAGE_COLORS = {"Coarse": "#d62728", "Iterative": "#1f77b4", "Attention": "#2ca02c"}
 
@@ -233,7 +234,7 @@ def monitor_timeline(work: Path, flags: list[dict[str, int]], threshold_px: floa
         axes.axvline(
             flag["flagged_frame"], color="#d62728", linewidth=1.5, label=f"flagged at {flag['flagged_frame']}"
         )
-        if flag.get("reconverged_frame", -1) >= 0:
+        if reconverged(flag):
             axes.axvline(
                 flag["reconverged_frame"],
                 color="#2ca02c",

@@ -14,6 +14,8 @@ GATES: dict[str, tuple[str, str]] = {
     "aed_px": ("<=", " px"),
     "rmse_px": ("<=", " px"),
     "confidence": (">=", ""),
+    "pairs": (">=", ""),
+    "coverage": (">=", ""),
 }
 
 
@@ -22,6 +24,12 @@ def _passes(value: float | None, comparison: str, bound: float) -> bool:
     if value is None or math.isnan(value):
         return False
     return value <= bound if comparison == "<=" else value >= bound
+
+
+def reconverged(flag: dict[str, Any]) -> bool:
+    """Whether a decalibration flag re-converged (None, or -1 in runs of older versions: not yet)."""
+    frame = flag.get("reconverged_frame")
+    return frame is not None and frame >= 0
 
 
 def _value(metrics: dict[str, Any], name: str) -> float | None:
@@ -290,7 +298,7 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
                     [
                         f["flagged_frame"],
                         f.get("recalibrated_frame", "-"),
-                        f["reconverged_frame"] if f["reconverged_frame"] >= 0 else "not yet",
+                        f["reconverged_frame"] if reconverged(f) else "not yet",
                     ]
                     for f in flags
                 ],
@@ -395,7 +403,12 @@ def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
         ]
     for flag in metrics.get("decalibration_flags") or []:
         lines.append(
-            f"- decalibration flagged at frame {flag['flagged_frame']}, re-converged at {flag['reconverged_frame']}"
+            f"- decalibration flagged at frame {flag['flagged_frame']}, "
+            + (
+                f"re-converged at {flag['reconverged_frame']}"
+                if reconverged(flag)
+                else "not re-converged yet"
+            )
         )
     extrinsic = exports.get("extrinsic")
     if extrinsic:

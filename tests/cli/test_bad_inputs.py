@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -620,3 +621,72 @@ def test_a_rerun_after_kill_9_gives_what_a_clean_run_gives(
             else:
                 assert (work / stage / name).read_bytes() == (detected / stage / name).read_bytes()
         shutil.rmtree(work / stage)
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Iterator[tuple[Path, int]]:
+    """A 3 MiB tmpfs (needs the right to mount: root in a container; skipped elsewhere) and its size."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    size = 3 << 20
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount)], capture_output=True
+    )
+    if done.returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here")
+    try:
+        yield mount, size
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_a_disk_that_fills_during_extract_is_one_line_naming_the_file(
+    small_bag: Path, tiny_disk: tuple[Path, int]
+) -> None:
+    disk, _ = tiny_disk
+    result = run_calib("extract", str(small_bag), "-w", str(disk / "w"), "-q")
+    assert_one_line_error(result.returncode, result.stderr, "No space left on device", "extract/")
+    assert not (disk / "w" / "extract" / "manifest.json").exists()
+    assert [p.name for p in (disk / "w" / "extract").iterdir()] == []  # no temporary file left behind
+
+
+def test_a_disk_that_fills_during_detect_is_one_line_naming_the_file(
+    detected: Path, tiny_disk: tuple[Path, int]
+) -> None:
+    disk, size = tiny_disk
+    work = disk / "w"
+    (work / "extract").mkdir(parents=True)
+    extract = detected / "extract"
+    # the extract stage's small files and the frame table; the blobs are too large for this disk, so the test
+    # cuts the capture to what fits and rebuilds a consistent extract stage there
+    table = read_table(extract / "frames.parquet")
+    keep = 6
+    from calibrefine_cli.io.artifacts import begin_stage, write_table
+
+    run = begin_stage(work / "extract", "extract", {}, {})
+    cloud_end = int(table["cloud_offset"][keep - 1] + table["cloud_points"][keep - 1]) * 20
+    image_end = int(table["image_offset"][keep - 1] + table["image_size"][keep - 1])
+    (work / "extract" / "clouds.bin").write_bytes((extract / "clouds.bin").read_bytes()[:cloud_end])
+    (work / "extract" / "images.bin").write_bytes((extract / "images.bin").read_bytes()[:image_end])
+    write_table(work / "extract" / "frames.parquet", {k: v[:keep] for k, v in table.items()})
+    run.finish(["frames.parquet", "clouds.bin", "images.bin"], {"frames": keep})
+    used = sum(p.stat().st_size for p in (work / "extract").iterdir())
+    filler = disk / "filler"
+    filler.write_bytes(b"\0" * max(size - used - (64 << 10), 0))  # leave 64 KiB: less than detect writes
+    config = disk.parent / "site.yaml"
+    config.write_text("camera:\n  min_background_frames: 4\n  min_background_seconds: 0.3\n")
+    result = run_calib("--config", str(config), "detect", "-w", str(work), "-q")
+    assert_one_line_error(result.returncode, result.stderr, "No space left on device", "detect/")
+    assert not (work / "detect" / "manifest.json").exists()
+
+
+def test_a_pairing_gate_that_keeps_too_few_frames_is_refused_not_calibrated(
+    small_bag: Path, tmp_path: Path
+) -> None:
+    """--max-dt 0.015 keeps about half of the 24 sweeps: too few for the automatic detectors (once: a calibration
+    14,000 px off, reported as AED 3.6 px)."""
+    result = run_calib(
+        "refine", str(small_bag), "-w", str(tmp_path / "w"), "--max-dt", "0.015", "--json", "-q"
+    )
+    assert_one_line_error(result.returncode, result.stderr, "frames over", exit_code=4)
+    assert result.stdout == "" and not (tmp_path / "w" / "refine" / "calibration.json").exists()

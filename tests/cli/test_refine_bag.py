@@ -16,8 +16,13 @@ from tests.conftest import REFINE_ARGS, RefinedSite, run_calib, strict_json
 def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None:
     summary = refined_site.summary
     H = np.array(summary["H"])
-    assert H.shape == (3, 3) and summary["stage"] == "attention"
+    # the result is the attention H unless it explains the frames worse with confidence (refine/choice.py)
+    assert H.shape == (3, 3) and summary["stage"] in ("attention", "iterative")
+    assert set(summary["stage_scores"]) == {"coarse", "refine", "attention"}
     assert Path(summary["calibration_file"]).is_file()
+    assert Path(summary["calibration_file"]).parent.name == {"iterative": "refine"}.get(
+        summary["stage"], summary["stage"]
+    )
     assert summary["skipped"] == []
     # against truth: on the true object-center pairs, within 1.5x of the best homography (the floor)
     truth = summary["truth"]

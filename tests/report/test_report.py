@@ -81,7 +81,7 @@ def test_gates_exit_1_when_exceeded_and_0_otherwise(finished_run: Path, tmp_path
     assert "aed_px" in failing.stderr and "Traceback" not in failing.stderr
     suites = ElementTree.parse(junit).getroot()
     cases = suites.findall("testsuite/testcase")
-    assert [c.get("name") for c in cases] == ["aed_px", "rmse_px", "confidence"]
+    assert [c.get("name") for c in cases] == ["aed_px", "rmse_px", "confidence", "pairs", "coverage"]
     assert cases[0].find("failure") is not None and cases[1].find("failure") is None
     passing = calib(
         "report",
@@ -120,6 +120,34 @@ def test_min_confidence_gate_fails_below_and_passes_at_the_runs_confidence(
     for nonsense in ("1.5", "-0.1", "nan"):
         wrong = calib(*common, "--min-confidence", nonsense)
         assert wrong.returncode == 2 and "--min-confidence" in wrong.stderr, wrong.stderr
+
+
+def test_pairs_and_coverage_gates_use_the_chosen_stages_common_scores(
+    finished_run: Path, tmp_path: Path
+) -> None:
+    out = str(tmp_path / "r")
+    metrics = json.loads(
+        calib("report", "--work", str(finished_run), "--out", out, "--no-figures", "--json").stdout
+    )
+    chosen = next(row for row in metrics["stages"] if row["stage"] == metrics["stage"])
+    assert (
+        metrics["pairs"] == chosen["matched_boxes"] > 0
+        and 0.0 < metrics["coverage"] == chosen["coverage"] <= 1.0
+    )
+    # never a stage that explains the frames clearly worse than another (within the bootstrap's noise: 2 %)
+    assert chosen["score_px"] <= 1.02 * min(row["score_px"] for row in metrics["stages"])
+    common = ("report", "--work", str(finished_run), "--out", out, "--no-figures", "--force")
+    assert (
+        calib(
+            *common, "--min-pairs", str(metrics["pairs"]), "--min-coverage", f"{metrics['coverage']:.6f}"
+        ).returncode
+        == 0
+    )
+    failing = calib(*common, "--min-pairs", str(metrics["pairs"] + 1))
+    assert failing.returncode == 1 and "pairs" in failing.stderr
+    failing = calib(*common, "--min-coverage", f"{min(1.0, metrics['coverage'] + 0.01):.6f}")
+    assert failing.returncode == 1 and "coverage" in failing.stderr
+    assert calib(*common, "--min-coverage", "1.5").returncode == 2
 
 
 def test_compare_writes_one_case_per_metric_per_run(finished_run: Path, tmp_path: Path) -> None:
