@@ -4,9 +4,13 @@ A stage's own AED is measured on the pairs that stage matched, so a stage that m
 Here every H is scored by the iterative stage's fair score (`refine.iterative.fair_score`) on the same frames, the
 frames the final H holds for (the refine stage's last segment): the truncated mean over every camera box of
 those frames of its matched distance, an unmatched box counting the cap. Matching less never helps. A later stage
-replaces an earlier one unless it is worse with confidence: its score higher in at least 95 % of 400 paired
-bootstrap resamples of the frames (a difference of a fraction of a percent, within the noise of which boxes the
-frames hold, does not overturn a refinement; a clearly worse one never becomes the result). Beside the score, each H gets the share of camera boxes
+replaces an earlier one unless it is clearly worse: its score at least `MARGIN` (2 %) higher, and higher in at least
+95 % of 400 paired bootstrap resamples of the frames. The score is agreement with the detections (box centers),
+not with the ground contact points a calibration should map, so a fraction of a percent says nothing about
+accuracy: on a 300-sweep bag the iterative H scored 0.3 % worse than the coarse one, consistently over frames,
+while its truth-pair AED was 2 % better (11.85 against 12.10 px). The README sample's two once-degraded iterative
+stages (truth-pair AED 12.11 -> 15.98 and 12.67 -> 20.20 px, from false decalibration flags) scored 2.3 % and 4.9 %
+worse than their coarse H, which is then the result. Beside the score, each H gets the share of camera boxes
 it matches within the gate and the image coverage of those matches (the share of image cells, 1/8 of the image
 width square, holding one).
 """
@@ -22,6 +26,7 @@ from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.refine.iterative import frame_matches
 
 COVERAGE_CELLS = 8  # image cells across the width for the coverage measure
+MARGIN = 0.02  # a later stage's score this much higher (relative) can make it the worse one
 
 
 @dataclass(frozen=True)
@@ -80,8 +85,9 @@ def score_stage(
 def worse_with_confidence(
     later: StageScore, earlier: StageScore, resamples: int = 400, seed: int = 0
 ) -> bool:
-    """Whether `later` scores higher than `earlier` in at least 95 % of paired bootstrap resamples of the frames."""
-    if later.score_px <= earlier.score_px:
+    """Whether `later` scores at least MARGIN higher than `earlier`, and higher in at least 95 % of paired bootstrap
+    resamples of the frames."""
+    if later.score_px <= (1.0 + MARGIN) * earlier.score_px:
         return False
     frames = len(later.frame_totals)
     if frames == 0 or len(earlier.frame_totals) != frames:
