@@ -178,7 +178,7 @@ class RefineConfig:
     # spreads of the same statistic measured on the run's own stable baseline, whole image and regions
     monitor_window: int = 20  # frames in the tested window
     monitor_baseline_frames: int = 200  # most frames of the baseline before the window
-    monitor_threshold: float = 6.0  # spreads (Mahalanobis, per axis) of the window's shift that flag a change
+    monitor_threshold: float = 4.0  # spreads (Mahalanobis, per axis) of the window's shift that flag a change
     monitor_regions: int = 2  # regions x regions parts of the image that must agree on the shift's direction
     monitor_min_shift_px: float = 7.5  # pixels: a smaller window shift never flags; re-convergence threshold
     monitor_persist: int = 15  # frames with matches in a row over the threshold before it flags

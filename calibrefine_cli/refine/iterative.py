@@ -173,41 +173,52 @@ def iterative_refinement(
                 )
             )
         ):
-            # verify the flag: the matrix before it, the shifted one and a refit compete on the frames since;
-            # the refit uses every other frame and all are scored on the others, so none is judged in-sample
-            candidates = {"before_flag": prior_H, "shifted": H_best}
-            fit_pairs = [p for p in accumulated if (p[0] - start_frame) % 2 == 0]
-            with contextlib.suppress(DegenerateError):
-                candidates["refit"] = recalibrate(det, fit_pairs, config)
-            frames_since = list(range(start_frame + 1, frame + 1, 2))
-            scores = {
-                name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px)
-                for name, H in candidates.items()
-            }
-            winner = min(scores, key=lambda name: scores[name])
-            recovering_since = None
-            result.flags[-1]["verified_frame"] = frame
-            if winner == "before_flag":
-                # a false alarm: the old matrix still explains the new frames best; restore its state
-                result.flags[-1]["dismissed"] = True
+            if frame - start_frame < config.monitor_window:
+                # the recording ends too soon after the flag to verify it: keep the matrix before it
+                result.flags[-1].update({"verified_frame": frame, "dismissed": True, "unverified": True})
+                recovering_since = None
                 H_best, start_frame = prior_H, prior_start
-                adopted_frame = max(prior_adopted, frame + 1 - config.monitor_baseline_frames)
-                residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
-                monitor.reset()
                 accumulated = prior_accumulated + accumulated
             else:
-                result.flags[-1]["dismissed"] = False
-                result.flags[-1]["recalibrated_frame"] = frame
-                if winner == "refit":  # final matrix from all the pairs since the flag
-                    with contextlib.suppress(DegenerateError):
-                        candidates["refit"] = recalibrate(det, accumulated, config)
-                H_best = candidates[winner]
-                result.segments.append(Segment(segment_start, start_frame - 1, prior_H))
-                segment_start = start_frame
-                # the monitor's baseline: the frames since the flag, re-matched under the new matrix
-                adopted_frame = start_frame
-                residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
-                monitor.reset()
+                # verify the flag: the matrix before it, the shifted one and a refit compete on the frames since;
+                # the refit uses every other frame and all are scored on the others, so none is judged in-sample
+                candidates = {"before_flag": prior_H, "shifted": H_best}
+                fit_pairs = [p for p in accumulated if (p[0] - start_frame) % 2 == 0]
+                with contextlib.suppress(DegenerateError):
+                    candidates["refit"] = recalibrate(det, fit_pairs, config)
+                frames_since = list(range(start_frame + 1, frame + 1, 2))
+                scores = {
+                    name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px)
+                    for name, H in candidates.items()
+                }
+                winner = min(scores, key=lambda name: scores[name])
+                recovering_since = None
+                result.flags[-1]["verified_frame"] = frame
+                if winner == "before_flag":
+                    # a false alarm: the old matrix still explains the new frames best; restore its state
+                    result.flags[-1]["dismissed"] = True
+                    H_best, start_frame = prior_H, prior_start
+                    adopted_frame = max(prior_adopted, frame + 1 - config.monitor_baseline_frames)
+                    residual_log = _residual_entries(
+                        H_best, det, range(adopted_frame, frame + 1), config.gate_px
+                    )
+                    monitor.reset()
+                    accumulated = prior_accumulated + accumulated
+                else:
+                    result.flags[-1]["dismissed"] = False
+                    result.flags[-1]["recalibrated_frame"] = frame
+                    if winner == "refit":  # final matrix from all the pairs since the flag
+                        with contextlib.suppress(DegenerateError):
+                            candidates["refit"] = recalibrate(det, accumulated, config)
+                    H_best = candidates[winner]
+                    result.segments.append(Segment(segment_start, start_frame - 1, prior_H))
+                    segment_start = start_frame
+                    # the monitor's baseline: the frames since the flag, re-matched under the new matrix
+                    adopted_frame = start_frame
+                    residual_log = _residual_entries(
+                        H_best, det, range(adopted_frame, frame + 1), config.gate_px
+                    )
+                    monitor.reset()
         elif (
             result.flags
             and not result.flags[-1].get("dismissed")

@@ -3,7 +3,8 @@ stable frames.
 
 Residuals r = uv - H xy of a homography vary over the image (each place has its own bias: box centers sit
 above ground footprints, lens distortion, the model's error), so each new residual is compared with the
-median residual of its nearest matches in the baseline, the frames under the same H before the window:
+median residual of its nearest matches in the baseline, the frames under the same H up to one window before the
+tested window (`gap_windows`):
 d = r - expected(p). A frame's shift is the median d of its matches; the window's shift m_t is the mean of
 the last `window` frames' shifts.
 
@@ -40,6 +41,7 @@ class MonitorSettings:
     regions: int  # the image is also tested in regions x regions parts
     persist: int  # frames with matches in a row that must show the change
     null_windows: int = 3  # windows' worth of history (frames / window) needed to calibrate a spread
+    gap_windows: int = 0  # windows between the baseline's end and the tested window
 
 
 @dataclass
@@ -107,11 +109,11 @@ class ChangeMonitor:
         frames in (frame - window, frame] against the baseline before them."""
         window = self.settings.window
         current = [e for e in log if frame - window < e.frame <= frame and len(e.points)]
-        baseline = [
-            e
-            for e in log
-            if frame - window - self.settings.baseline_frames < e.frame <= frame - window and len(e.points)
-        ]
+        # the baseline ends `gap_windows` windows before the tested one (0: right before it). A gap keeps a bump's
+        # shift visible longer (the shifted frames join the baseline later) but also an older baseline, against
+        # which traffic excursions stand out more: with 1, a stable 300-sweep bag (seed 801) raised a flag
+        end = frame - (1 + self.settings.gap_windows) * window
+        baseline = [e for e in log if end - self.settings.baseline_frames < e.frame <= end and len(e.points)]
         if len(current) < window // 2 or len(baseline) < 2 * window:
             return {}
         reference_points = np.vstack([e.points for e in baseline])
