@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from common import site_bag
+from common import run_calib, site_bag
 
 POSES: dict[str, dict[str, float]] = {
     "default": {},
@@ -36,24 +36,7 @@ def objects_for(seed: int) -> int:
 
 def refine(bag: Path, work: Path) -> dict[str, Any]:
     """`calib refine BAG --json` (cached in `work`); a refusal is returned as {"refused": message}."""
-    import subprocess
-    import sys
-
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "calibrefine_cli.cli.app",
-            "refine",
-            str(bag),
-            "--work",
-            str(work),
-            "--json",
-            "-q",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    result = run_calib("refine", str(bag), "--work", str(work), "--json", "-q")
     if result.returncode == 4:
         return {"refused": result.stderr.strip().splitlines()[-1]}
     if result.returncode != 0:

@@ -20,11 +20,16 @@ def site_bag(folder: Path, seed: int, frames: int = 300, **overrides: Any) -> Pa
     return bag
 
 
-def calib(*args: str) -> subprocess.CompletedProcess[str]:
-    """Run the CLI as a user would; raise with its stderr when it fails."""
-    result = subprocess.run(
+def run_calib(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run the CLI as a user would; the caller reads the exit code."""
+    return subprocess.run(
         [sys.executable, "-m", "calibrefine_cli.cli.app", *args], capture_output=True, text=True
     )
+
+
+def calib(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run the CLI as a user would; raise with its stderr when it fails."""
+    result = run_calib(*args)
     if result.returncode != 0:
         raise SystemExit(f"calib {' '.join(args)} failed ({result.returncode}):\n{result.stderr[-2000:]}")
     return result
