@@ -47,7 +47,7 @@ def refine(bag: Path, work: Path) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, nargs="+", default=[911, 912, 913, 914, 915])
-    parser.add_argument("--bumps", type=float, nargs="+", default=[0.25, 0.5, 1.0])
+    parser.add_argument("--bumps", type=float, nargs="*", default=[0.25, 0.5, 1.0])
     parser.add_argument("--poses", nargs="+", default=list(POSES), choices=list(POSES))
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--bump-at", type=int, default=150)
