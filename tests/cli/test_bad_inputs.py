@@ -629,9 +629,14 @@ def tiny_disk(tmp_path: Path) -> Iterator[tuple[Path, int]]:
     mount = tmp_path / "disk"
     mount.mkdir()
     size = 3 << 20
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount)], capture_output=True
-    )
+    try:
+        done = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount)],
+            capture_output=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        pytest.skip("no mount command here")
     if done.returncode != 0:
         pytest.skip("cannot mount a small tmpfs here")
     try:
