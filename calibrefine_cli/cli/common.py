@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 from rich.console import Console
@@ -17,14 +20,85 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-console = Console(stderr=True, highlight=False, emoji=False)
+# soft_wrap: a line is never broken at the console's width (80 columns when stderr is a file or a pipe)
+console = Console(stderr=True, highlight=False, emoji=False, soft_wrap=True)
+
+PLAIN_PROGRESS_SECONDS = 5.0  # when stderr is not a terminal: one progress line per stage this often
+
+
+@dataclass
+class _StageState:
+    name: str
+    started: float
+    last_printed: float
+    done: int = 0
+    total: int = 0
+    complete: bool = False
+
+
+class PlainProgress:
+    """Progress for logs (stderr not a terminal): `stage: done/total, rate/s, elapsed s` lines, at most one
+    per `every_s` seconds per stage plus one when it completes, and a heartbeat line for a running stage that
+    reports nothing for `every_s` (e.g. the label-free search). Only what is printed depends on the clock."""
+
+    def __init__(self, every_s: float = PLAIN_PROGRESS_SECONDS, clock: Callable[[], float] = time.monotonic):
+        self.every_s = every_s
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._current: _StageState | None = None
+        self._stop = threading.Event()
+        self._beat: threading.Thread | None = None
+
+    def __enter__(self) -> PlainProgress:
+        self._beat = threading.Thread(target=self._heartbeat, name="plain-progress", daemon=True)
+        self._beat.start()
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self._stop.set()
+        if self._beat is not None:
+            self._beat.join()
+
+    def _print(self, stage: _StageState, now: float) -> None:
+        stage.last_printed = now
+        elapsed = now - stage.started
+        count = f"{stage.done}/{stage.total}" if stage.total else "working"
+        rate = f", {stage.done / elapsed:.1f}/s" if stage.total and elapsed > 0 else ""
+        console.print(f"{stage.name}: {count}{rate}, {elapsed:.0f} s", markup=False)
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(min(1.0, self.every_s)):
+            with self._lock:
+                stage, now = self._current, self.clock()
+                if stage is not None and not stage.complete and now - stage.last_printed >= self.every_s:
+                    self._print(stage, now)
+
+    def __call__(self, name: str) -> Callable[[int, int], None]:
+        now = self.clock()
+        stage = _StageState(name, now, now)
+        with self._lock:
+            self._current = stage
+
+        def update(done: int, total: int) -> None:
+            with self._lock:
+                stage.done, stage.total, stage.complete = done, total, total > 0 and done >= total
+                now = self.clock()
+                if stage.complete or now - stage.last_printed >= self.every_s:
+                    self._print(stage, now)
+
+        return update
 
 
 @contextmanager
 def progress_bars(enabled: bool = True) -> Iterator[Callable[[str], Callable[[int, int], None] | None]]:
-    """A factory of per-stage progress callbacks drawing rich bars on stderr."""
+    """A factory of per-stage progress callbacks: rich bars on a terminal, plain periodic lines
+    (`PlainProgress`) when stderr is a file or a pipe, nothing when disabled."""
     if not enabled:
         yield lambda _name: None
+        return
+    if not console.is_terminal:
+        with PlainProgress() as plain:
+            yield plain
         return
     bars = Progress(
         TextColumn("[bold]{task.description:<10}"),
