@@ -115,7 +115,11 @@ class MatchConfig:
     label_free_threshold: float = (
         0.005  # best mean F1 over 4 label-free bags (benchmarks/match_threshold.py); 0.3: -1.9 points
     )
-    epochs: int = 12  # CFD training epochs
+    epochs: int = 12  # CFD training epochs, at most (see max_steps)
+    # a long bag trains fewer epochs: as many whole epochs as keep the optimizer steps (batches) within
+    # max_steps, at least one. 200 steps = 6 epochs of a 300-sweep bag, 12 below about 140 frames (chosen
+    # on the stable tuning bags 102 and 703: 12 -> 6 epochs changed the truth-pair AED by under 1 %)
+    max_steps: int = 200
     batch_frames: int = 8  # frames per training batch
     learning_rate: float = 1e-3
     weight_decay: float = 5e-4
@@ -384,6 +388,7 @@ LIMITS: dict[str, Limit] = {
     "match.threshold": _share(),
     "match.label_free_threshold": _share(),
     "match.epochs": COUNT,
+    "match.max_steps": COUNT,
     "match.batch_frames": COUNT,
     "match.learning_rate": Limit(0.0, 1.0, low_open=True),
     "match.weight_decay": _share(),

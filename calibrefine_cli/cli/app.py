@@ -401,7 +401,7 @@ def match_train(
     from calibrefine_cli.cli.options import check_option
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.match.run import read_labels, training_data, truth_labels
-    from calibrefine_cli.match.train import TrainSettings, train_cfd
+    from calibrefine_cli.match.train import UNCAPPED_STEPS, TrainSettings, train_cfd
 
     check_option("match.epochs", epochs)
     check_option("match.device", device)
@@ -416,7 +416,8 @@ def match_train(
         data.positives = read_labels(Path(labels), data.detections)
     if not data.positives:
         raise InputError(f"{work}: no labelled pairs; the bag has too few objects seen by both sensors")
-    settings = TrainSettings(epochs=epochs, device=device, seed=seed)
+    # an explicit training run trains every epoch asked for: no cap of the match stage's max_steps
+    settings = TrainSettings(epochs=epochs, max_steps=UNCAPPED_STEPS, device=device, seed=seed)
     with progress_bars(not quiet) as progress:
         _, report = train_cfd(data, settings, out, progress("train"))
     validation = report["validation"]
@@ -695,6 +696,11 @@ def _quick_exit(code: int) -> None:
         with contextlib.suppress(BrokenPipeError, ValueError):  # a reader that went away, a closed stream
             stream.flush()
     os._exit(code)
+
+
+from calibrefine_cli.cli.batch import batch  # noqa: E402  (registered here, written in its own module)
+
+app.command("batch")(batch)
 
 
 def _dispatch() -> None:

@@ -53,6 +53,7 @@ class TrainingData:
 
 
 _MATCH_DEFAULTS = MatchConfig()
+UNCAPPED_STEPS = 2**62  # max_steps of a training run that trains every epoch it is given
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class TrainSettings:
     """How the CFD trains; the defaults are `MatchConfig`'s (`settings_of` takes a configuration's values)."""
 
     epochs: int = _MATCH_DEFAULTS.epochs
+    max_steps: int = _MATCH_DEFAULTS.max_steps
     batch_frames: int = _MATCH_DEFAULTS.batch_frames
     learning_rate: float = _MATCH_DEFAULTS.learning_rate
     weight_decay: float = _MATCH_DEFAULTS.weight_decay
@@ -68,6 +70,13 @@ class TrainSettings:
     seed: int = _MATCH_DEFAULTS.seed
     device: str = _MATCH_DEFAULTS.device
     validation_every: int = 10  # every k-th frame is validation
+
+
+def epochs_to_run(settings: TrainSettings, training_frames: int) -> int:
+    """Whole epochs to train on `training_frames` frames: `settings.epochs`, fewer when they would take more
+    than `settings.max_steps` batches, never below one (a long bag learns from one pass over it)."""
+    batches_per_epoch = max(1, math.ceil(training_frames / settings.batch_frames))
+    return max(1, min(settings.epochs, math.ceil(settings.max_steps / batches_per_epoch)))
 
 
 def settings_of(config: MatchConfig) -> TrainSettings:
@@ -183,12 +192,13 @@ def train_cfd(
     if not training:
         raise ModelError("no frame has both camera and LiDAR detections to train on")
     batches_per_epoch = math.ceil(len(training) / settings.batch_frames)
-    total_steps = max(1, batches_per_epoch * settings.epochs)
+    epochs = epochs_to_run(settings, len(training))
+    total_steps = max(1, batches_per_epoch * epochs)
     warmup = max(1, int(settings.warmup_ratio * total_steps))
     start_epoch, history = 0, []
     if checkpoint is not None and checkpoint.exists():
         state = load_checkpoint(checkpoint)
-        if state.get("finished_epochs", 0) < settings.epochs and state.get("optimizer") is not None:
+        if state.get("finished_epochs", 0) < epochs and state.get("optimizer") is not None:
             model.load_state_dict(state["model_state"])
             ema.load_state_dict(state["ema_state"])
             optimizer.load_state_dict(state["optimizer"])
@@ -208,7 +218,7 @@ def train_cfd(
     started = time.perf_counter()
     step = start_epoch * batches_per_epoch
     metrics: dict[str, Any] = {}
-    for epoch in range(start_epoch, settings.epochs):
+    for epoch in range(start_epoch, epochs):
         model.train()
         order = rng.permutation(training)
         epoch_loss = 0.0
@@ -228,7 +238,7 @@ def train_cfd(
         if checkpoint is not None:
             save_checkpoint(checkpoint, ema, config, det.image_size, history, model, optimizer, epoch + 1)
         if progress:
-            progress(epoch + 1, settings.epochs)
+            progress(epoch + 1, epochs)
     if checkpoint is not None:
         save_checkpoint(
             checkpoint, ema, config, det.image_size, history, None, None, len(history), final=True

@@ -12,6 +12,7 @@ from calibrefine_cli.match.run import prior_mask, select_pairs
 from calibrefine_cli.match.train import (
     TrainingData,
     TrainSettings,
+    epochs_to_run,
     load_model,
     score_frames,
     train_cfd,
@@ -106,6 +107,22 @@ def test_tiny_cfd_trains_and_its_checkpoint_round_trips(tmp_path: Path) -> None:
     b = score_frames(loaded, data, frames, torch.device("cpu"))
     for frame in a:
         np.testing.assert_allclose(a[frame][0], b[frame][0], atol=1e-6)
+
+
+def test_long_bags_train_whole_epochs_within_the_step_cap_and_short_ones_every_epoch() -> None:
+    settings = TrainSettings(epochs=12, max_steps=200, batch_frames=8)
+    assert epochs_to_run(settings, 18) == 12  # a 20-frame capture: 3 batches an epoch, 36 steps
+    assert epochs_to_run(settings, 270) == 6  # a 300-sweep bag: 34 batches an epoch, 204 steps
+    assert epochs_to_run(settings, 2700) == 1  # 3,000 sweeps: one pass, never none
+    assert epochs_to_run(TrainSettings(epochs=3, max_steps=200), 18) == 3  # epochs stays the most
+
+
+def test_training_history_has_the_capped_epoch_count(tmp_path: Path) -> None:
+    data = tiny_data(0)
+    settings = TrainSettings(epochs=6, max_steps=4, batch_frames=6)
+    training_frames = data.detections.frames - len(range(5, data.detections.frames, 10))
+    _, report = train_cfd(data, settings, tmp_path / "cfd.pt")
+    assert len(report["history"]) == epochs_to_run(settings, training_frames) < 6
 
 
 def test_cfd_without_enough_positives_trains_without_a_reference(tmp_path: Path) -> None:
