@@ -179,24 +179,51 @@ def train_site_matcher(task: SiteTask) -> SiteResult:
 
 
 class InlineExecutor(Executor):
-    """Runs each task at submit time in this process (`--jobs 1`): the same code path as a pool."""
+    """`--jobs 1`: tasks run in this process, one at a time, when `run_next` asks (not at submit, so each
+    finished bag is reported as it finishes and Ctrl-C stops the batch at once); the same tasks as a pool."""
+
+    def __init__(self) -> None:
+        self._queued: dict[Future[Any], tuple[Callable[..., Any], tuple[Any, ...]]] = {}
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
         future: Future[Any] = Future()
+        self._queued[future] = (fn, args)
+        return future
+
+    def run_next(self, future: Future[Any]) -> Future[Any]:
+        fn, args = self._queued.pop(future)
         try:
-            future.set_result(fn(*args, **kwargs))
-        except BaseException as error:
+            future.set_result(fn(*args))
+        except Exception as error:  # KeyboardInterrupt and SystemExit stop the batch
             future.set_exception(error)
         return future
 
 
+def _next_finished(pending: dict[Future[Any], Any], executor: Executor) -> Future[Any]:
+    """The next finished task: the first queued one run here, or whichever a pool finishes first."""
+    if isinstance(executor, InlineExecutor):
+        return executor.run_next(next(iter(pending)))
+    return next(iter(as_completed(pending)))
+
+
+class WorkerPool(ProcessPoolExecutor):
+    """Spawned worker processes (no forked torch or thread state) that Ctrl-C can stop at once."""
+
+    def terminate(self) -> None:
+        """Stop every worker now (their work dirs keep only finished stages: artifacts are renamed into
+        place and the manifest is written last), then shut the pool down."""
+        for process in list((getattr(self, "_processes", None) or {}).values()):
+            process.terminate()
+        self.shutdown(wait=True, cancel_futures=True)
+
+
 def local_executor(jobs: int) -> Executor:
-    """`jobs` worker processes (spawned: no forked torch or thread state), or this process for one job."""
+    """`jobs` worker processes, or this process for one job."""
     if jobs <= 1:
         return InlineExecutor()
     import multiprocessing
 
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    return WorkerPool(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
 @contextlib.contextmanager
@@ -286,29 +313,46 @@ def run_batch(
     for task in tasks:
         if str(task.item.bag) not in in_site:
             pending[executor.submit(calibrate_bag, task)] = task
-    while pending:
-        future = next(iter(as_completed(pending)))
-        source = pending.pop(future)
-        if isinstance(source, BagTask):
-            finished(future.result())
-            continue
-        site: SiteResult = future.result()
-        for failed in site.failed.values():
-            finished(failed)
-        for bag in source.bags:
-            if str(bag.item.bag) in site.failed:
-                continue
-            matched = (
-                replace(
-                    bag,
-                    config=replace(bag.config, match=with_updates(bag.config.match, model=str(site.model))),
-                )
-                if site.model is not None
-                else bag
-            )
-            matched = replace(matched, note=site.note)
-            pending[executor.submit(calibrate_bag, matched)] = matched
+    try:
+        while pending:
+            future = _next_finished(pending, executor)
+            source = pending.pop(future)
+            _handle(future, source, finished, pending, executor)
+    except KeyboardInterrupt:
+        for future in pending:  # queued bags never start
+            future.cancel()
+        if isinstance(executor, WorkerPool):  # running ones stop now
+            executor.terminate()
+        raise
     return [results[str(task.item.bag)] for task in tasks]
+
+
+def _handle(
+    future: Future[Any],
+    source: BagTask | SiteTask,
+    finished: Callable[[BagResult], None],
+    pending: dict[Future[Any], BagTask | SiteTask],
+    executor: Executor,
+) -> None:
+    """Record a finished bag; for a finished site matcher, record its failed bags and queue the others."""
+    if isinstance(source, BagTask):
+        finished(future.result())
+        return
+    site: SiteResult = future.result()
+    for failed in site.failed.values():
+        finished(failed)
+    for bag in source.bags:
+        if str(bag.item.bag) in site.failed:
+            continue
+        matched = (
+            replace(
+                bag, config=replace(bag.config, match=with_updates(bag.config.match, model=str(site.model)))
+            )
+            if site.model is not None
+            else bag
+        )
+        matched = replace(matched, note=site.note)
+        pending[executor.submit(calibrate_bag, matched)] = matched
 
 
 def exit_status(results: Iterable[BagResult], gate_failed: bool) -> int:

@@ -545,6 +545,16 @@ def refine(
             f"(score {scores[last]['score_px']:.2f} against the chosen {min(s['score_px'] for s in scores.values()):.2f} px, "
             "refine/choice.py), so the result is the earlier H"
         )
+    from calibrefine_cli.match.evidence import LOW_CONFIDENCE
+
+    evidence = summary.get("evidence") or {}
+    if evidence.get("confidence") is not None and evidence["confidence"] < LOW_CONFIDENCE:
+        console.print(
+            f"[yellow]warning:[/yellow] low confidence {evidence['confidence']:.2f} (weakest: {evidence.get('weakest', '?')}): "
+            "the detections support this H only weakly; check its overlay (calib report) or record more frames "
+            "with more moving objects",
+            soft_wrap=True,
+        )
     truth = summary.get("truth")
     if truth:
         parts = [
@@ -675,7 +685,15 @@ def main() -> None:
 
     Once the command is done and its output flushed, the process ends with os._exit: the interpreter's
     teardown of torch, OpenCV and scipy adds ~0.5 s and has nothing left to do (every artifact is
-    written and renamed, the LiDAR worker and thread pools are closed). `--debug` exits normally."""
+    written and renamed, the LiDAR worker and thread pools are closed). `--debug` exits normally.
+
+    OpenMP threads sleep when idle instead of spinning (OMP_WAIT_POLICY=PASSIVE unless set): the same
+    results, as fast on a quiet machine, and 1.6x faster beside one other busy process on 2 cores (a spinning
+    thread steals the core its partner needs; benchmarks/batch.py, docs/batch.md). Set before torch loads; the
+    LiDAR worker and batch workers inherit it."""
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         _dispatch()
     except SystemExit as exit_request:

@@ -30,6 +30,10 @@ import numpy as np
 from calibrefine_cli.errors import AmbiguousError, DegenerateError
 from calibrefine_cli.match.search import Support
 
+# below it a result is reported with a warning (`calib refine`, the report's warning box); below
+# match.min_confidence it is refused
+LOW_CONFIDENCE = 0.5
+
 
 @dataclass(frozen=True)
 class Evidence:

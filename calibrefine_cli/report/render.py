@@ -9,6 +9,8 @@ import math
 from typing import Any
 from xml.etree import ElementTree
 
+from calibrefine_cli.match.evidence import LOW_CONFIDENCE
+
 # gated metric -> (comparison the value must pass, unit): AED/RMSE are upper bounds, the confidence a lower one
 GATES: dict[str, tuple[str, str]] = {
     "aed_px": ("<=", " px"),
@@ -150,11 +152,11 @@ def evidence_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] 
 
 
 def low_confidence_warning(metrics: dict[str, Any]) -> str | None:
-    """A sentence when the result's confidence is under 0.5 (or missing), else None."""
+    """A sentence when the result's confidence is under LOW_CONFIDENCE (or missing), else None."""
     confidence = metrics.get("confidence")
     if confidence is None:
         return "This run carries no evidence measure (made by an older version); its confidence is unknown."
-    if confidence < 0.5:
+    if confidence < LOW_CONFIDENCE:
         weakest = (metrics.get("evidence") or {}).get("weakest", "")
         return (
             f"Low confidence ({confidence:.2f}, weakest: {weakest}): the detections support this H only weakly; "
