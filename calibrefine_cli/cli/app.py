@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -577,8 +577,28 @@ def report(
         Path | None, typer.Option("--out", "-o", help="Report folder (default: <work>/report).")
     ] = None,
     compare: Annotated[
-        bool, typer.Option("--compare", help="One table across the given work directories.")
+        bool,
+        typer.Option(
+            "--compare",
+            help="One table across the given results: work dirs, metrics.json files, batch summaries (summary.json/.csv/.parquet) or batch folders.",
+        ),
     ] = False,
+    baseline: Annotated[
+        Path | None,
+        typer.Option(
+            help="With --compare: a metrics.json, batch summary or work dir to print deltas against."
+        ),
+    ] = None,
+    csv_path: Annotated[
+        Path | None,
+        typer.Option("--csv", help="With --compare: write the table as CSV (full paths, unrounded)."),
+    ] = None,
+    max_regression: Annotated[
+        float | None,
+        typer.Option(
+            help="With --baseline: exit 1 when a run's AED exceeds its baseline's by more than this, px."
+        ),
+    ] = None,
     camera_info: Annotated[
         Path | None,
         typer.Option(
@@ -617,13 +637,11 @@ def report(
     json_output: JsonOption = False,
 ) -> None:
     """HTML report, metrics.json, Markdown summary, ROS exports and CI gates for finished runs."""
-    from rich.table import Table
-
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.io.artifacts import atomic_open, write_json
     from calibrefine_cli.report.build import build_report, check_out_dir
-    from calibrefine_cli.report.collect import collect
-    from calibrefine_cli.report.render import compare_rows, gate_failures, junit_xml, render_markdown
+    from calibrefine_cli.report.compare import compare_csv, compare_inputs, regressions
+    from calibrefine_cli.report.render import gate_failures, junit_xml, render_markdown
 
     for name, bound, low, high in (
         ("--max-aed", max_aed, 0.0, math.inf),
@@ -631,6 +649,7 @@ def report(
         ("--min-confidence", min_confidence, 0.0, 1.0),
         ("--min-pairs", min_pairs, 0.0, math.inf),
         ("--min-coverage", min_coverage, 0.0, 1.0),
+        ("--max-regression", max_regression, 0.0, math.inf),
     ):
         if bound is not None and not low <= bound <= high:
             raise InputError(f"{name} {bound:g}: give a number from {low:g} to {high:g}")
@@ -643,22 +662,32 @@ def report(
     }
     if compare:
         targets = list(works or []) + ([work] if work else [])
-        if len(targets) < 2:
+        if len(targets) < 2 and baseline is None:
             raise InputError(
-                "--compare needs at least two work directories: calib report --compare WORK1 WORK2 ..."
+                "--compare needs two results, or one and --baseline FILE: calib report --compare A B ... "
+                "(work dirs, metrics.json files, batch summaries)"
             )
-        runs = [collect(target) for target in targets]
-        header, rows = compare_rows(runs)
-        table = Table(*header, title="calibration runs")
-        for row in rows:
-            table.add_row(*[f"{c:.2f}" if isinstance(c, float) else str(c) for c in row])
-        console.print(table)
+        if max_regression is not None and baseline is None:
+            raise InputError(
+                "--max-regression needs --baseline FILE (the metrics.json or batch summary to compare to)"
+            )
+        compared, runs = compare_inputs(targets, baseline)
+        console.print(compare_table(compared))
+        if csv_path is not None:
+            with atomic_open(csv_path, "w") as stream:
+                stream.write(compare_csv(compared))
         if out is not None:
             check_out_dir(out, force)
             out.mkdir(parents=True, exist_ok=True)
-            write_json(out / "compare.json", {"runs": runs})
+            write_json(out / "compare.json", {"runs": runs, "compared": [run.to_dict() for run in compared]})
             with atomic_open(out / "compare.md", "w") as stream:
                 stream.write("\n\n".join(render_markdown(run, {}) for run in runs))
+            with atomic_open(out / "compare.csv", "w") as stream:
+                stream.write(compare_csv(compared))
+        if max_regression is not None:
+            regressed = regressions(compared, max_regression)
+            if regressed:
+                raise QualityGateError("; ".join(regressed))
     else:
         if works:
             raise InputError("work directories as arguments need --compare; for one run use --work DIR")
@@ -674,10 +703,49 @@ def report(
         with atomic_open(junit, "w") as stream:
             stream.write(junit_xml(runs, bounds))
     if json_output:
-        emit_json(runs[0] if len(runs) == 1 else {"runs": runs})
+        emit_json({"runs": runs, "compared": [run.to_dict() for run in compared]} if compare else runs[0])
     failures = [line for run in runs for line in gate_failures(run, bounds)]
     if failures:
         raise QualityGateError("; ".join(failures))
+
+
+def compare_table(compared: list[Any]) -> Any:
+    """The --compare table: every value, paths folded (never cut) when the console is narrow."""
+    from rich.table import Table
+
+    table = Table(title="calibration runs")
+    columns = (
+        ("name", "name"),
+        ("status", "status"),
+        ("stage", "stage"),
+        ("AED px", "aed_px"),
+        ("dAED px", "delta_aed_px"),
+        ("RMSE px", "rmse_px"),
+        ("dRMSE px", "delta_rmse_px"),
+        ("pairs", "pairs"),
+        ("confidence", "confidence"),
+        ("truth AED px", "truth_aed_px"),
+        ("bag or work", "path"),
+    )
+    for title, _ in columns:
+        table.add_column(title, overflow="fold")
+    for run in compared:
+        values = {**run.to_dict(), "path": run.bag or run.work or run.source}
+        cells = []
+        for _, key in columns:
+            value = values[key]
+            signed = key.startswith("delta") and value is not None
+            cells.append(
+                "-"
+                if value is None
+                else f"{value:+.2f}"
+                if signed
+                else f"{value:.2f}"
+                if isinstance(value, float)
+                else str(value)
+            )
+        table.add_row(*cells)
+    return table
 
 
 def main() -> None:

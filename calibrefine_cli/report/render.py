@@ -181,26 +181,6 @@ def truth_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | N
     return ["H", "AED px on true pairs", "RMSE px on true pairs"], rows
 
 
-def compare_rows(runs: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
-    header = ["work", "stage", "AED px", "RMSE px", "frames", "truth AED px", "floor AED px"]
-    rows = []
-    for metrics in runs:
-        truth = metrics.get("truth") or {}
-        final_key = {"Attention": "attention", "Iterative": "iterative", "Coarse": "coarse"}[metrics["stage"]]
-        rows.append(
-            [
-                metrics["work"],
-                metrics["stage"],
-                metrics["aed_px"],
-                metrics["rmse_px"],
-                metrics["frames"],
-                (truth.get(final_key) or {}).get("aed_px"),
-                (truth.get("floor") or {}).get("aed_px"),
-            ]
-        )
-    return header, rows
-
-
 STYLE = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem auto;max-width:1100px;color:#222;line-height:1.45;padding:0 1rem}
 h1{font-size:1.6rem;margin-bottom:.2rem}h2{font-size:1.2rem;border-bottom:1px solid #ddd;padding-bottom:.2rem;margin-top:2rem}
