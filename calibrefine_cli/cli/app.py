@@ -433,6 +433,7 @@ def coarse(
     block: Annotated[int | None, typer.Option(help="Block size of block-based sampling, pixels.")] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
+    quiet: QuietOption = False,  # accepted like every stage's; the stage draws no progress (about 0.1 s)
 ) -> None:
     """Coarse homography from the matched pairs (RANSAC + block-based sampling)."""
     from calibrefine_cli.cli.options import build_config

@@ -10,6 +10,7 @@ stage reading an upstream stage's outputs (`stage_run_id`) refuses ones that cha
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -28,9 +29,28 @@ from calibrefine_cli.errors import ArtifactError
 MANIFEST = "manifest.json"
 
 
+@functools.cache
+def _umask() -> int:
+    """The process's umask, read once: from /proc on Linux (nothing changes it), else by setting it and putting
+    it back (at the first write, before any worker thread writes)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def file_mode(executable: bool = False) -> int:
+    """The mode a new file gets from the umask: 0o666 (0o777 for a script) less the umask's bits."""
+    return (0o777 if executable else 0o666) & ~_umask()
+
+
 @contextlib.contextmanager
-def atomic_path(target: Path) -> Iterator[Path]:
-    """Yield a temporary path beside `target`; rename it onto `target` only if the block succeeds."""
+def atomic_path(target: Path, executable: bool = False) -> Iterator[Path]:
+    """Yield a temporary path beside `target`; rename it onto `target` only if the block succeeds. The file
+    gets the mode an ordinary new file would (the umask's, not mkstemp's 0600; `executable` for scripts)."""
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError) as error:
@@ -42,6 +62,8 @@ def atomic_path(target: Path) -> Iterator[Path]:
     temp_path = Path(temporary)
     try:
         yield temp_path
+        if temp_path.exists():
+            os.chmod(temp_path, file_mode(executable))
         os.replace(temp_path, target)
     except OSError as error:
         if error.filename is None or str(error.filename) == str(temp_path):  # name the file the user knows
@@ -53,9 +75,9 @@ def atomic_path(target: Path) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def atomic_open(target: Path, mode: str = "wb") -> Iterator[IO[Any]]:
+def atomic_open(target: Path, mode: str = "wb", executable: bool = False) -> Iterator[IO[Any]]:
     """Open a temporary file for writing that replaces `target` atomically on success."""
-    with atomic_path(target) as temp_path, open(temp_path, mode) as stream:
+    with atomic_path(target, executable) as temp_path, open(temp_path, mode) as stream:
         yield stream
 
 

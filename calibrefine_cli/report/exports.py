@@ -112,7 +112,7 @@ def write_extrinsic(
     with atomic_open(out / "extrinsic.yaml", "w") as stream:
         stream.write(f"# {CONVENTIONS}\n")
         yaml.safe_dump(json.loads(json_text(document)), stream, sort_keys=False, default_flow_style=None)
-    with atomic_open(out / "static_transform_publisher.sh", "w") as stream:
+    with atomic_open(out / "static_transform_publisher.sh", "w", executable=True) as stream:
         stream.write(f"#!/bin/sh\n# {CONVENTIONS}\n{tf_line}\n")
     with atomic_open(out / "urdf_joint.xml", "w") as stream:
         stream.write(f"<!-- {CONVENTIONS} -->\n{urdf}")

@@ -1,7 +1,8 @@
 """`calib simulate`: render an intersection into a real bag plus exact truth files.
 
 Outputs for `--out PATH`:
-    PATH                      the bag: a ROS2 bag folder (mcap, db3) or a ROS1 `.bag` file
+    PATH                      the bag: a ROS2 bag folder (mcap, db3), a single `.mcap` file when PATH ends
+                              in .mcap (format mcap), or a ROS1 `.bag` file
     <stem>.truth.json         K, distortion, T_camera_lidar, ground plane, H_gt, bump, rates
     <stem>.objects.parquet    one row per (LiDAR sweep, object present)
 Objects are placed at each sweep's mid time (no rolling-shutter or spin skew); per-point `time` is
@@ -336,6 +337,11 @@ def simulate(
         # a link goes, not what it points to
         shutil.rmtree(out) if out.is_dir() and not out.is_symlink() else out.unlink()
     out.parent.mkdir(parents=True, exist_ok=True)
+    # `--out site.mcap`: the writer makes a bag folder (site.mcap/site.mcap.mcap); write it beside, keep the file
+    single_file = config.bag_format == "mcap" and out.suffix == ".mcap"
+    written = out.parent / f".{out.stem}.partial" if single_file else out
+    if written != out and written.exists():
+        shutil.rmtree(written)
     rng = np.random.default_rng(config.seed)
     lidar = LidarModel(
         channels=config.channels,
@@ -381,7 +387,7 @@ def simulate(
     finished = False
     sink: _BagSink | None = None
     try:
-        sink = _BagSink(out, config.bag_format, config.image_format, config.compress)
+        sink = _BagSink(written, config.bag_format, config.image_format, config.compress)
         sink.camera_info(base_ns, base_ns, K, D, camera.width, camera.height)
         for time, kind, index in events:
             log_ns = base_ns + round(time * 1e9)
@@ -470,6 +476,10 @@ def simulate(
             else:
                 with contextlib.suppress(Exception):
                     sink.close()
+        if finished and written != out:
+            (written / f"{written.name}.mcap").replace(out)
+        if written != out and written.exists():
+            shutil.rmtree(written)
         if not finished and out.exists():
             shutil.rmtree(out) if out.is_dir() else out.unlink()
     rows = []

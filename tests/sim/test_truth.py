@@ -60,3 +60,21 @@ def test_a_link_at_the_bag_path_needs_force_and_force_keeps_what_it_points_to(tm
         assert not link.is_symlink() and (link / "metadata.yaml").exists()
     assert (kept / "notes.txt").read_text() == "the user's"
     assert not (tmp_path / "gone").exists()
+
+
+def test_out_ending_in_mcap_is_one_mcap_file_with_its_truth_beside_it(tmp_path: Path) -> None:
+    from calibrefine_cli.io.bag import open_bag
+    from calibrefine_cli.sim.simulate import SimConfig, find_truth, simulate
+
+    bag = tmp_path / "site.mcap"
+    simulate(
+        SimConfig(seed=1, frames=3, width=160, height=120, channels=8, azimuth_steps=180, objects=2), bag
+    )
+    assert bag.is_file() and sorted(p.name for p in tmp_path.iterdir()) == [
+        "site.mcap",
+        "site.objects.parquet",
+        "site.truth.json",
+    ]  # not site.mcap/site.mcap.mcap, and no leftover folder
+    assert find_truth(bag) == (tmp_path / "site.truth.json", tmp_path / "site.objects.parquet")
+    with open_bag(bag) as reader:
+        assert {c.topic for c in reader.connections} >= {"/camera/image/compressed", "/lidar/points"}
