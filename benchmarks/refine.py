@@ -29,9 +29,9 @@ from typing import Any
 from common import site_bag
 
 
-def timed_calib(*args: str) -> tuple[float, float, dict[str, Any]]:
+def timed_calib(*args: str) -> tuple[float, float, dict[str, Any] | None]:
     """Run `calib ARGS --json -q`: (wall seconds, the largest peak RSS of any child process so far in GB, that
-    is of this run when it is the first and largest, and the summary)."""
+    is of this run when it is the first and largest, and the summary; None when calib refused the bag)."""
     started = time.perf_counter()
     process = subprocess.Popen(
         [sys.executable, "-m", "calibrefine_cli.cli.app", *args, "--json", "-q"],
@@ -41,6 +41,9 @@ def timed_calib(*args: str) -> tuple[float, float, dict[str, Any]]:
     )
     stdout, stderr = process.communicate()
     seconds = time.perf_counter() - started
+    if process.returncode == 4:  # refused: the data do not determine H
+        print(f"  refused: {stderr.strip().splitlines()[-1]}")
+        return seconds, 0.0, None
     if process.returncode != 0:
         raise SystemExit(f"calib {' '.join(args)} failed ({process.returncode}):\n{stderr[-2000:]}")
     children = resource.getrusage(resource.RUSAGE_CHILDREN)  # kB on Linux, the tree's largest process
@@ -69,15 +72,19 @@ def density(bags: Path, scratch: Path, frames: int, objects: int, repeats: int) 
     bag_a = site_bag(bags, 101, frames, objects=objects)
     bag_b = site_bag(bags, 102, frames, objects=objects)
     work_a = scratch / f"a{objects}.calib"
+    print(f"{objects} objects in the scene, {frames} frames")
     first_s, first_gb, first = timed_calib("refine", str(bag_a), "--work", str(work_a))
+    print(f"  site A: {detections_per_frame(work_a)}")
+    if first is None:
+        print(f"  A, first run (label-free): refused after {first_s:.1f} s; no site matcher to time")
+        return
     aed_a, floor_a = result_aed(first)
-    print(f"{objects} objects in the scene, {frames} frames; site A: {detections_per_frame(work_a)}")
     print(
         f"  A, first run (label-free): {first_s:.1f} s, peak RSS {first_gb:.2f} GB; stages {first['seconds']}; "
         f"result {aed_a:.2f} px = {aed_a / floor_a:.2f}x the truth-fitted H"
     )
     floor_fps = floor(bag_b)
-    runs = []
+    runs: list[tuple[float, dict[str, Any]]] = []
     for repeat in range(repeats):
         seconds, _, summary = timed_calib(
             "refine",
@@ -87,12 +94,15 @@ def density(bags: Path, scratch: Path, frames: int, objects: int, repeats: int) 
             "--model",
             str(work_a / "match" / "model.pt"),
         )
+        if summary is None:
+            print("  B with A's matcher: refused")
+            return
         runs.append((seconds, summary))
     runs.sort(key=lambda run: run[0])
     model_s, with_model = runs[len(runs) // 2]
     _, _, label_free = timed_calib("refine", str(bag_b), "--work", str(scratch / f"b{objects}_free"))
     aed_model, floor_b = result_aed(with_model)
-    aed_free, _ = result_aed(label_free)
+    aed_free = result_aed(label_free)[0] if label_free else float("nan")
     print(
         f"  B with A's matcher: {frames / model_s:.1f} frames/s end to end (runs: "
         + ", ".join(f"{frames / seconds:.1f}" for seconds, _ in runs)
@@ -101,7 +111,8 @@ def density(bags: Path, scratch: Path, frames: int, objects: int, repeats: int) 
     print(
         f"  B accuracy: with A's matcher {aed_model:.2f} px, label-free {aed_free:.2f} px "
         f"(ratio {aed_model / aed_free:.2f}), truth-fitted {floor_b:.2f} px; "
-        f"confidence {with_model['evidence']['confidence']:.2f} / {label_free['evidence']['confidence']:.2f}"
+        f"confidence {with_model['evidence']['confidence']:.2f} / "
+        + (f"{label_free['evidence']['confidence']:.2f}" if label_free else "refused")
     )
 
 
