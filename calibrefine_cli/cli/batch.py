@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from calibrefine_cli.cli.common import console, emit_json
+from calibrefine_cli.cli.common import console, emit_json, progress_bars
 
 
 def gate_problems(
@@ -172,8 +172,17 @@ def batch(
             )
 
     pool = dask_executor(scheduler, jobs) if scheduler else local_executor(jobs)
-    with pool as executor:
-        rows = run_batch(items, out, config, executor, on_result, force, reports, site_models)
+    with progress_bars(not quiet) as progress, pool as executor:
+        total = progress("batch")  # a bar of finished bags on a terminal, periodic lines in a log
+        if total:
+            total(0, len(items))
+
+        def counted(row: BagResult) -> None:
+            on_result(row)
+            if total:
+                total(len(finished), len(items))
+
+        rows = run_batch(items, out, config, executor, counted, force, reports, site_models)
     failures = {row.bag: gate_problems(row, max_aed, max_rmse, min_confidence) for row in rows}
     if junit is not None:
         with atomic_open(junit, "w") as stream:

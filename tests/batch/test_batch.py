@@ -38,6 +38,9 @@ def test_a_batch_calibrates_each_bag_keeps_going_past_a_corrupt_one_and_resumes(
     assert first.returncode == 2, first.stderr  # a bag could not be read
     lines = [strict_json(line) for line in first.stdout.splitlines()]
     assert len(lines) == 4 and all("Traceback" not in line["error"] for line in lines)
+    progress = first.stderr.splitlines()
+    assert sum(line.startswith("[") and "/4] " in line for line in progress) == 4  # one line per finished bag
+    assert any(line.startswith("batch: 4/4, ") for line in progress)  # the total, as a log shows it
     rows = {Path(row["bag"]).name: row for row in strict_json((out / "summary.json").read_text())["bags"]}
     broken = rows["broken.mcap"]
     assert broken["status"] == "error" and broken["exit_code"] == 2 and str(fleet[3]) in broken["error"]
