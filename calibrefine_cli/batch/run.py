@@ -183,17 +183,17 @@ class InlineExecutor(Executor):
     finished bag is reported as it finishes and Ctrl-C stops the batch at once); the same tasks as a pool."""
 
     def __init__(self) -> None:
-        self._queued: dict[Future[Any], tuple[Callable[..., Any], tuple[Any, ...]]] = {}
+        self._queued: dict[Future[Any], tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]] = {}
 
     def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
         future: Future[Any] = Future()
-        self._queued[future] = (fn, args)
+        self._queued[future] = (fn, args, kwargs)
         return future
 
     def run_next(self, future: Future[Any]) -> Future[Any]:
-        fn, args = self._queued.pop(future)
+        fn, args, kwargs = self._queued.pop(future)
         try:
-            future.set_result(fn(*args))
+            future.set_result(fn(*args, **kwargs))
         except Exception as error:  # KeyboardInterrupt and SystemExit stop the batch
             future.set_exception(error)
         return future

@@ -638,22 +638,21 @@ def report(
     json_output: JsonOption = False,
 ) -> None:
     """HTML report, metrics.json, Markdown summary, ROS exports and CI gates for finished runs."""
+    from calibrefine_cli.cli.options import check_bounds
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.io.artifacts import atomic_open, write_json
     from calibrefine_cli.report.build import build_report, check_out_dir
     from calibrefine_cli.report.compare import compare_csv, compare_inputs, regressions
     from calibrefine_cli.report.render import gate_failures, junit_xml, render_markdown
 
-    for name, bound, low, high in (
+    check_bounds(
         ("--max-aed", max_aed, 0.0, math.inf),
         ("--max-rmse", max_rmse, 0.0, math.inf),
         ("--min-confidence", min_confidence, 0.0, 1.0),
         ("--min-pairs", min_pairs, 0.0, math.inf),
         ("--min-coverage", min_coverage, 0.0, 1.0),
         ("--max-regression", max_regression, 0.0, math.inf),
-    ):
-        if bound is not None and not low <= bound <= high:
-            raise InputError(f"{name} {bound:g}: give a number from {low:g} to {high:g}")
+    )
     bounds = {
         "aed_px": max_aed,
         "rmse_px": max_rmse,

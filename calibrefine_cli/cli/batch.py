@@ -128,18 +128,16 @@ def batch(
     from calibrefine_cli.batch.inputs import batch_items
     from calibrefine_cli.batch.run import BagResult, dask_executor, exit_status, local_executor, run_batch
     from calibrefine_cli.batch.summary import write_summary
-    from calibrefine_cli.cli.options import build_config
+    from calibrefine_cli.cli.options import build_config, check_bounds
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.io.artifacts import atomic_open
 
-    for name, bound, low, high in (
+    check_bounds(
         ("--max-aed", max_aed, 0.0, math.inf),
         ("--max-rmse", max_rmse, 0.0, math.inf),
         ("--min-confidence", min_confidence, 0.0, 1.0),
         ("--jobs", jobs, 1, 256),
-    ):
-        if bound is not None and not low <= bound <= high:
-            raise InputError(f"{name} {bound:g}: give a number from {low:g} to {high:g}")
+    )
     items = batch_items(bags, site)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; choose another --out")

@@ -104,6 +104,14 @@ def check_option(key: str, value: Any, flag: str | None = None) -> None:
         )
 
 
+def check_bounds(*bounds: tuple[str, float | None, float, float]) -> None:
+    """An InputError for the first (flag, value, low, high) whose given value is outside [low, high]
+    (NaN is outside): the gate and count options that have no configuration key."""
+    for flag, value, low, high in bounds:
+        if value is not None and not low <= value <= high:
+            raise InputError(f"{flag} {value:g}: give a number from {low:g} to {high:g}")
+
+
 def _shown(value: Any) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
