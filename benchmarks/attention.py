@@ -20,7 +20,8 @@ from common import site_bag
 
 from calibrefine_cli.config import Config, scaled_pixels
 from calibrefine_cli.io.artifacts import read_json
-from calibrefine_cli.match.frames import load_detections
+from calibrefine_cli.io.detections import load_detections
+from calibrefine_cli.io.extract import FrameStore
 from calibrefine_cli.pipeline import run_pipeline
 from calibrefine_cli.refine.attention_stage import build_attention_data, refine_with_attention
 from calibrefine_cli.refine.iterative import iterative_refinement
@@ -47,7 +48,7 @@ def main() -> None:
         attention = scaled_pixels(config.attention, det.image_size[0])
         attention = dataclasses.replace(attention, device=args.device)
         started = time.perf_counter()
-        data = build_attention_data(work, det, result.H, attention, attention.gate_px)
+        data = build_attention_data(FrameStore(work / "extract"), det, result.H, attention, attention.gate_px)
         prepare_s = time.perf_counter() - started
         started = time.perf_counter()
         outcome = refine_with_attention(data, result.H, attention, attention.gate_px, [])

@@ -18,11 +18,11 @@ import cv2
 import numpy as np
 from common import calib, site_bag
 
-from calibrefine_cli.evaluation import locate_truth, truth_pairs
 from calibrefine_cli.geometry.homography import project
 from calibrefine_cli.geometry.sampling import match_points
 from calibrefine_cli.io.artifacts import read_json
-from calibrefine_cli.match.frames import load_detections
+from calibrefine_cli.io.detections import load_detections
+from calibrefine_cli.truth.evaluate import locate_truth, truth_pairs
 
 WINDOWS = (0, 2, 5)
 

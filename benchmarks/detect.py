@@ -13,8 +13,8 @@ from pathlib import Path
 from common import site_bag
 
 from calibrefine_cli.config import Config
-from calibrefine_cli.evaluation import evaluate_work
 from calibrefine_cli.pipeline import run_detect, run_extract
+from calibrefine_cli.truth.evaluate import evaluate_work
 
 
 def main() -> None:

@@ -22,18 +22,20 @@ import torch
 from common import site_bag
 
 from calibrefine_cli.config import Config, scaled_pixels
-from calibrefine_cli.evaluation import (
+from calibrefine_cli.io.artifacts import read_table
+from calibrefine_cli.match.run import geometric_penalty, selection_residuals
+from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
+from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, select_matches, train_cfd
+from calibrefine_cli.pipeline import run_detect, run_extract, run_match
+from calibrefine_cli.pipeline.inputs import training_data
+from calibrefine_cli.truth.evaluate import (
     ambiguous_pairs,
     detection_truth_ids,
     locate_truth,
     score_matches,
     scores_by_object,
 )
-from calibrefine_cli.io.artifacts import read_table
-from calibrefine_cli.match.run import geometric_penalty, selection_residuals, training_data, truth_labels
-from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
-from calibrefine_cli.match.train import TrainSettings, evaluate_cfd, score_frames, select_matches, train_cfd
-from calibrefine_cli.pipeline import run_detect, run_extract, run_match
+from calibrefine_cli.truth.labels import truth_labels
 
 
 def prepared(bag: Path, work: Path) -> Path:

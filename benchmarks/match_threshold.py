@@ -22,20 +22,20 @@ import numpy as np
 from common import calib, site_bag
 
 from calibrefine_cli.config import MatchConfig, scaled_pixels
-from calibrefine_cli.evaluation import locate_truth, true_detection_pairs
 from calibrefine_cli.io.artifacts import read_json, read_table
+from calibrefine_cli.io.detections import load_detections
 from calibrefine_cli.match.bootstrap import box_gates
-from calibrefine_cli.match.frames import load_detections
 from calibrefine_cli.match.run import (
     geometric_penalty,
     in_view_candidates,
     prior_mask,
     select_pairs,
     selection_residuals,
-    training_data,
 )
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import load_model, score_frames, select_matches
+from calibrefine_cli.pipeline.inputs import training_data
+from calibrefine_cli.truth.evaluate import locate_truth, true_detection_pairs
 
 THRESHOLDS = (0.001, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
 GEOMETRY_WEIGHTS = (0.0, 0.3, 1.0, 3.0)

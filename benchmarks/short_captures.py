@@ -133,7 +133,7 @@ def calibrate(bag: Path, work: Path, boxes: tuple[Path, Path] | None) -> dict[st
 
 def truth_aed(work: Path, H: np.ndarray) -> tuple[float, float]:
     """(AED of H, AED of the floor) on the bag's true pairs, pixels."""
-    from calibrefine_cli.evaluation import truth_errors
+    from calibrefine_cli.truth.evaluate import truth_errors
 
     truth = truth_errors(work, {"result": H})
     assert truth is not None, "the benchmark bags carry simulator truth"

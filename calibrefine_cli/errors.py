@@ -40,6 +40,10 @@ class AmbiguousError(CalibError):
     exit_code = 4
 
 
+class WorkerError(CalibError):
+    """The LiDAR worker process of the detect stage died or could not start."""
+
+
 class ModelError(CalibError):
     """A model checkpoint is missing, corrupt or does not fit its configuration."""
 

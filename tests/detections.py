@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 
 
 def detection_set(

@@ -290,7 +290,7 @@ def evaluate(
     json_output: JsonOption = False,
 ) -> None:
     """Score the work directory's detections (and matches, when present) against simulator truth."""
-    from calibrefine_cli.evaluation import evaluate_work
+    from calibrefine_cli.truth.evaluate import evaluate_work
 
     report = evaluate_work(work, truth)
     from rich.table import Table
@@ -400,8 +400,10 @@ def match_train(
     """Train a CFD checkpoint from labelled pairs; an unfinished checkpoint at --out is resumed."""
     from calibrefine_cli.cli.options import check_option
     from calibrefine_cli.errors import InputError
-    from calibrefine_cli.match.run import read_labels, training_data, truth_labels
+    from calibrefine_cli.match.run import read_labels
     from calibrefine_cli.match.train import UNCAPPED_STEPS, TrainSettings, train_cfd
+    from calibrefine_cli.pipeline.inputs import training_data
+    from calibrefine_cli.truth.labels import truth_labels
 
     check_option("match.epochs", epochs)
     check_option("match.device", device)

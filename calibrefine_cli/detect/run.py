@@ -14,61 +14,13 @@ from calibrefine_cli.config import CameraDetectConfig, LidarDetectConfig
 from calibrefine_cli.detect.camera import BackgroundModel, CameraDetections, YoloDetector, crop_boxes
 from calibrefine_cli.detect.footprint import complete_footprints
 from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign_frames, read_detection_table
-from calibrefine_cli.detect.lidar import Clusters, RangeBackground, clusters_from_boxes
+from calibrefine_cli.detect.lidar import Clusters
+from calibrefine_cli.detect.sweeps import ImportedBoxes, LidarPipeline, sample_indices
 from calibrefine_cli.errors import AmbiguousError, InputError
 from calibrefine_cli.io.artifacts import rows_by_frame, write_json, write_npz, write_table
 from calibrefine_cli.io.extract import FrameStore
 
 Progress = Callable[[int, int], None]
-
-
-def _sample_indices(count: int, wanted: int) -> list[int]:
-    return sorted(set(np.linspace(0, count - 1, min(wanted, count)).round().astype(int).tolist()))
-
-
-ImportedBoxes = dict[int, list[tuple[np.ndarray, np.ndarray, float, str, float]]]
-
-
-class LidarPipeline:
-    """LiDAR detection over a frame store: the range-image background, then clusters per sweep.
-
-    Lives in the detecting process, or in a worker process beside the camera (`calibrefine_cli.detect.worker`)."""
-
-    def __init__(self, extract_dir: Path, config: LidarDetectConfig, imported: ImportedBoxes | None) -> None:
-        import time
-
-        tick = time.perf_counter()
-        self.store = FrameStore(extract_dir)
-        self.config = config
-        self.imported = imported
-        count = len(self.store)
-        self.background = RangeBackground(
-            [np.array(self.store.cloud(i)) for i in _sample_indices(count, config.background_frames)],
-            config,
-        )
-        self.background_s = time.perf_counter() - tick
-
-    def frames(self, frames: list[int]) -> tuple[list[Clusters], float, float]:
-        """Clusters of each frame, with the (read, detect) seconds they took."""
-        import time
-
-        read_s = detect_s = 0.0
-        out = []
-        for frame in frames:
-            tick = time.perf_counter()
-            cloud = np.array(self.store.cloud(frame))
-            read = time.perf_counter()
-            rng = np.random.default_rng((0, frame))  # per frame: the same samples in any process
-            if self.imported is not None:
-                # a box the user gives is a detection, however few points fall inside it
-                out.append(
-                    clusters_from_boxes(cloud, self.imported.get(frame, []), self.config.sample_points, rng)
-                )
-            else:
-                out.append(self.background.detect(cloud, rng))
-            read_s += read - tick
-            detect_s += time.perf_counter() - read
-        return out, read_s, detect_s
 
 
 class _LidarRunner:
@@ -190,7 +142,7 @@ def detect_frames(
                 sampled = list(
                     decoders.map(
                         lambda frame: store.image(frame, reduction),
-                        _sample_indices(count, camera.background_frames),
+                        sample_indices(count, camera.background_frames),
                     )
                 )
             camera_model = BackgroundModel(sampled, camera, store.image_size)

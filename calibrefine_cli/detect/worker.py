@@ -20,11 +20,7 @@ import subprocess
 import sys
 from typing import IO, Any
 
-from calibrefine_cli.errors import CalibError
-
-
-class WorkerError(CalibError):
-    """The LiDAR worker process died or could not start."""
+from calibrefine_cli.errors import WorkerError
 
 
 class WorkerClient:
@@ -93,7 +89,7 @@ def serve(requests: IO[bytes], replies: IO[bytes]) -> None:
     import queue
     import threading
 
-    from calibrefine_cli.detect.run import LidarPipeline
+    from calibrefine_cli.detect.sweeps import LidarPipeline
 
     outbox: queue.Queue[bytes | None] = queue.Queue()
     parent_gone = threading.Event()

@@ -30,6 +30,13 @@ def projective_depth(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return xy @ H[2, :2] + H[2, 2]
 
 
+def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N, 2) pixels of LiDAR points (N, 2); points behind the camera (beyond the horizon) become NaN."""
+    projected = project(H, xy)
+    projected[projective_depth(H, xy) <= 0] = np.nan
+    return projected
+
+
 def oriented(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """H scaled so that |H[2, 2]| = 1 and the LiDAR points xy (N, 2) in view have positive projective depth.
 

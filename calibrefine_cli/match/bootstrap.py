@@ -27,12 +27,11 @@ from calibrefine_cli.geometry.homography import (
     batched_dlt,
     batched_project,
     fit_homography,
-    project,
-    projective_depth,
+    project_in_front,
 )
 from calibrefine_cli.geometry.sampling import greedy_match
 from calibrefine_cli.geometry.tracks import build_tracks
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.search import Support, assignment_support, frame_hypotheses
 
 
@@ -58,13 +57,6 @@ def _padded(det: DetectionSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
         camera[f, : len(det.camera_rows[f])] = det.camera_uv[det.camera_rows[f]]
         lidar[f, : len(det.lidar_rows[f])] = det.lidar_xy[det.lidar_rows[f]]
     return camera, lidar, np.isfinite(camera[..., 0]), np.isfinite(lidar[..., 0])
-
-
-def project_in_front(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """(N, 2) pixels of LiDAR points (N, 2); points behind the camera (beyond the horizon) become NaN."""
-    projected = project(H, xy)
-    projected[projective_depth(H, xy) <= 0] = np.nan
-    return projected
 
 
 def box_gates(det: DetectionSet, camera_rows: np.ndarray, gate: float, box_fraction: float) -> np.ndarray:

@@ -1,15 +1,17 @@
-"""The `match` stage: score all camera x LiDAR pairs of each frame and keep one-to-one matches.
+"""Matching: score all camera x LiDAR pairs of each frame and keep one-to-one matches.
 
 Sources of supervision, in order: a given checkpoint (`model`), a label table (`labels`), or none:
-the label-free bootstrap finds the site's homography, its consistent pairs become pseudo-labels,
-the CFD is trained on them and then matches every frame. In that label-free mode the bootstrap H also
+the label-free bootstrap finds the site's homography, its consistent pairs become pseudo-labels
+(`pseudo_labels`), the CFD is trained on them and then matches every frame (`match_detections`). In that label-free mode the bootstrap H also
 acts as a geometric prior: a pair is matchable only when H projects the LiDAR center within
 `prior_gate_px` of the camera center (the CFD then decides between the geometrically plausible pairs).
+The stage runner (`pipeline/stages.py: run_match`) reads the work dir, picks the source and writes the tables.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -17,38 +19,19 @@ import numpy as np
 
 from calibrefine_cli.config import MatchConfig, scaled_pixels
 from calibrefine_cli.errors import InputError
-from calibrefine_cli.geometry.homography import reprojection_errors
-from calibrefine_cli.io.artifacts import read_json, read_npz, read_table, write_json, write_npz, write_table
+from calibrefine_cli.geometry.homography import project_in_front, reprojection_errors
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.bootstrap import (
     BootstrapResult,
     bootstrap,
     box_gates,
     gated_matches,
-    project_in_front,
 )
 from calibrefine_cli.match.evidence import Evidence, combine, refuse_unless_confident
-from calibrefine_cli.match.frames import DetectionSet, load_detections
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
-from calibrefine_cli.match.train import (
-    TrainingData,
-    load_model,
-    score_frames,
-    select_matches,
-    settings_of,
-    train_cfd,
-    tune_threshold,
-)
+from calibrefine_cli.match.train import TrainingData, score_frames, select_matches, tune_threshold
 
 Progress = Callable[[int, int], None]
-
-
-def training_data(work: Path, det: DetectionSet | None = None) -> TrainingData:
-    det = det or load_detections(work)
-    crops = read_npz(work / "detect" / "crops.npz")["crops"]
-    points = read_npz(work / "detect" / "points.npz")["points"]
-    return TrainingData(
-        det, crops, points, set(), np.full(len(crops), -1, np.int64), np.full(len(points), -1, np.int64)
-    )
 
 
 def in_view_candidates(det: DetectionSet, H: np.ndarray, margin: float = 0.25) -> list[np.ndarray]:
@@ -96,26 +79,6 @@ def selection_residuals(
     return center_residuals(H, det.camera_uv[rows_c], det.lidar_xyz[rows_l, :2])
 
 
-def lidar_up(work: Path) -> float:
-    """+1 when the LiDAR sits above its ground plane (z = a x + b y + c with c < 0), -1 below (mounted upside
-    down); +1 when the detect stage wrote no ground plane."""
-    path = work / "detect" / "ground.json"
-    if not path.is_file():
-        return 1.0
-    c = read_json(path).get("c")
-    return -1.0 if isinstance(c, (int, float)) and np.isfinite(c) and c > 0 else 1.0
-
-
-def automatic_detectors(work: Path) -> bool:
-    """Whether the detect stage ran a detector that learns from the bag (a background model) on either side;
-    for a joint work dir, in any of its captures."""
-    manifest = work / "detect" / "manifest.json"
-    params = read_json(manifest).get("params", {}) if manifest.is_file() else {}
-    if "captures" in params:
-        return any(automatic_detectors(Path(capture)) for capture in params["captures"])
-    return any((params.get(side) or {}).get("detector") == "background" for side in ("camera", "lidar"))
-
-
 def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
     """The evidence of the label-free search's own choice (no frame bootstrap: that is the refine stage's)."""
     return combine(
@@ -128,17 +91,15 @@ def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
     )
 
 
-def write_alternatives(path: Path, result: BootstrapResult) -> None:
-    """The chosen H and its distinct alternatives (K, 3, 3) with their supports, coverages and matches (K,)."""
-    write_npz(
-        path,
-        {
-            "H": np.stack([a.H for a in result.alternatives]),
-            "support": np.array([a.support.score for a in result.alternatives], float),
-            "coverage": np.array([a.support.coverage for a in result.alternatives], float),
-            "matches": np.array([a.support.matches for a in result.alternatives], np.int64),
-        },
-    )
+def alternatives_arrays(result: BootstrapResult) -> dict[str, np.ndarray]:
+    """hypotheses.npz: the chosen H and its distinct alternatives (K, 3, 3) with their supports, coverages and
+    matches (K,)."""
+    return {
+        "H": np.stack([a.H for a in result.alternatives]),
+        "support": np.array([a.support.score for a in result.alternatives], float),
+        "coverage": np.array([a.support.coverage for a in result.alternatives], float),
+        "matches": np.array([a.support.matches for a in result.alternatives], np.int64),
+    }
 
 
 def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
@@ -165,126 +126,120 @@ def read_labels(path: Path, det: DetectionSet) -> set[tuple[int, int]]:
     return positives
 
 
-def truth_labels(work: Path, data: TrainingData, objects: Path | None = None) -> None:
-    """Fill positives and class labels from the simulator truth beside the bag."""
-    from calibrefine_cli.evaluation import detection_truth_ids, locate_truth
+@dataclass(frozen=True)
+class PseudoLabels:
+    """The label-free search's H and the training labels it gives (pairs as (frame, camera row, lidar row))."""
 
-    _, objects_path = locate_truth(work, objects)
-    camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
-    table = read_table(objects_path)
-    class_of = {int(i): int(c) for i, c in zip(table["object_id"], table["class_index"], strict=True)}
-    det = data.detections
-    for frame in range(det.frames):
-        lidar_of = {int(lidar_ids[r]): int(r) for r in det.lidar_rows[frame] if lidar_ids[r] >= 0}
-        for r in det.camera_rows[frame]:
-            if camera_ids[r] >= 0 and int(camera_ids[r]) in lidar_of:
-                data.positives.add((int(r), lidar_of[int(camera_ids[r])]))
-    data.camera_class[:] = [class_of.get(int(i), -1) if i >= 0 else -1 for i in camera_ids]
-    data.lidar_class[:] = [class_of.get(int(i), -1) if i >= 0 else -1 for i in lidar_ids]
+    result: BootstrapResult
+    evidence: Evidence
+    positive_pairs: list[tuple[int, int, int]]  # within the size-relative pseudo-positive gate
+    uncertain_pairs: list[tuple[int, int, int]]  # within the wider uncertain gate: left out of the loss
+    residual_px: np.ndarray  # (len(positive_pairs) + len(uncertain_pairs),) pixels under result.H
+
+    def apply(self, data: TrainingData, det: DetectionSet) -> None:
+        """Set the training data's positives, ignored pairs and per-frame LiDAR candidates."""
+        data.positives = {(c, lidar_row) for _, c, lidar_row in self.positive_pairs}
+        data.ignored = {(c, lidar_row) for _, c, lidar_row in self.uncertain_pairs}
+        data.lidar_candidates = in_view_candidates(det, self.result.H)
+
+    def table(self) -> dict[str, np.ndarray]:
+        """pseudo_labels.parquet: frame, camera_row, lidar_row, residual_px, positive."""
+        labelled = self.positive_pairs + self.uncertain_pairs
+        return {
+            "frame": np.array([p[0] for p in labelled], np.int64),
+            "camera_row": np.array([p[1] for p in labelled], np.int64),
+            "lidar_row": np.array([p[2] for p in labelled], np.int64),
+            "residual_px": np.asarray(self.residual_px, float),
+            "positive": np.arange(len(labelled)) < len(self.positive_pairs),
+        }
+
+    def document(self) -> dict[str, Any]:
+        """bootstrap.json: the search's H, its support and evidence, and the label counts."""
+        positives = {(c, lidar_row) for _, c, lidar_row in self.positive_pairs}
+        return {
+            "H_pixel_from_lidar_ground": self.result.H,
+            "support": self.result.support,
+            "hypotheses": self.result.hypotheses,
+            "candidate_track_pairs": self.result.candidate_track_pairs,
+            "evidence": self.evidence.to_dict(),
+            "gated_pairs": len(self.positive_pairs) + len(self.uncertain_pairs),
+            "pseudo_positive_pairs": len(positives),
+            "ignored_pairs": len(self.uncertain_pairs),
+        }
 
 
-def match_stage(
-    work: Path, out_dir: Path, config: MatchConfig, progress: Progress | None = None
-) -> dict[str, Any]:
+def pseudo_labels(det: DetectionSet, config: MatchConfig, up: float, automatic: bool) -> PseudoLabels:
+    """The label-free bootstrap's H and its pseudo-labels; refused (AmbiguousError) below
+    `config.min_confidence`. up: +1 when the LiDAR sits above its ground plane (`pipeline.inputs.lidar_up`);
+    automatic: the detections came from background models (the refusal then says what they need)."""
+    pixels = scaled_pixels(config, det.image_size[0])
+    result = bootstrap(
+        det,
+        gate_px=pixels.bootstrap_gate_px,
+        hypotheses=config.bootstrap_hypotheses,
+        seed=config.seed,
+        camera_track_gate_px=TRACK_GATE_PX * det.image_size[0] / 1920.0,
+        frame_samples=config.bootstrap_frame_samples,
+        box_fraction=config.support_box_fraction,
+        up=up,
+    )
+    evidence = bootstrap_evidence(result, det)
+    refuse_unless_confident(evidence, config.min_confidence, automatic)
+    # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
+    # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
+    # (measured on the held-out Table I bag: the fixed 20 px gate finds 73.5 % of the true pairs at
+    # 95.7 % precision, the 0.15-box-height gate 77.2 % at 95.4 %, 0.2 box heights 80.4 % at 94.7 %)
+    positive_pairs = gated_matches(
+        result.H, det, pixels.pseudo_positive_px, config.pseudo_positive_box_fraction
+    )
+    positives = {(c, lidar_row) for _, c, lidar_row in positive_pairs}
+    uncertain_pairs = [
+        pair
+        for pair in gated_matches(result.H, det, pixels.bootstrap_gate_px, config.uncertain_box_fraction)
+        if (pair[1], pair[2]) not in positives
+    ]
+    labelled = positive_pairs + uncertain_pairs
+    residual = (
+        reprojection_errors(
+            result.H, det.lidar_xy[[p[2] for p in labelled]], det.camera_uv[[p[1] for p in labelled]]
+        )
+        if labelled
+        else np.zeros(0)
+    )
+    return PseudoLabels(result, evidence, positive_pairs, uncertain_pairs, np.asarray(residual, float))
+
+
+@dataclass(frozen=True)
+class Matches:
+    """The match stage's output: every scored pair it kept and the one-to-one matches."""
+
+    candidates: dict[str, np.ndarray]  # candidates.parquet: frame, camera_row, lidar_row, score, residual_px
+    pairs: dict[str, np.ndarray]  # pairs.parquet: frame, rows, per-frame det indices, u, v, x, y, score
+    counts: dict[str, Any]
+
+
+def match_detections(
+    model: Any,
+    data: TrainingData,
+    config: MatchConfig,
+    prior_H: np.ndarray | None,
+    validation_frames: list[int] | None = None,
+) -> Matches:
+    """Score every camera x LiDAR pair of every frame with the CFD and select one-to-one matches.
+
+    prior_H: the label-free search's H (a pair is matchable only within its prior gate), or None.
+    validation_frames: frames held out of training on a label table: the threshold is tuned on them."""
     import torch
 
-    det = load_detections(work)
-    if sum(len(r) for r in det.camera_rows) == 0 or sum(len(r) for r in det.lidar_rows) == 0:
-        raise InputError(
-            f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)"
-        )
-    data = training_data(work, det)
-    factor = det.image_size[0] / 1920.0
+    det = data.detections
     pixels = scaled_pixels(config, det.image_size[0])
-    counts: dict[str, Any] = {}
-    prior_H: np.ndarray | None = None
-    if config.model is not None:
-        model, _ = load_model(Path(config.model), config.device)
-        counts["source"] = f"model {config.model}"
-    else:
-        if config.labels is not None:
-            data.positives = read_labels(Path(config.labels), det)
-            counts["source"] = f"labels {config.labels}"
-        else:
-            result = bootstrap(
-                det,
-                gate_px=pixels.bootstrap_gate_px,
-                hypotheses=config.bootstrap_hypotheses,
-                seed=config.seed,
-                camera_track_gate_px=TRACK_GATE_PX * factor,
-                frame_samples=config.bootstrap_frame_samples,
-                box_fraction=config.support_box_fraction,
-                up=lidar_up(work),
-            )
-            evidence = bootstrap_evidence(result, det)
-            refuse_unless_confident(evidence, config.min_confidence, automatic_detectors(work))
-            write_alternatives(out_dir / "hypotheses.npz", result)
-            # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
-            # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"
-            # (measured on the held-out Table I bag: the fixed 20 px gate finds 73.5 % of the true pairs at
-            # 95.7 % precision, the 0.15-box-height gate 77.2 % at 95.4 %, 0.2 box heights 80.4 % at 94.7 %)
-            positive_pairs = gated_matches(
-                result.H, det, pixels.pseudo_positive_px, config.pseudo_positive_box_fraction
-            )
-            data.positives = {(c, lidar_row) for _, c, lidar_row in positive_pairs}
-            uncertain_pairs = [
-                pair
-                for pair in gated_matches(
-                    result.H, det, pixels.bootstrap_gate_px, config.uncertain_box_fraction
-                )
-                if (pair[1], pair[2]) not in data.positives
-            ]
-            data.ignored = {(c, lidar_row) for _, c, lidar_row in uncertain_pairs}
-            labelled = positive_pairs + uncertain_pairs
-            residual = (
-                reprojection_errors(
-                    result.H,
-                    det.lidar_xy[[p[2] for p in labelled]],
-                    det.camera_uv[[p[1] for p in labelled]],
-                )
-                if labelled
-                else np.zeros(0)
-            )
-            data.lidar_candidates = in_view_candidates(det, result.H)
-            prior_H = result.H
-            write_table(
-                out_dir / "pseudo_labels.parquet",
-                {
-                    "frame": np.array([p[0] for p in labelled], np.int64),
-                    "camera_row": np.array([p[1] for p in labelled], np.int64),
-                    "lidar_row": np.array([p[2] for p in labelled], np.int64),
-                    "residual_px": np.asarray(residual, float),
-                    "positive": np.arange(len(labelled)) < len(positive_pairs),
-                },
-            )
-            write_json(
-                out_dir / "bootstrap.json",
-                {
-                    "H_pixel_from_lidar_ground": result.H,
-                    "support": result.support,
-                    "hypotheses": result.hypotheses,
-                    "candidate_track_pairs": result.candidate_track_pairs,
-                    "evidence": evidence.to_dict(),
-                    "gated_pairs": len(labelled),
-                    "pseudo_positive_pairs": len(data.positives),
-                    "ignored_pairs": len(data.ignored),
-                },
-            )
-            counts["source"] = "label-free bootstrap"
-            counts["pseudo_positive_pairs"] = len(data.positives)
-            counts["ignored_pairs"] = len(data.ignored)
-        model, training = train_cfd(data, settings_of(config), out_dir / "model.pt", progress)
-        counts["training"] = {
-            "validation": training["validation"],
-            "seconds": training["seconds"],
-            "epochs": len(training["history"]),
-        }
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
     if config.track_window_frames > 0:
-        camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * factor, TRACK_GATE_M)
+        camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * det.image_size[0] / 1920.0, TRACK_GATE_M)
         scores = smooth_along_tracks(
             scores, camera_track, lidar_track, config.track_window_frames, config.track_own_weight
         )
+    counts: dict[str, Any] = {}
     threshold = config.threshold if config.threshold is not None else 0.5
     if config.threshold is None and prior_H is not None:
         # label-free: the pseudo-labels leave out the true pairs with larger offsets (the uncertain gate), so
@@ -298,9 +253,9 @@ def match_stage(
     residuals = {
         f: selection_residuals(reference, det, rows_c, rows_l) for f, (_, rows_c, rows_l) in scores.items()
     }
-    if config.threshold is None and prior_H is None and config.model is None:
+    if config.threshold is None and prior_H is None and validation_frames is not None:
         # trained on --labels: the F1-best threshold on the validation frames, selected in the same order
-        validation = {f: scores[f] for f in training["validation_frame_list"] if f in scores}
+        validation = {f: scores[f] for f in validation_frames if f in scores}
         if validation:
             penalties = {
                 f: geometric_penalty(residuals[f], config.geometry_weight, pixels.geometry_unit_px)
@@ -310,7 +265,24 @@ def match_stage(
             counts["threshold_f1_on_validation"] = f1
     counts["threshold"] = threshold
     counts["geometry_unit_px"] = pixels.geometry_unit_px  # scaled to this image width
-    candidate_rows: dict[str, list[np.ndarray]] = {
+    candidates = candidate_table(scores, residuals, det, config, prior_H)
+    selected = select_pairs(candidates, threshold, config.geometry_weight, pixels.geometry_unit_px)
+    pairs = pair_table(selected, det)
+    counts["matches"] = len(pairs["frame"])
+    counts["frames_with_matches"] = len(set(pairs["frame"]))
+    return Matches(candidates, pairs, counts)
+
+
+def candidate_table(
+    scores: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    residuals: dict[int, np.ndarray],
+    det: DetectionSet,
+    config: MatchConfig,
+    prior_H: np.ndarray | None,
+) -> dict[str, np.ndarray]:
+    """Every scored pair with a non-zero probability (inside the prior gate of prior_H, when given)."""
+    pixels = scaled_pixels(config, det.image_size[0])
+    rows: dict[str, list[np.ndarray]] = {
         k: [] for k in ("frame", "camera_row", "lidar_row", "score", "residual_px")
     }
     for frame, (probabilities, rows_c, rows_l) in scores.items():
@@ -320,17 +292,19 @@ def match_stage(
                 prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], gates
             )
         i, j = np.nonzero(probabilities > 0)
-        candidate_rows["frame"].append(np.full(len(i), frame, np.int64))
-        candidate_rows["camera_row"].append(np.asarray(rows_c, np.int64)[i])
-        candidate_rows["lidar_row"].append(np.asarray(rows_l, np.int64)[j])
-        candidate_rows["score"].append(probabilities[i, j].astype(float))
-        candidate_rows["residual_px"].append(residuals[frame][i, j])
-    candidates = {
+        rows["frame"].append(np.full(len(i), frame, np.int64))
+        rows["camera_row"].append(np.asarray(rows_c, np.int64)[i])
+        rows["lidar_row"].append(np.asarray(rows_l, np.int64)[j])
+        rows["score"].append(probabilities[i, j].astype(float))
+        rows["residual_px"].append(residuals[frame][i, j])
+    return {
         k: np.concatenate(v) if v else np.zeros(0, float if k in ("score", "residual_px") else np.int64)
-        for k, v in candidate_rows.items()
+        for k, v in rows.items()
     }
-    write_table(out_dir / "candidates.parquet", candidates)
-    selected = select_pairs(candidates, threshold, config.geometry_weight, pixels.geometry_unit_px)
+
+
+def pair_table(selected: dict[str, np.ndarray], det: DetectionSet) -> dict[str, np.ndarray]:
+    """pairs.parquet of the selected matches: rows, per-frame detection indices, camera (u, v) px, LiDAR (x, y) m."""
     camera_det = np.zeros(len(det.camera_uv), np.int64)
     lidar_det = np.zeros(len(det.lidar_xy), np.int64)
     for frame in range(det.frames):
@@ -338,7 +312,7 @@ def match_stage(
         lidar_det[det.lidar_rows[frame]] = np.arange(len(det.lidar_rows[frame]))
     camera_rows = selected["camera_row"]
     lidar_rows = selected["lidar_row"]
-    rows = {
+    return {
         "frame": selected["frame"],
         "camera_row": camera_rows,
         "lidar_row": lidar_rows,
@@ -350,10 +324,6 @@ def match_stage(
         "y": det.lidar_xy[lidar_rows, 1].astype(float),
         "score": selected["score"],
     }
-    write_table(out_dir / "pairs.parquet", rows)
-    counts["matches"] = len(rows["frame"])
-    counts["frames_with_matches"] = len(set(rows["frame"]))
-    return counts
 
 
 def select_pairs(

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from calibrefine_cli.geometry.tracks import build_tracks
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 
 Scores = dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
 TRACK_GATE_PX = 90.0  # pixels at 1920 px image width: a box center moves less than this between frames

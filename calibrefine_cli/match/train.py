@@ -23,6 +23,7 @@ from torch import nn
 from calibrefine_cli.config import MatchConfig, narrowed
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.learning import (
     ema_update,
     fixed_threads,
@@ -31,7 +32,6 @@ from calibrefine_cli.learning import (
     torch_device,
 )
 from calibrefine_cli.match.checkpoint_paths import resolve_model
-from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
 from calibrefine_cli.match.smoothing import logit
 

@@ -14,31 +14,28 @@ model, and predicts the frames from t to the next update; frames before the firs
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from calibrefine_cli.config import AttentionConfig, Config, narrowed, scaled_pixels, to_dict
+from calibrefine_cli.config import AttentionConfig, narrowed
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
 from calibrefine_cli.geometry.sampling import block_balance_weights
-from calibrefine_cli.io.artifacts import holds_work_lock
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
+from calibrefine_cli.io.extract import FrameStore
 from calibrefine_cli.refine.iterative import frame_matches
 
 
 def build_attention_data(
-    work: Path, det: DetectionSet, H: np.ndarray, config: AttentionConfig, gate_px: float
+    store: FrameStore, det: DetectionSet, H: np.ndarray, config: AttentionConfig, gate_px: float
 ) -> Any:
     """AttentionData for every frame: resized image, camera points, LiDAR points and pairs matched under H,
     with block-balance weights over the whole bag (`config.balance_block_px`, pixels at this image size)."""
     import cv2
 
-    from calibrefine_cli.io.extract import FrameStore
     from calibrefine_cli.refine.attention import AttentionData, lidar_normalization
 
-    store = FrameStore(work / "extract")
     width, height = det.image_size
     frames = det.frames
     slots_camera = max(1, min(config.tokens, max(len(r) for r in det.camera_rows)))
@@ -257,44 +254,13 @@ def refine_with_attention(
     }
 
 
-@holds_work_lock
-def run_attention(work: Path, config: Config, force: bool = False, progress: Any = None) -> Any:
-    """The cached attention stage over a work directory whose refine stage is done."""
-    from calibrefine_cli.evaluation import truth_errors
-    from calibrefine_cli.io.artifacts import begin_stage, stage_is_current, write_npz, write_table
-    from calibrefine_cli.match.frames import load_detections
-    from calibrefine_cli.pipeline import _finished, _no_progress, upstream
-    from calibrefine_cli.refine.attention import save_attention
-    from calibrefine_cli.refine.files import calibration_document, read_calibration, write_calibration
-
-    progress = progress or _no_progress
-    stage_dir = work / "attention"
-    params = to_dict(config.attention)
-    inputs = upstream(work, "refine")
-    if not force and stage_is_current(stage_dir, params, inputs):
-        return _finished(stage_dir, "attention", True)
-    run = begin_stage(stage_dir, "attention", params, inputs)
-    H, refine = read_calibration(work / "refine" / "calibration.json")
-    det = load_detections(work)
-    attention = scaled_pixels(config.attention, det.image_size[0])
-    data = build_attention_data(work, det, H, attention, attention.gate_px)
-    flags = [int(f["flagged_frame"]) for f in refine["metrics"].get("decalibration_flags", [])]
-    started = time.perf_counter()
-    outcome = refine_with_attention(data, H, attention, attention.gate_px, flags, progress("attention"))
-    seconds = time.perf_counter() - started
-    save_attention(
-        stage_dir / "model.pt", outcome["model"], H, data.normalization, det.image_size, outcome["history"]
-    )
-    write_npz(
-        stage_dir / "framewise.npz",
-        {"frame": np.arange(len(data)), "H_pixel_from_lidar_ground": outcome["framewise"]},
-    )
+def attention_metrics(data: Any, outcome: dict[str, Any], train_seconds: float) -> dict[str, Any]:
+    """The attention stage's metrics: the kept global H* and the frame-wise H*_f on every frame's pairs, the
+    held-out comparison, the updates, training seconds and inference time."""
     all_rows = np.arange(len(data))
     final_errors, _ = pair_errors(data, all_rows, np.repeat(outcome["global_H"][None], len(data), axis=0))
     framewise_errors, _ = pair_errors(data, all_rows, outcome["framewise"])
-    history = outcome["history"] or [{"epoch": 0, "loss": float("nan"), "rms_px": float("nan")}]
-    write_table(stage_dir / "history.parquet", {k: np.array([h[k] for h in history]) for k in history[0]})
-    metrics = {
+    return {
         "aed_px": aed(final_errors),
         "rmse_px": rmse(final_errors),
         "pairs": len(final_errors),
@@ -304,32 +270,6 @@ def run_attention(work: Path, config: Config, force: bool = False, progress: Any
         "kept_framewise": outcome["kept_framewise"],
         "heldout": outcome["heldout"],
         "updates": outcome["updates"],
-        "train_seconds": round(seconds, 2),
+        "train_seconds": round(train_seconds, 2),
         "inference_ms_per_frame": outcome["inference_ms_per_frame"],
     }
-    truth = truth_errors(
-        work,
-        {
-            "coarse": read_calibration(work / "coarse" / "calibration.json")[0],
-            "iterative": H,
-            "attention": outcome["global_H"],
-        },
-        framewise={"attention_framewise": outcome["framewise"]},
-    )
-    document = calibration_document(
-        outcome["global_H"],
-        "attention",
-        det.image_size,
-        metrics,
-        {
-            "iterative_metrics": refine["metrics"],
-            "truth": truth,
-            "framewise_file": "framewise.npz (per-frame H* = H x H_delta, same direction)",
-        },
-    )
-    write_calibration(stage_dir, document)
-    run.finish(
-        ["calibration.json", "calibration.yaml", "model.pt", "framewise.npz", "history.parquet"],
-        {k: v for k, v in metrics.items() if k not in ("heldout", "updates")},
-    )
-    return _finished(stage_dir, "attention", False)

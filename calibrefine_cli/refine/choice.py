@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibrefine_cli.geometry.homography import reprojection_errors
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.refine.iterative import frame_matches
 
 COVERAGE_CELLS = 8  # image cells across the width for the coverage measure

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -89,3 +90,54 @@ def read_calibration(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
 
     document = read_json(path)
     return calibration_matrix(document, path), document
+
+
+# the keys every calibration document has (`calibration_document`); the rest is the stage's extra
+_DOCUMENT_KEYS = (
+    "calibrefine_version",
+    "stage",
+    "direction",
+    "source_frame",
+    "target_frame",
+    "H_pixel_from_lidar_ground",
+    "H_lidar_ground_from_pixel",
+    "image_width",
+    "image_height",
+    "metrics",
+)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A stage's calibration with its paired save (calibration.json + .yaml) and load."""
+
+    H: np.ndarray  # (3, 3) pixels from LiDAR ground (x, y, 1), m
+    stage: str  # coarse, iterative or attention
+    image_size: tuple[int, int]  # (width, height) pixels
+    metrics: dict[str, Any]
+    extra: dict[str, Any] = field(default_factory=dict)  # e.g. truth, coarse_metrics
+
+    def document(self) -> dict[str, Any]:
+        return calibration_document(self.H, self.stage, self.image_size, self.metrics, self.extra)
+
+    def save(self, directory: Path) -> tuple[Path, Path]:
+        """calibration.json and calibration.yaml in `directory`, atomically (`write_calibration`)."""
+        return write_calibration(directory, self.document())
+
+    @classmethod
+    def load(cls, path: Path) -> Calibration:
+        """A saved calibration.json, checked (`calibration_matrix`)."""
+        H, document = read_calibration(path)
+        return cls(
+            H,
+            str(document.get("stage", "")),
+            (int(document.get("image_width", 0)), int(document.get("image_height", 0))),
+            dict(document.get("metrics", {})),
+            {k: v for k, v in document.items() if k not in _DOCUMENT_KEYS},
+        )
+
+    @property
+    def truth(self) -> dict[str, Any] | None:
+        """The truth-pair errors a simulated bag's stage stored, or None."""
+        value = self.extra.get("truth")
+        return value if isinstance(value, dict) else None

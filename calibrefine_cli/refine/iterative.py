@@ -34,11 +34,11 @@ from calibrefine_cli.geometry.homography import (
     aed,
     fit_homography,
     project,
+    project_in_front,
     reprojection_errors,
 )
 from calibrefine_cli.geometry.sampling import block_sample, match_points
-from calibrefine_cli.match.bootstrap import project_in_front
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.refine.monitor import ChangeMonitor, Entry, MonitorSettings
 
 

@@ -62,7 +62,7 @@ def figures_for(work: Path, metrics: dict[str, Any]) -> dict[str, bytes]:
 
 def _truth_pairs(work: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     from calibrefine_cli.errors import InputError
-    from calibrefine_cli.evaluation import locate_truth, truth_pairs
+    from calibrefine_cli.truth.evaluate import locate_truth, truth_pairs
 
     try:
         truth_path, objects_path = locate_truth(work)

@@ -44,7 +44,7 @@ def current_stages(work: Path) -> list[str]:
 def stage_choice(work: Path) -> tuple[str, dict[str, StageScore]]:
     """(the chosen stage directory, every current stage's common scores) of a finished work directory."""
     from calibrefine_cli.config import RefineConfig, scaled_pixels
-    from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.refine.choice import choose_stage, score_stage
 
     current = current_stages(work)
@@ -91,7 +91,7 @@ def stage_pairs(work: Path, with_height: bool = False) -> Any:
     `with_height`, the LiDAR centers' z (N,) [m]. Falls back to the match stage's pairs when the refine
     stage has not run.
     """
-    from calibrefine_cli.match.frames import load_detections
+    from calibrefine_cli.io.detections import load_detections
 
     det = load_detections(work)
     refine_pairs = work / "refine" / "pairs.parquet"
@@ -203,7 +203,7 @@ def _matcher_metrics(work: Path) -> dict[str, Any]:
         out["validation_on_training_labels"] = training.get("validation")
         out["training_seconds"] = training.get("seconds")
     try:
-        from calibrefine_cli.evaluation import locate_truth, score_matches
+        from calibrefine_cli.truth.evaluate import locate_truth, score_matches
 
         _, objects_path = locate_truth(work)
         out["against_truth"] = score_matches(work, objects_path)

@@ -53,9 +53,9 @@ def overlay_frames(work: Path, count: int = 3) -> list[int]:
 def overlay(work: Path, frame: int, H: np.ndarray, max_range_m: float = 80.0) -> bytes:
     """Sample image with the LiDAR points projected by H (colored by range), camera centers (circles)
     and projected LiDAR centers (crosses)."""
+    from calibrefine_cli.geometry.homography import project_in_front
+    from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.io.extract import FrameStore
-    from calibrefine_cli.match.bootstrap import project_in_front
-    from calibrefine_cli.match.frames import load_detections
 
     store = FrameStore(work / "extract")
     image = store.image(frame)[:, :, ::-1]
@@ -118,9 +118,9 @@ def overlay(work: Path, frame: int, H: np.ndarray, max_range_m: float = 80.0) ->
 
 def trajectories(work: Path, H: np.ndarray) -> bytes:
     """Accumulated camera centers and projected LiDAR centers of every frame over the first image."""
+    from calibrefine_cli.geometry.homography import project_in_front
+    from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.io.extract import FrameStore
-    from calibrefine_cli.match.bootstrap import project_in_front
-    from calibrefine_cli.match.frames import load_detections
 
     store = FrameStore(work / "extract")
     image = store.image(0)[:, :, ::-1]

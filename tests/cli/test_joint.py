@@ -8,9 +8,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibrefine_cli.evaluation import locate_truth, truth_pairs
 from calibrefine_cli.geometry.homography import reprojection_errors
 from calibrefine_cli.sim.simulate import SimConfig, simulate
+from calibrefine_cli.truth.evaluate import locate_truth, truth_pairs
 from tests.conftest import SMALL, run_calib, strict_json
 
 

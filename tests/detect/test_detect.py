@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 
 from calibrefine_cli.config import Config, LidarDetectConfig
-from calibrefine_cli.detect.evaluate import score_detections
 from calibrefine_cli.detect.lidar import cluster_points
-from calibrefine_cli.evaluation import truth_frames
 from calibrefine_cli.io.artifacts import read_table
 from calibrefine_cli.pipeline import run_detect, run_extract
+from calibrefine_cli.truth.detections import score_detections
+from calibrefine_cli.truth.evaluate import truth_frames
 from tests.conftest import run_calib
 
 

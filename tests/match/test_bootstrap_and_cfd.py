@@ -6,8 +6,8 @@ import torch
 
 from calibrefine_cli.errors import AmbiguousError, ModelError
 from calibrefine_cli.geometry.homography import project, reprojection_errors
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.bootstrap import bootstrap, gated_matches
-from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.run import prior_mask, select_pairs
 from calibrefine_cli.match.train import (
     TrainingData,

@@ -7,9 +7,9 @@ import pytest
 
 from calibrefine_cli.errors import AmbiguousError
 from calibrefine_cli.geometry.homography import project, projective_depth
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.bootstrap import SupportScorer, bootstrap
 from calibrefine_cli.match.evidence import combine, refuse_unless_confident
-from calibrefine_cli.match.frames import DetectionSet
 from calibrefine_cli.match.run import bootstrap_evidence
 from calibrefine_cli.match.search import (
     CameraLimits,

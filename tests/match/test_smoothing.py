@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.smoothing import smooth_along_tracks, track_ids
 from calibrefine_cli.match.train import select_matches
 

@@ -2,7 +2,7 @@ import numpy as np
 
 from calibrefine_cli.config import RefineConfig
 from calibrefine_cli.geometry.homography import project, reprojection_errors
-from calibrefine_cli.match.frames import DetectionSet
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.refine.iterative import iterative_refinement
 from tests.detections import detection_set
 

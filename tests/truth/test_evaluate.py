@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrefine_cli.evaluation import ambiguous_pairs, score_matches, true_detection_pairs
 from calibrefine_cli.io.artifacts import write_table
+from calibrefine_cli.truth.evaluate import ambiguous_pairs, score_matches, true_detection_pairs
 
 
 def _car_box(u: float) -> list[float]:

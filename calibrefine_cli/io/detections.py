@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from calibrefine_cli.io.artifacts import read_table, rows_by_frame
+from calibrefine_cli.io.workdir import WorkDir
 
 
 @dataclass
@@ -45,9 +46,9 @@ class DetectionSet:
 
 
 def load_detections(work: Path) -> DetectionSet:
-    camera = read_table(work / "detect" / "camera.parquet")
-    lidar = read_table(work / "detect" / "lidar.parquet")
-    frames = read_table(work / "extract" / "frames.parquet")
+    camera = read_table(WorkDir(work).camera_table)
+    lidar = read_table(WorkDir(work).lidar_table)
+    frames = read_table(WorkDir(work).frames)
     count = len(frames["frame"])
     camera_frame = camera["frame"] if len(camera.get("frame", [])) else np.zeros(0, np.int64)
     lidar_frame = lidar["frame"] if len(lidar.get("frame", [])) else np.zeros(0, np.int64)

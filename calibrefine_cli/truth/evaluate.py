@@ -14,7 +14,7 @@ from calibrefine_cli.io.artifacts import read_json, read_table
 
 def locate_truth(work: Path, objects: Path | None = None) -> tuple[Path, Path]:
     """(truth.json, objects.parquet) for the work directory's bag, or a clear error."""
-    from calibrefine_cli.pipeline import bag_path_of
+    from calibrefine_cli.io.workdir import bag_path_of
     from calibrefine_cli.sim.simulate import find_truth
 
     if objects is not None:
@@ -34,7 +34,7 @@ def locate_truth(work: Path, objects: Path | None = None) -> tuple[Path, Path]:
 
 
 def truth_frames(work: Path, objects_path: Path) -> list[Any]:
-    from calibrefine_cli.detect.evaluate import truth_by_frame
+    from calibrefine_cli.truth.detections import truth_by_frame
 
     frames = read_table(work / "extract" / "frames.parquet")
     return truth_by_frame(read_table(objects_path), frames["cloud_stamp_ns"])
@@ -42,7 +42,7 @@ def truth_frames(work: Path, objects_path: Path) -> list[Any]:
 
 def detection_truth_ids(work: Path, objects_path: Path) -> tuple[np.ndarray, np.ndarray]:
     """True object id of each camera and LiDAR detection row (-1: none)."""
-    from calibrefine_cli.detect.evaluate import associate_camera, associate_lidar
+    from calibrefine_cli.truth.detections import associate_camera, associate_lidar
 
     truth = truth_frames(work, objects_path)
     camera = read_table(work / "detect" / "camera.parquet")
@@ -62,7 +62,7 @@ def detection_truth_ids(work: Path, objects_path: Path) -> tuple[np.ndarray, np.
 
 
 def evaluate_work(work: Path, objects: Path | None = None) -> dict[str, Any]:
-    from calibrefine_cli.detect.evaluate import score_detections
+    from calibrefine_cli.truth.detections import score_detections
 
     truth_path, objects_path = locate_truth(work, objects)
     truth = truth_frames(work, objects_path)
@@ -101,7 +101,7 @@ def ambiguous_pairs(work: Path, objects_path: Path, true_pairs: set[tuple[int, i
     """The true pairs (camera_row, lidar_row) whose cluster center also lies within the truth's association
     radius (LIDAR_DISTANCE_M, 1 m) of another true object's footprint that a camera box of the same frame
     belongs to: a cluster two seen objects share (merged neighbours), which the truth gives to the nearer one."""
-    from calibrefine_cli.detect.evaluate import LIDAR_DISTANCE_M, distance_to_footprint
+    from calibrefine_cli.truth.detections import LIDAR_DISTANCE_M, distance_to_footprint
 
     truth = truth_frames(work, objects_path)
     camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
@@ -128,7 +128,7 @@ def on_own_object(work: Path, objects_path: Path, pairs: set[tuple[int, int]]) -
     """The pairs (camera_row, lidar_row) whose cluster center lies within the truth's association radius
     (LIDAR_DISTANCE_M, 1 m) of the footprint of the camera detection's true object: a detection of that object,
     whether the one the truth pairs it with, another fragment of it, or a cluster it shares with a neighbour."""
-    from calibrefine_cli.detect.evaluate import LIDAR_DISTANCE_M, distance_to_footprint
+    from calibrefine_cli.truth.detections import LIDAR_DISTANCE_M, distance_to_footprint
 
     truth = truth_frames(work, objects_path)
     camera_ids, _ = detection_truth_ids(work, objects_path)
@@ -193,7 +193,7 @@ def truth_pairs(
 
     Objects at least half visible with at least 20 LiDAR hits. Returns frames (N,), xy (N, 2), uv (N, 2).
     """
-    from calibrefine_cli.detect.evaluate import CAMERA_MIN_VISIBILITY, LIDAR_MIN_HITS
+    from calibrefine_cli.truth.detections import CAMERA_MIN_VISIBILITY, LIDAR_MIN_HITS
 
     table = read_table(objects_path)
     frames = read_table(work / "extract" / "frames.parquet")

@@ -1,0 +1,104 @@
+"""`calib refine BAG`: every stage the final calibration needs, each skipped when up to date."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from calibrefine_cli.config import Config
+from calibrefine_cli.io.artifacts import holds_work_lock
+from calibrefine_cli.io.workdir import default_work_dir
+from calibrefine_cli.pipeline.pool import run_pool
+from calibrefine_cli.pipeline.stage import ProgressFactory, StageResult, no_progress
+from calibrefine_cli.pipeline.stages import (
+    run_attention,
+    run_coarse,
+    run_detect,
+    run_extract,
+    run_match,
+    run_refine,
+)
+
+
+@holds_work_lock
+def run_pipeline(
+    bag: Path | None,
+    work: Path,
+    config: Config,
+    force: bool = False,
+    progress: ProgressFactory = no_progress,
+    on_stage: Callable[[StageResult], None] | None = None,
+    captures: list[Path] | None = None,
+) -> dict[str, Any]:
+    """Every stage the final calibration needs, each skipped when up to date; returns the summary.
+
+    captures: several captures of one site for one joint H, each a bag (extracted and detected into its own
+    default work dir, `default_work_dir`) or a work dir with a finished detect stage; their detections are
+    pooled into `work` (`run_pool`) before matching."""
+    from calibrefine_cli.io.artifacts import read_json
+
+    results: list[StageResult] = []
+
+    def record(result: StageResult) -> None:
+        results.append(result)
+        if on_stage:
+            on_stage(result)
+
+    preloads: list[threading.Thread] = []
+    try:
+        if captures:
+            capture_works = []
+            for capture in captures:
+                if (capture / "detect" / "manifest.json").is_file():
+                    capture_works.append(capture)  # a finished work dir (e.g. detected with box files)
+                    continue
+                capture_work = default_work_dir(capture)
+                record(run_extract(capture, capture_work, config, force, progress))
+                record(run_detect(capture_work, config, False, progress, preloads))
+                capture_works.append(capture_work)
+            for result in run_pool(work, capture_works, force):
+                record(result)
+        elif bag is not None:
+            record(run_extract(bag, work, config, force, progress))
+            record(run_detect(work, config, False, progress, preloads))
+        if captures or bag is not None:
+            record(run_match(work, config, False, progress))
+            record(run_coarse(work, config, False, progress))
+        record(run_refine(work, config, force if bag is None and not captures else False, progress))
+    finally:
+        for thread in preloads:  # never leave the interpreter with an import half done
+            thread.join(timeout=10.0)
+    if config.attention.enabled:
+        record(run_attention(work, config, False, progress))
+    from calibrefine_cli.report.collect import stage_choice
+
+    chosen, scores = stage_choice(work)
+    document = read_json(work / chosen / "calibration.json")
+    coarse = read_json(work / "coarse" / "calibration.json")
+    refine = read_json(work / "refine" / "calibration.json")
+    stages = {"coarse": coarse["metrics"], "iterative": refine["metrics"]}
+    if config.attention.enabled:
+        stages["attention"] = read_json(work / "attention" / "calibration.json")["metrics"]
+    return {
+        "H": document["H_pixel_from_lidar_ground"],
+        "H_direction": document["direction"],
+        "stage": document["stage"],
+        "aed_px": document["metrics"]["aed_px"],
+        "rmse_px": document["metrics"]["rmse_px"],
+        "pairs": scores[chosen].matched_boxes,
+        "coverage": scores[chosen].coverage,
+        "stage_scores": {name: score.to_dict() for name, score in scores.items()},
+        "evidence": refine["metrics"].get("evidence"),
+        "stages": stages,
+        # every stage's truth-pair errors (the last stage's document holds them all)
+        "truth": read_json(
+            work / ("attention" if config.attention.enabled else "refine") / "calibration.json"
+        ).get("truth"),
+        "calibration_file": str((work / chosen / "calibration.json").resolve()),
+        "calibration_yaml": str((work / chosen / "calibration.yaml").resolve()),
+        "work": str(work.resolve()),
+        "skipped": [r.stage for r in results if r.skipped],
+        "seconds": {r.stage: r.manifest.get("seconds") for r in results},
+    }
