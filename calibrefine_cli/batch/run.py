@@ -25,6 +25,7 @@ from typing import Any
 from calibrefine_cli.batch.inputs import BatchItem, work_dirs
 from calibrefine_cli.config import Config, with_updates
 from calibrefine_cli.errors import CalibError, InputError
+from calibrefine_cli.io.workdir import WorkDir
 
 SITE_WORK = "site.calib"  # the pooled work dir of a site, under OUT/<site>/
 
@@ -102,8 +103,8 @@ def calibrate_bag(task: BagTask) -> BagResult:
         if task.report:
             from calibrefine_cli.report.build import build_report
 
-            build_report(task.work, task.work / "report", None, True, True)
-            report_path = str(task.work / "report" / "report.html")
+            build_report(task.work, WorkDir(task.work).report, None, True, True)
+            report_path = str(WorkDir(task.work).report_html)
     except Exception as error:  # one bag's failure is its row, never the batch's
         return _error_row(task, error, started)
     evidence = summary.get("evidence") or {}
@@ -173,9 +174,7 @@ def train_site_matcher(task: SiteTask) -> SiteResult:
     except CalibError as error:
         line = " ".join(str(error).split())
         return SiteResult(task.site, None, failed, f"site matcher refused ({line}): label-free per bag")
-    return SiteResult(
-        task.site, task.work / "match" / "model.pt", failed, f"site matcher of {len(prepared)} bags"
-    )
+    return SiteResult(task.site, WorkDir(task.work).model, failed, f"site matcher of {len(prepared)} bags")
 
 
 class InlineExecutor(Executor):

@@ -12,6 +12,7 @@ import typer
 from calibrefine_cli import __version__
 from calibrefine_cli.cli.common import console, emit_json, progress_bars, stage_line
 from calibrefine_cli.errors import CalibError, QualityGateError
+from calibrefine_cli.io.workdir import WorkDir
 
 app = typer.Typer(
     name="calib",
@@ -695,7 +696,7 @@ def report(
             raise InputError("work directories as arguments need --compare; for one run use --work DIR")
         if work is None:
             raise InputError("give the run to report on: calib report --work DIR")
-        target_out = out or work / "report"
+        target_out = out or WorkDir(work).report
         runs = [build_report(work, target_out, camera_info, force, figures)]
         metrics = runs[0]
         console.print(

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import begin_stage, holds_work_lock, stage_is_current, stage_run_id
+from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.pipeline.stage import StageResult, finished
 
 
@@ -34,17 +35,17 @@ def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[Stag
         )
     inputs = {}
     for index, source in enumerate(sources):
-        inputs[f"capture{index}_extract"] = stage_run_id(source / "extract")
-        inputs[f"capture{index}_detect"] = stage_run_id(source / "detect")
+        inputs[f"capture{index}_extract"] = stage_run_id(WorkDir(source).extract)
+        inputs[f"capture{index}_detect"] = stage_run_id(WorkDir(source).detect)
     params = {"captures": [str(source) for source in sources]}
-    extract_dir, detect_dir = work / "extract", work / "detect"
+    extract_dir, detect_dir = WorkDir(work).extract, WorkDir(work).detect
     if (
         not force
         and stage_is_current(extract_dir, params, inputs)
         and stage_is_current(detect_dir, params, inputs)
     ):
         return [finished(extract_dir, "extract", True), finished(detect_dir, "detect", True)]
-    frames = [read_table(source / "extract" / "frames.parquet") for source in sources]
+    frames = [read_table(WorkDir(source).frames) for source in sources]
     sizes = {(int(f["image_width"][0]), int(f["image_height"][0])) for f in frames if len(f["frame"])}
     if len(sizes) > 1:
         raise InputError(
@@ -57,7 +58,7 @@ def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[Stag
     pooled["frame"] = np.arange(offsets[-1], dtype=np.int64)
     pooled["capture"] = np.repeat(np.arange(len(frames)), np.diff(offsets)).astype(np.int64)
     write_table(extract_dir / "frames.parquet", pooled)
-    write_json(extract_dir / CAPTURES_FILE, {"extract_dirs": [str(s / "extract") for s in sources]})
+    write_json(extract_dir / CAPTURES_FILE, {"extract_dirs": [str(WorkDir(s).extract) for s in sources]})
     extract_run.finish(
         ["frames.parquet", CAPTURES_FILE], {"frames": int(offsets[-1]), "captures": len(sources)}
     )
@@ -73,7 +74,7 @@ def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[Stag
         write_npz(
             detect_dir / name, {key: np.concatenate([read_npz(s / "detect" / name)[key] for s in sources])}
         )
-    grounds = [read_json(source / "detect" / "ground.json") for source in sources]
+    grounds = [read_json(WorkDir(source).ground) for source in sources]
     ground = {k: float(np.mean([g[k] for g in grounds])) for k in ("a", "b", "c")}
     write_json(detect_dir / "ground.json", {"equation": grounds[0]["equation"], **ground})
     detect_run.finish(

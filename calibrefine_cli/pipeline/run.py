@@ -9,7 +9,7 @@ from typing import Any
 
 from calibrefine_cli.config import Config
 from calibrefine_cli.io.artifacts import holds_work_lock
-from calibrefine_cli.io.workdir import default_work_dir
+from calibrefine_cli.io.workdir import WorkDir, default_work_dir
 from calibrefine_cli.pipeline.pool import run_pool
 from calibrefine_cli.pipeline.stage import ProgressFactory, StageResult, no_progress
 from calibrefine_cli.pipeline.stages import (
@@ -51,7 +51,7 @@ def run_pipeline(
         if captures:
             capture_works = []
             for capture in captures:
-                if (capture / "detect" / "manifest.json").is_file():
+                if (WorkDir(capture).manifest("detect")).is_file():
                     capture_works.append(capture)  # a finished work dir (e.g. detected with box files)
                     continue
                 capture_work = default_work_dir(capture)
@@ -76,11 +76,11 @@ def run_pipeline(
 
     chosen, scores = stage_choice(work)
     document = read_json(work / chosen / "calibration.json")
-    coarse = read_json(work / "coarse" / "calibration.json")
-    refine = read_json(work / "refine" / "calibration.json")
+    coarse = read_json(WorkDir(work).calibration("coarse"))
+    refine = read_json(WorkDir(work).calibration("refine"))
     stages = {"coarse": coarse["metrics"], "iterative": refine["metrics"]}
     if config.attention.enabled:
-        stages["attention"] = read_json(work / "attention" / "calibration.json")["metrics"]
+        stages["attention"] = read_json(WorkDir(work).calibration("attention"))["metrics"]
     return {
         "H": document["H_pixel_from_lidar_ground"],
         "H_direction": document["direction"],

@@ -223,10 +223,11 @@ def run_refine(
 ) -> StageResult:
     """Iterative refinement (Algorithm 1) from the coarse H, judged by its evidence: refused (exit 4) below
     `match.min_confidence`."""
+    from calibrefine_cli.io.artifacts import read_npz
     from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.match.evidence import refuse_unless_confident
-    from calibrefine_cli.pipeline.evidence import refine_metrics, write_refine_tables
-    from calibrefine_cli.pipeline.inputs import automatic_detectors, coarse_pairs
+    from calibrefine_cli.pipeline.inputs import automatic_detectors, coarse_pairs, lidar_up
+    from calibrefine_cli.refine.evidence import refine_metrics
     from calibrefine_cli.refine.files import Calibration
     from calibrefine_cli.refine.iterative import iterative_refinement
 
@@ -239,9 +240,11 @@ def run_refine(
     result = iterative_refinement(
         det, coarse.H, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), coarse_pairs(work)
     )
-    metrics, evidence = refine_metrics(work, det, result, config)
+    hypotheses = WorkDir(work).hypotheses
+    rivals = list(read_npz(hypotheses)["H"]) if hypotheses.is_file() else []
+    metrics, evidence = refine_metrics(det, result, config, lidar_up(work), rivals)
     refuse_unless_confident(evidence, config.match.min_confidence, automatic_detectors(work))
-    write_refine_tables(stage_dir, result)
+    _write_refine_tables(stage_dir, result)
     truth = _truth_errors(work, {"coarse": coarse.H, "iterative": result.H})
     extra = {"coarse_metrics": coarse.metrics, "truth": truth}
     Calibration(result.H, "iterative", det.image_size, metrics, extra).save(stage_dir)
@@ -316,4 +319,41 @@ def run_attention(
     return stage.finish(
         ["calibration.json", "calibration.yaml", "model.pt", "framewise.npz", "history.parquet"],
         {k: v for k, v in metrics.items() if k not in ("heldout", "updates")},
+    )
+
+
+def _write_refine_tables(stage_dir: Path, result: Any) -> None:
+    """evolution.parquet (one row per recalibration), monitor.parquet (per frame), pairs.parquet (accumulated)
+    of a `refine.iterative.RefineResult`."""
+    import numpy as np
+
+    from calibrefine_cli.io.artifacts import write_table
+
+    evolution = result.evolution or [
+        {
+            "interval_start": 0,
+            "interval_end": 0,
+            "pairs": 0,
+            "aed_new_px": np.nan,
+            "aed_best_px": np.nan,
+            "score_new_px": np.nan,
+            "score_best_px": np.nan,
+            "updated": False,
+        }
+    ]
+    write_table(
+        stage_dir / "evolution.parquet", {k: np.array([r[k] for r in evolution]) for k in evolution[0]}
+    )
+    write_table(
+        stage_dir / "monitor.parquet",
+        {k: np.array([r[k] for r in result.monitor]) for k in result.monitor[0]},
+    )
+    write_table(
+        stage_dir / "pairs.parquet",
+        {
+            "frame": np.array([p[0] for p in result.pairs], np.int64),
+            "camera_row": np.array([p[1] for p in result.pairs], np.int64),
+            "lidar_row": np.array([p[2] for p in result.pairs], np.int64),
+            "error_px": result.final_errors,
+        },
     )

@@ -10,6 +10,7 @@ import numpy as np
 from calibrefine_cli import __version__
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import load_manifest, read_json, read_table
+from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.refine.choice import StageScore
 from calibrefine_cli.refine.files import read_calibration
 
@@ -53,13 +54,13 @@ def stage_choice(work: Path) -> tuple[str, dict[str, StageScore]]:
             f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first"
         )
     det = load_detections(work)
-    params = (load_manifest(work / "refine") or {}).get("params") if "refine" in current else None
+    params = (load_manifest(WorkDir(work).refine) or {}).get("params") if "refine" in current else None
     known = {f for f in RefineConfig.__dataclass_fields__}
     refine = RefineConfig(**{k: v for k, v in (params or {}).items() if k in known})
     refine = scaled_pixels(refine, det.image_size[0])
     frames = list(range(det.frames))
     if "refine" in current:  # the frames the final H holds for: the refine stage's last segment
-        segments = read_json(work / "refine" / "calibration.json")["metrics"].get("segments") or []
+        segments = read_json(WorkDir(work).calibration("refine"))["metrics"].get("segments") or []
         if segments:
             frames = list(range(int(segments[-1]["first_frame"]), int(segments[-1]["last_frame"]) + 1))
     scores = {
@@ -94,14 +95,14 @@ def stage_pairs(work: Path, with_height: bool = False) -> Any:
     from calibrefine_cli.io.detections import load_detections
 
     det = load_detections(work)
-    refine_pairs = work / "refine" / "pairs.parquet"
+    refine_pairs = WorkDir(work).refined_pairs
     if refine_pairs.exists():
         table = read_table(refine_pairs)
         if len(table["frame"]):
             rows_l, rows_c = table["lidar_row"], table["camera_row"]
             out = (table["frame"].astype(np.int64), det.lidar_xy[rows_l], det.camera_uv[rows_c])
             return (*out, det.lidar_xyz[rows_l, 2]) if with_height else out
-    table = read_table(work / "match" / "pairs.parquet")
+    table = read_table(WorkDir(work).matched_pairs)
     rows_l, rows_c = table["lidar_row"], table["camera_row"]
     out = (table["frame"].astype(np.int64), det.lidar_xy[rows_l], det.camera_uv[rows_c])
     return (*out, det.lidar_xyz[rows_l, 2]) if with_height else out
@@ -117,7 +118,7 @@ def collect(work: Path) -> dict[str, Any]:
     document = read_json(work / final / "calibration.json")
     matrices = stage_matrices(work)
     frames, xy, uv = stage_pairs(work)
-    extract = load_manifest(work / "extract") or {}
+    extract = load_manifest(WorkDir(work).extract) or {}
     frame_count = int(extract.get("counts", {}).get("frames", 0)) or int(
         frames.max() + 1 if len(frames) else 0
     )
@@ -156,9 +157,7 @@ def collect(work: Path) -> dict[str, Any]:
         for stage in TIMED
         if load_manifest(work / stage)
     }
-    refine_metrics = (
-        read_json(work / "refine" / "calibration.json")["metrics"] if "refine" in matrices else {}
-    )
+    refine_metrics = read_json(WorkDir(work).calibration("refine"))["metrics"] if "refine" in matrices else {}
     return {
         "work": str(work.resolve()),
         "bag": extract.get("bag_path"),
@@ -189,7 +188,7 @@ def collect(work: Path) -> dict[str, Any]:
 
 
 def _matcher_metrics(work: Path) -> dict[str, Any]:
-    manifest = load_manifest(work / "match")
+    manifest = load_manifest(WorkDir(work).match)
     if manifest is None:
         return {}
     counts = manifest.get("counts", {})

@@ -11,6 +11,7 @@ import numpy as np
 
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import atomic_open, json_text, read_json, write_json
+from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.report.extrinsic import Extrinsic, camera_info_from_yaml, extrinsic_from_homography
 
 CONVENTIONS = (
@@ -52,7 +53,7 @@ def intrinsics(work: Path, camera_info: Path | None) -> tuple[np.ndarray, str] |
             raise InputError(f"{camera_info}: no such camera_info file; give a ROS camera_info YAML")
         K, _, _, _ = camera_info_from_yaml(camera_info.read_text())
         return K, str(camera_info)
-    stored = work / "extract" / "camera_info.json"
+    stored = WorkDir(work).camera_info
     if stored.exists():
         info = read_json(stored)
         K = np.asarray(info["K"], float)
@@ -64,10 +65,10 @@ def intrinsics(work: Path, camera_info: Path | None) -> tuple[np.ndarray, str] |
 def frames_of(work: Path) -> tuple[str, str]:
     """(camera frame id, LiDAR frame id) as recorded in the bag, with REP 103 defaults."""
     camera, lidar = "camera_optical_frame", "lidar"
-    stored = work / "extract" / "camera_info.json"
+    stored = WorkDir(work).camera_info
     if stored.exists():
         camera = read_json(stored).get("frame_id") or camera
-    manifest = work / "extract" / "manifest.json"
+    manifest = WorkDir(work).manifest("extract")
     if manifest.exists():
         lidar = read_json(manifest).get("counts", {}).get("cloud_frame_id") or lidar
     return camera, lidar
@@ -127,7 +128,7 @@ def extrinsic_for_work(work: Path, H: np.ndarray, camera_info: Path | None) -> t
     if known is None:
         return None
     K, source = known
-    ground = read_json(work / "detect" / "ground.json")
+    ground = read_json(WorkDir(work).ground)
     a, b, c = float(ground["a"]), float(ground["b"]), float(ground["c"])
     _, xy, _, z = stage_pairs(work, with_height=True)
     # H maps object centers, not ground contacts: the plane it induces is the ground raised to the

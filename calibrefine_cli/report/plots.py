@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.io.artifacts import read_table
+from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.report.render import reconverged
 
 STAGE_COLORS = {"Coarse": "#d62728", "Iterative": "#1f77b4", "Attention": "#2ca02c"}
@@ -35,7 +36,7 @@ def _png(figure: Any) -> bytes:
 
 def overlay_frames(work: Path, count: int = 3) -> list[int]:
     """One frame from each of `count` equal parts of the bag: the one with the most iterative-stage pairs."""
-    pairs = work / "refine" / "pairs.parquet"
+    pairs = WorkDir(work).refined_pairs
     frames = read_table(pairs)["frame"] if pairs.exists() else np.zeros(0, np.int64)
     if len(frames) == 0:
         return [0]
@@ -57,7 +58,7 @@ def overlay(work: Path, frame: int, H: np.ndarray, max_range_m: float = 80.0) ->
     from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.io.extract import FrameStore
 
-    store = FrameStore(work / "extract")
+    store = FrameStore(WorkDir(work).extract)
     image = store.image(frame)[:, :, ::-1]
     height, width = image.shape[:2]
     cloud = store.cloud(frame)
@@ -122,7 +123,7 @@ def trajectories(work: Path, H: np.ndarray) -> bytes:
     from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.io.extract import FrameStore
 
-    store = FrameStore(work / "extract")
+    store = FrameStore(WorkDir(work).extract)
     image = store.image(0)[:, :, ::-1]
     height, width = image.shape[:2]
     det = load_detections(work)
@@ -182,7 +183,7 @@ def error_histograms(errors: dict[str, np.ndarray], title: str) -> bytes:
 
 def evolution(work: Path) -> bytes | None:
     """New vs best error per recalibration interval (paper Tables II-III), updates shaded."""
-    path = work / "refine" / "evolution.parquet"
+    path = WorkDir(work).evolution
     if not path.exists():
         return None
     table = read_table(path)
@@ -223,7 +224,7 @@ def evolution(work: Path) -> bytes | None:
 
 def monitor_timeline(work: Path, flags: list[dict[str, int]], threshold_px: float) -> bytes | None:
     """Residual shift of the decalibration monitor over frames, with flag and re-convergence marks."""
-    path = work / "refine" / "monitor.parquet"
+    path = WorkDir(work).monitor
     if not path.exists() or not flags:
         return None
     table = read_table(path)

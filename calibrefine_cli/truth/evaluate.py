@@ -10,6 +10,7 @@ import numpy as np
 
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import read_json, read_table
+from calibrefine_cli.io.workdir import WorkDir
 
 
 def locate_truth(work: Path, objects: Path | None = None) -> tuple[Path, Path]:
@@ -36,7 +37,7 @@ def locate_truth(work: Path, objects: Path | None = None) -> tuple[Path, Path]:
 def truth_frames(work: Path, objects_path: Path) -> list[Any]:
     from calibrefine_cli.truth.detections import truth_by_frame
 
-    frames = read_table(work / "extract" / "frames.parquet")
+    frames = read_table(WorkDir(work).frames)
     return truth_by_frame(read_table(objects_path), frames["cloud_stamp_ns"])
 
 
@@ -45,8 +46,8 @@ def detection_truth_ids(work: Path, objects_path: Path) -> tuple[np.ndarray, np.
     from calibrefine_cli.truth.detections import associate_camera, associate_lidar
 
     truth = truth_frames(work, objects_path)
-    camera = read_table(work / "detect" / "camera.parquet")
-    lidar = read_table(work / "detect" / "lidar.parquet")
+    camera = read_table(WorkDir(work).camera_table)
+    lidar = read_table(WorkDir(work).lidar_table)
     camera_ids = np.full(len(camera["frame"]), -1, np.int64)
     lidar_ids = np.full(len(lidar["frame"]), -1, np.int64)
     for frame, frame_truth in enumerate(truth):
@@ -66,16 +67,16 @@ def evaluate_work(work: Path, objects: Path | None = None) -> dict[str, Any]:
 
     truth_path, objects_path = locate_truth(work, objects)
     truth = truth_frames(work, objects_path)
-    camera = read_table(work / "detect" / "camera.parquet")
-    lidar = read_table(work / "detect" / "lidar.parquet")
+    camera = read_table(WorkDir(work).camera_table)
+    lidar = read_table(WorkDir(work).lidar_table)
     report: dict[str, Any] = {
         "truth": str(truth_path),
         "detection": asdict(score_detections(camera, lidar, truth)),
     }
-    pairs_path = work / "match" / "pairs.parquet"
+    pairs_path = WorkDir(work).matched_pairs
     if pairs_path.exists():
         report["matching"] = score_matches(work, objects_path)
-    calibration = work / "refine" / "calibration.json"
+    calibration = WorkDir(work).calibration("refine")
     if calibration.exists():
         report["calibration"] = read_json(calibration).get("truth", {})
     return report
@@ -84,8 +85,8 @@ def evaluate_work(work: Path, objects: Path | None = None) -> dict[str, Any]:
 def true_detection_pairs(work: Path, objects_path: Path) -> set[tuple[int, int]]:
     """(camera_row, lidar_row) of the detections that are one true object in the same frame."""
     camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
-    camera = read_table(work / "detect" / "camera.parquet")
-    lidar = read_table(work / "detect" / "lidar.parquet")
+    camera = read_table(WorkDir(work).camera_table)
+    lidar = read_table(WorkDir(work).lidar_table)
     true_pairs = set()
     for frame in np.unique(camera["frame"]) if len(camera["frame"]) else []:
         cam_rows = np.flatnonzero(camera["frame"] == frame)
@@ -105,8 +106,8 @@ def ambiguous_pairs(work: Path, objects_path: Path, true_pairs: set[tuple[int, i
 
     truth = truth_frames(work, objects_path)
     camera_ids, lidar_ids = detection_truth_ids(work, objects_path)
-    camera = read_table(work / "detect" / "camera.parquet")
-    lidar = read_table(work / "detect" / "lidar.parquet")
+    camera = read_table(WorkDir(work).camera_table)
+    lidar = read_table(WorkDir(work).lidar_table)
     seen_by_frame: dict[int, set[int]] = {}
     for frame, object_id in zip(camera["frame"].tolist(), camera_ids.tolist(), strict=True):
         seen_by_frame.setdefault(int(frame), set()).add(int(object_id))
@@ -132,7 +133,7 @@ def on_own_object(work: Path, objects_path: Path, pairs: set[tuple[int, int]]) -
 
     truth = truth_frames(work, objects_path)
     camera_ids, _ = detection_truth_ids(work, objects_path)
-    lidar = read_table(work / "detect" / "lidar.parquet")
+    lidar = read_table(WorkDir(work).lidar_table)
     out = set()
     for camera_row, lidar_row in pairs:
         frame_truth = truth[int(lidar["frame"][lidar_row])]
@@ -168,7 +169,7 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
     that are not `ambiguous_pairs` (and how many are); and both by object (`on_own_object`: a camera box matched
     to any detection of its own object counts, e.g. the other fragment of a far bus the truth pairs with one)."""
     true_pairs = true_detection_pairs(work, objects_path)
-    pairs = read_table(work / "match" / "pairs.parquet")
+    pairs = read_table(WorkDir(work).matched_pairs)
     predicted = {
         (int(c), int(lidar_row)) for c, lidar_row in zip(pairs["camera_row"], pairs["lidar_row"], strict=True)
     }
@@ -196,7 +197,7 @@ def truth_pairs(
     from calibrefine_cli.truth.detections import CAMERA_MIN_VISIBILITY, LIDAR_MIN_HITS
 
     table = read_table(objects_path)
-    frames = read_table(work / "extract" / "frames.parquet")
+    frames = read_table(WorkDir(work).frames)
     frame_of = {int(s): i for i, s in enumerate(frames["cloud_stamp_ns"])}
     frame = np.array([frame_of.get(int(s), -1) for s in table["cloud_stamp_ns"]])
     keep = (
