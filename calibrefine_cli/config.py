@@ -71,8 +71,8 @@ class LidarDetectConfig:
     azimuth_bins: int = 1800  # range-image columns
     foreground_margin_m: float = 0.5  # m: a point is foreground when this much nearer than background
     ground_margin_m: float = 0.25  # m: points this close to the fitted ground plane are dropped
-    min_range_m: float = 1.0  # m
-    max_range_m: float = 80.0  # m
+    min_range_m: float = 1.0  # m: points nearer the sensor are dropped
+    max_range_m: float = 80.0  # m: points farther from the sensor are dropped
     eps_m: float = 1.5  # m: DBSCAN neighbourhood radius (in x, y; z is compressed)
     min_points: int = 6  # DBSCAN core-point neighbours
     z_scale: float = 0.1  # z is multiplied by this before DBSCAN (ring gaps are vertical)
@@ -121,12 +121,12 @@ class MatchConfig:
     # on the stable tuning bags 102 and 703: 12 -> 6 epochs changed the truth-pair AED by under 1 %)
     max_steps: int = 200
     batch_frames: int = 8  # frames per training batch
-    learning_rate: float = 1e-3
-    weight_decay: float = 5e-4
-    warmup_ratio: float = 0.05
-    ema_decay: float = 0.995
-    seed: int = 0
-    device: str = "cpu"
+    learning_rate: float = 1e-3  # Adam learning rate of the CFD
+    weight_decay: float = 5e-4  # Adam weight decay (L2) of the CFD
+    warmup_ratio: float = 0.05  # share of the training steps with a linear learning-rate warm-up
+    ema_decay: float = 0.995  # decay of the exponential moving average of the weights that is kept
+    seed: int = 0  # seed of the CFD initialisation, batches and the label-free search
+    device: str = "cpu"  # cpu, cuda or cuda:N for CFD training and inference
     bootstrap_gate_px: float = 40.0  # pixels: a candidate pair is consistent with a hypothesis within this
     bootstrap_hypotheses: int = 300000  # most track-pair hypotheses tried (all pairs when fewer)
     bootstrap_frame_samples: int = (
@@ -143,7 +143,7 @@ class MatchConfig:
     # larger, since the box center of a large or near object sits farther from its projected ground center
     pseudo_positive_box_fraction: float = 0.15
     uncertain_box_fraction: float = 0.7  # bootstrap_gate_px widened: the uncertain (left out) zone
-    prior_gate_box_fraction: float = 1.0
+    prior_gate_box_fraction: float = 1.0  # the prior gate widened to this many camera-box heights
     # scores averaged along tracks (match/smoothing.py): each tracked pair's logit becomes track_own_weight x its
     # own + the rest x its track pair's mean over +- track_window_frames (0: off); chosen by mean F1 against
     # truth on the 4 label-free bags of benchmarks/match_threshold.py (93.26 % unsmoothed -> 93.75 %; still the best
@@ -163,7 +163,7 @@ class MatchConfig:
 @dataclass(frozen=True)
 class CoarseConfig:
     ransac_threshold_px: float = 25.0  # pixels: RANSAC inlier threshold
-    ransac_iterations: int = 5000
+    ransac_iterations: int = 5000  # RANSAC iterations
     block_px: int = 80  # pixels: side of a block in block-based sampling
     block_stride: int = 1  # keep every (stride+1)-th block in each direction (paper: skip one)
     min_sampled: int = 32  # fewer block-sampled pairs than this: keep every block, then all inliers
@@ -191,12 +191,12 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class AttentionConfig:
-    enabled: bool = False
+    enabled: bool = False  # run the attention refinement after the iterative one (--attention)
     image_size: int = 224  # pixels: square side the image is resized to for the ViT
-    patch: int = 16
+    patch: int = 16  # pixels: ViT patch side (divides image_size)
     width: int = 64  # token dimension d
     depth: int = 2  # self-attention blocks
-    heads: int = 4
+    heads: int = 4  # attention heads (divide width)
     tokens: int = 256  # max image points (queries) and LiDAR points (keys) per frame
     # cross-attention distance bias (normalized image units: u and v each span -1..1; 0: off) and the scale of the attended
     # offset o_i; chosen on the two tuning bags (frame-wise against iterative, truth-pair AED, seed 401 / sample):
@@ -217,8 +217,8 @@ class AttentionConfig:
     # 0: +0.8 %, 5: -0.6 %, 10: -0.8 %)
     smooth_window_frames: int = 10
     every_k_frames: int = 0  # 0: one update at the end; K>0: an update every K frames (and at monitor flags)
-    seed: int = 0
-    device: str = "cpu"
+    seed: int = 0  # seed of the attention model initialisation and batches
+    device: str = "cpu"  # cpu, cuda or cuda:N for the attention model
 
 
 @dataclass(frozen=True)
@@ -534,3 +534,79 @@ def config_problems(config: Config) -> list[tuple[str, str]]:
             elif path.is_dir():
                 problems.append((key, f"names {value}, a directory, not a file"))
     return problems
+
+
+def descriptions() -> dict[str, str]:
+    """'section.key' -> what the parameter does, with its unit: the comments beside and above each field in
+    this module's source (a comment block above fields without their own comment describes the group)."""
+    import ast
+    import inspect
+    import io
+    import tokenize
+
+    source = inspect.getsource(__import__(__name__, fromlist=["_"]))
+    comments: dict[int, str] = {}
+    for token in tokenize.generate_tokens(io.StringIO(source).readline):
+        if token.type == tokenize.COMMENT:
+            comments[token.start[0]] = token.string.lstrip("# ").strip()
+    lines = source.splitlines()
+    section_of = {type(getattr(Config(), f.name)).__name__: f.name for f in dataclasses.fields(Config)}
+    out: dict[str, str] = {}
+    for node in ast.parse(source).body:
+        if not isinstance(node, ast.ClassDef) or node.name not in section_of:
+            continue
+        fields = [item for item in node.body if isinstance(item, ast.AnnAssign)]
+        own = {
+            f.lineno: " ".join(
+                comments[n] for n in range(f.lineno, (f.end_lineno or f.lineno) + 1) if n in comments
+            )
+            for f in fields
+        }
+        group = ""
+        for index, item in enumerate(fields):
+            name = getattr(item.target, "id", "")
+            previous_end = (fields[index - 1].end_lineno or 0) if index else node.lineno
+            between = [
+                comments[n]
+                for n in range(previous_end + 1, item.lineno)
+                if n in comments and not lines[n - 1].strip().startswith(("@", "def "))
+            ]
+            text = own[item.lineno]
+            if between and not text:
+                group = " ".join(between)  # a block above a field without its own comment: the group's text
+            elif between and index:
+                # below a commented field and above another: the earlier comment's continuation
+                previous = f"{section_of[node.name]}.{getattr(fields[index - 1].target, 'id', '')}"
+                out[previous] = f"{out[previous]} {' '.join(between)}".strip()
+                group = ""
+            if text:
+                group = ""  # a field with its own comment ends the group above it
+            out[f"{section_of[node.name]}.{name}"] = text or group
+        tail = []
+        for number in range((fields[-1].end_lineno or 0) + 1 if fields else len(lines) + 1, len(lines) + 1):
+            if number not in comments:
+                break
+            tail.append(comments[number])
+        if fields and tail:
+            last = f"{section_of[node.name]}.{getattr(fields[-1].target, 'id', '')}"
+            out[last] = f"{out[last]} {' '.join(tail)}".strip()
+    return out
+
+
+def described_yaml(config: Config) -> str:
+    """`calib config dump --describe`: the YAML of `config`, each parameter under a comment saying what it does
+    (`descriptions`); still a file `calib --config` reads."""
+    import textwrap
+
+    import yaml
+
+    text = descriptions()
+    out: list[str] = []
+    for section, values in to_dict(config).items():
+        out.append(f"{section}:")
+        for key, value in values.items():
+            for line in textwrap.wrap(text.get(f"{section}.{key}", ""), 100):
+                out.append(f"  # {line}")
+            dumped = yaml.safe_dump({key: value}, default_flow_style=True, width=10_000).strip()
+            out.append("  " + dumped[1:-1] if dumped.startswith("{") else "  " + dumped)
+    return "\n".join(out) + "\n"

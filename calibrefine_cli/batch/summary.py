@@ -143,3 +143,53 @@ def write_summary(out: Path, rows: Sequence[BagResult]) -> None:
     write_json(out / "summary.json", {"bags": [row.to_dict() for row in rows]})
     with atomic_open(out / "index.html", "w") as stream:
         stream.write(index_html(rows, out))
+
+
+def gate_problems(
+    row: BagResult, max_aed: float | None, max_rmse: float | None, min_confidence: float | None
+) -> list[str]:
+    """The gates a finished bag fails (empty for a bag without a result: its error is its failure)."""
+    if row.status != "ok":
+        return []
+    problems = []
+    if max_aed is not None and row.aed_px is not None and row.aed_px > max_aed:
+        problems.append(f"AED {row.aed_px:.2f} px > {max_aed:g}")
+    if max_rmse is not None and row.rmse_px is not None and row.rmse_px > max_rmse:
+        problems.append(f"RMSE {row.rmse_px:.2f} px > {max_rmse:g}")
+    if min_confidence is not None and (row.confidence is None or row.confidence < min_confidence):
+        problems.append(
+            f"confidence {row.confidence if row.confidence is not None else float('nan'):.2f} < {min_confidence:g}"
+        )
+    return problems
+
+
+def batch_junit(rows: Sequence[BagResult], failures: dict[str, list[str]]) -> str:
+    """JUnit XML: one test case per bag (classname its site); a failure for a gate, an error for a bag
+    without a result."""
+    import xml.etree.ElementTree as ElementTree
+
+    suite = ElementTree.Element("testsuite", name="calib batch", tests=str(len(rows)))
+    count_failed = count_errors = 0
+    for row in rows:
+        case = ElementTree.SubElement(
+            suite, "testcase", classname=row.site, name=Path(row.bag).name, time=f"{row.seconds:.2f}"
+        )
+        if row.status != "ok":
+            count_errors += 1
+            ElementTree.SubElement(case, "error", message=row.error, type=row.status)
+        elif failures.get(row.bag):
+            count_failed += 1
+            ElementTree.SubElement(case, "failure", message="; ".join(failures[row.bag]), type="gate")
+    suite.set("failures", str(count_failed))
+    suite.set("errors", str(count_errors))
+    return ElementTree.tostring(suite, encoding="unicode", xml_declaration=True) + "\n"
+
+
+def bag_line(row: BagResult, done: int, total: int) -> str:
+    """The stderr line of a finished bag: `[done/total] site bag: AED .., confidence .., seconds`."""
+    if row.status == "ok":
+        confidence = f"{row.confidence:.2f}" if row.confidence is not None else "-"
+        text = f"AED {row.aed_px:.2f} px, confidence {confidence}"
+    else:
+        text = f"{row.status}: {row.error}"
+    return f"[{done}/{total}] {row.site} {Path(row.bag).name}: {text}, {row.seconds:.1f} s"

@@ -10,7 +10,21 @@ from typing import Annotated, Any
 import typer
 
 from calibrefine_cli import __version__
-from calibrefine_cli.cli.common import console, emit_json, progress_bars, stage_line
+from calibrefine_cli.cli.common import (
+    ForceOption,
+    JsonOption,
+    JunitOption,
+    MaxAedOption,
+    MaxRmseOption,
+    MinConfidenceOption,
+    QuietOption,
+    WorkOption,
+    alerts,
+    console,
+    emit_json,
+    progress_bars,
+    stage_line,
+)
 from calibrefine_cli.errors import CalibError, QualityGateError
 from calibrefine_cli.io.workdir import WorkDir
 
@@ -23,13 +37,6 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect the configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
-
-WorkOption = Annotated[Path, typer.Option("--work", "-w", help="Work directory holding the stage artifacts.")]
-ForceOption = Annotated[
-    bool, typer.Option("--force", help="Rerun the stage even if it is up to date; overwrite outputs.")
-]
-JsonOption = Annotated[bool, typer.Option("--json", help="Print a JSON object with the results to stdout.")]
-QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars.")]
 
 
 def _version(value: bool) -> None:
@@ -56,17 +63,23 @@ def root(
     from calibrefine_cli.cli.options import CONFIG_FILE
 
     CONFIG_FILE[:] = [config] if config is not None else []
+    console.quiet = False  # each command sets it from its own -q
 
 
 @config_app.command("dump")
-def config_dump() -> None:
+def config_dump(
+    describe: Annotated[
+        bool, typer.Option("--describe", help="Each parameter under a comment: what it does, its unit.")
+    ] = False,
+) -> None:
     """Print every parameter (YAML): the defaults, or the values after `calib --config FILE`."""
     import yaml
 
     from calibrefine_cli.cli.options import build_config
-    from calibrefine_cli.config import to_dict
+    from calibrefine_cli.config import described_yaml, to_dict
 
-    sys.stdout.write(yaml.safe_dump(to_dict(build_config()), sort_keys=False))
+    config = build_config()
+    sys.stdout.write(described_yaml(config) if describe else yaml.safe_dump(to_dict(config), sort_keys=False))
 
 
 @app.command()
@@ -143,6 +156,7 @@ def simulate(
         bag_format=bag_format,
         compress=compress,
     )
+    console.quiet = quiet
     with progress_bars(not quiet) as progress:
         result = run_simulation(config, out, progress("simulate"), force=force)
     console.print(
@@ -162,12 +176,10 @@ def extract(
     cloud_topic: Annotated[
         str | None, typer.Option(help="PointCloud2 topic (default: the only one).")
     ] = None,
-    max_dt: Annotated[
-        float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s (default 0.05).")
-    ] = None,
+    max_dt: Annotated[float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = None,
     time_offset: Annotated[
         float | None,
-        typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock (default 0)."),
+        typer.Option(help="Seconds added to image stamps to put them on the LiDAR clock."),
     ] = None,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many pairs.")] = None,
     force: ForceOption = False,
@@ -188,6 +200,7 @@ def extract(
             "max_frames": max_frames,
         },
     )
+    console.quiet = quiet
     with progress_bars(not quiet) as progress:
         result = run_extract(bag, work, config, force, progress)
     stage_line(result)
@@ -203,9 +216,7 @@ def extract(
 @app.command()
 def detect(
     work: WorkOption = Path("work"),
-    camera_detector: Annotated[
-        str | None, typer.Option(help="background | yolo | import (default background).")
-    ] = None,
+    camera_detector: Annotated[str | None, typer.Option(help="background | yolo | import.")] = None,
     weights: Annotated[
         Path | None, typer.Option(help="Ultralytics YOLO weights for --camera-detector yolo.")
     ] = None,
@@ -236,6 +247,7 @@ def detect(
         camera=camera_options(camera_detector, weights, camera_detections, min_box),
         lidar=lidar_options(lidar_detections, eps, min_points, ground_margin, max_range),
     )
+    console.quiet = quiet
     with progress_bars(not quiet) as progress:
         result = run_detect(work, config, force, progress)
     stage_line(result)
@@ -359,6 +371,7 @@ def match(
     from calibrefine_cli.pipeline import run_match
 
     config = build_config(work, match=match_options(model, labels, threshold, epochs, device))
+    console.quiet = quiet
     with progress_bars(not quiet) as progress:
         result = run_match(work, config, force, progress)
     stage_line(result)
@@ -421,6 +434,7 @@ def match_train(
         raise InputError(f"{work}: no labelled pairs; the bag has too few objects seen by both sensors")
     # an explicit training run trains every epoch asked for: no cap of the match stage's max_steps
     settings = TrainSettings(epochs=epochs, max_steps=UNCAPPED_STEPS, device=device, seed=seed)
+    console.quiet = quiet
     with progress_bars(not quiet) as progress:
         _, report = train_cfd(data, settings, out, progress("train"))
     validation = report["validation"]
@@ -436,13 +450,14 @@ def coarse(
     block: Annotated[int | None, typer.Option(help="Block size of block-based sampling, pixels.")] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
-    quiet: QuietOption = False,  # accepted like every stage's; the stage draws no progress (about 0.1 s)
+    quiet: QuietOption = False,
 ) -> None:
     """Coarse homography from the matched pairs (RANSAC + block-based sampling)."""
     from calibrefine_cli.cli.options import build_config
     from calibrefine_cli.pipeline import run_coarse
 
     config = build_config(work, coarse={"ransac_threshold_px": threshold, "block_px": block})
+    console.quiet = quiet
     result = run_coarse(work, config, force)
     stage_line(result)
     counts = result.manifest["counts"]
@@ -472,9 +487,7 @@ def refine(
     time_offset: Annotated[
         float | None, typer.Option(help="Seconds added to image stamps (camera clock correction; default 0).")
     ] = None,
-    max_dt: Annotated[
-        float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s (default 0.05).")
-    ] = None,
+    max_dt: Annotated[float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = None,
     model: Annotated[
         Path | None,
         typer.Option(help="CFD checkpoint for this site, or `default` (skips label-free training)."),
@@ -497,9 +510,7 @@ def refine(
     tokens: Annotated[
         int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")
     ] = None,
-    device: Annotated[
-        str | None, typer.Option(help="cpu, cuda or cuda:N for the learned stages (default cpu).")
-    ] = None,
+    device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N for the learned stages.")] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
     quiet: QuietOption = False,
@@ -536,6 +547,7 @@ def refine(
     )
     if captures and config.attention.enabled:
         raise InputError("--attention calibrates one capture; run the joint calibration without it")
+    console.quiet = quiet
     with progress_bars(not quiet) as progress:
         summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line, captures=captures)
     console.print(
@@ -544,7 +556,7 @@ def refine(
     scores = summary["stage_scores"]
     last = "attention" if "attention" in scores else "refine"
     if summary["stage"] != {"refine": "iterative"}.get(last, last):
-        console.print(
+        alerts.print(
             f"[yellow]note:[/yellow] the {last} stage explains the frames worse than the {summary['stage']} one "
             f"(score {scores[last]['score_px']:.2f} against the chosen {min(s['score_px'] for s in scores.values()):.2f} px, "
             "refine/choice.py), so the result is the earlier H"
@@ -553,7 +565,7 @@ def refine(
 
     evidence = summary.get("evidence") or {}
     if evidence.get("confidence") is not None and evidence["confidence"] < LOW_CONFIDENCE:
-        console.print(
+        alerts.print(
             f"[yellow]warning:[/yellow] low confidence {evidence['confidence']:.2f} (weakest: {evidence.get('weakest', '?')}): "
             "the detections support this H only weakly; check its overlay (calib report) or record more frames "
             "with more moving objects",
@@ -609,18 +621,9 @@ def report(
             help="ROS camera_info YAML with K, for the 6-DoF extrinsic (default: the bag's CameraInfo)."
         ),
     ] = None,
-    max_aed: Annotated[
-        float | None, typer.Option(help="CI gate: exit 1 when the final AED exceeds this, px.")
-    ] = None,
-    max_rmse: Annotated[
-        float | None, typer.Option(help="CI gate: exit 1 when the final RMSE exceeds this, px.")
-    ] = None,
-    min_confidence: Annotated[
-        float | None,
-        typer.Option(
-            help="CI gate: exit 1 when the result's confidence (0..1, docs/short_captures.md) is lower."
-        ),
-    ] = None,
+    max_aed: MaxAedOption = None,
+    max_rmse: MaxRmseOption = None,
+    min_confidence: MinConfidenceOption = None,
     min_pairs: Annotated[
         int | None,
         typer.Option(help="CI gate: exit 1 when the chosen H matches fewer camera boxes (scored frames)."),
@@ -631,9 +634,7 @@ def report(
             help="CI gate: exit 1 when the chosen H's matches cover a smaller share of the image (0..1, cells 1/8 of its width)."
         ),
     ] = None,
-    junit: Annotated[
-        Path | None, typer.Option(help="Write a JUnit XML file (one test case per metric, per run).")
-    ] = None,
+    junit: JunitOption = None,
     figures: Annotated[
         bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")
     ] = True,
@@ -641,17 +642,15 @@ def report(
     json_output: JsonOption = False,
 ) -> None:
     """HTML report, metrics.json, Markdown summary, ROS exports and CI gates for finished runs."""
-    from calibrefine_cli.cli.options import check_bounds
+    from calibrefine_cli.cli.options import check_bounds, gate_bounds
     from calibrefine_cli.errors import InputError
-    from calibrefine_cli.io.artifacts import atomic_open, write_json
-    from calibrefine_cli.report.build import build_report, check_out_dir
-    from calibrefine_cli.report.compare import compare_csv, compare_inputs, regressions
-    from calibrefine_cli.report.render import gate_failures, junit_xml, render_markdown
+    from calibrefine_cli.io.artifacts import atomic_open
+    from calibrefine_cli.report.build import build_report
+    from calibrefine_cli.report.compare import compare_inputs, regressions, write_compare
+    from calibrefine_cli.report.render import gate_failures, junit_xml
 
     check_bounds(
-        ("--max-aed", max_aed, 0.0, math.inf),
-        ("--max-rmse", max_rmse, 0.0, math.inf),
-        ("--min-confidence", min_confidence, 0.0, 1.0),
+        *gate_bounds(max_aed, max_rmse, min_confidence),
         ("--min-pairs", min_pairs, 0.0, math.inf),
         ("--min-coverage", min_coverage, 0.0, 1.0),
         ("--max-regression", max_regression, 0.0, math.inf),
@@ -676,17 +675,7 @@ def report(
             )
         compared, runs = compare_inputs(targets, baseline)
         console.print(compare_table(compared))
-        if csv_path is not None:
-            with atomic_open(csv_path, "w") as stream:
-                stream.write(compare_csv(compared))
-        if out is not None:
-            check_out_dir(out, force)
-            out.mkdir(parents=True, exist_ok=True)
-            write_json(out / "compare.json", {"runs": runs, "compared": [run.to_dict() for run in compared]})
-            with atomic_open(out / "compare.md", "w") as stream:
-                stream.write("\n\n".join(render_markdown(run, {}) for run in runs))
-            with atomic_open(out / "compare.csv", "w") as stream:
-                stream.write(compare_csv(compared))
+        write_compare(compared, runs, csv_path, out, force)
         if max_regression is not None:
             regressed = regressions(compared, max_regression)
             if regressed:
@@ -788,6 +777,7 @@ def _quick_exit(code: int) -> None:
 
 
 from calibrefine_cli.cli.batch import batch  # noqa: E402  (registered here, written in its own module)
+from calibrefine_cli.cli.options import show_config_defaults  # noqa: E402
 
 app.command("batch")(batch)
 
@@ -807,40 +797,40 @@ def _dispatch() -> None:
     try:
         # with standalone_mode=False Typer returns an exit code instead of exiting: Ctrl-C becomes a
         # returned 130 (not a KeyboardInterrupt), typer.Exit(n) a returned n
-        returned = app(standalone_mode=False)
+        returned = show_config_defaults(typer.main.get_command(app))(standalone_mode=False)
         if returned == 130:
             raise KeyboardInterrupt
         if isinstance(returned, int) and not isinstance(returned, bool) and returned != 0:
             sys.exit(returned)
     except QualityGateError as error:
-        console.print(f"[red]gate failed:[/red] {escape(str(error))}", soft_wrap=True)
+        alerts.print(f"[red]gate failed:[/red] {escape(str(error))}", soft_wrap=True)
         sys.exit(1)
     except CalibError as error:
         if debug:
             raise
-        console.print(f"[red]error:[/red] {escape(str(error))}", soft_wrap=True)
+        alerts.print(f"[red]error:[/red] {escape(str(error))}", soft_wrap=True)
         sys.exit(error.exit_code)
     except typer.Exit as exit_request:
         sys.exit(exit_request.exit_code)
     except typer.Abort:
-        console.print("[red]aborted[/red]")
+        alerts.print("[red]aborted[/red]")
         sys.exit(130)
     except ClickException as error:
         error.show(file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:
-        console.print("[red]interrupted[/red]; rerun the same command to resume (finished stages are cached)")
+        alerts.print("[red]interrupted[/red]; rerun the same command to resume (finished stages are cached)")
         sys.exit(130)
     except OSError as error:  # the machine, not the tool: a full disk, a permission, a path under a file
         if debug:
             raise
-        console.print(f"[red]error:[/red] {escape(os_error_line(error))}", soft_wrap=True)
+        alerts.print(f"[red]error:[/red] {escape(os_error_line(error))}", soft_wrap=True)
         sys.exit(2)
     except Exception as error:
         if debug:
             raise
         text = escape(" ".join(str(error).split())[:300])
-        console.print(
+        alerts.print(
             f"[red]internal error:[/red] {type(error).__name__}: {text} (a bug in calib: rerun with --debug "
             "and report the traceback)",
             soft_wrap=True,

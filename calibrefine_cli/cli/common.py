@@ -8,8 +8,10 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Annotated, Any
 
+import typer
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -20,8 +22,31 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+WorkOption = Annotated[Path, typer.Option("--work", "-w", help="Work directory holding the stage artifacts.")]
+ForceOption = Annotated[
+    bool, typer.Option("--force", help="Rerun the stage even if it is up to date; overwrite outputs.")
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print a JSON object with the results to stdout.")]
+QuietOption = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or summary lines.")]
+# the CI gates of `calib report` and `calib batch` (checked by `cli.options.gate_bounds`)
+MaxAedOption = Annotated[
+    float | None, typer.Option(help="CI gate: exit 1 when the final AED exceeds this, px.")
+]
+MaxRmseOption = Annotated[
+    float | None, typer.Option(help="CI gate: exit 1 when the final RMSE exceeds this, px.")
+]
+MinConfidenceOption = Annotated[
+    float | None,
+    typer.Option(
+        help="CI gate: exit 1 when the result's confidence (0..1, docs/short_captures.md) is lower."
+    ),
+]
+JunitOption = Annotated[Path | None, typer.Option(help="Write a JUnit XML file of the gates.")]
+
 # soft_wrap: a line is never broken at the console's width (80 columns when stderr is a file or a pipe)
 console = Console(stderr=True, highlight=False, emoji=False, soft_wrap=True)
+# warnings and errors: printed with -q too (`console.quiet` silences the summary lines only)
+alerts = Console(stderr=True, highlight=False, emoji=False, soft_wrap=True)
 
 PLAIN_PROGRESS_SECONDS = 5.0  # when stderr is not a terminal: one progress line per stage this often
 

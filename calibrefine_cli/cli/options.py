@@ -141,3 +141,51 @@ def build_config(work: Path | None = None, **sections: dict[str, Any]) -> Config
             source = f"'{key}'"
         raise InputError(f"{source} {problem}")
     return merged
+
+
+def gate_bounds(
+    max_aed: float | None, max_rmse: float | None, min_confidence: float | None
+) -> tuple[tuple[str, float | None, float, float], ...]:
+    """The `check_bounds` rows of the shared CI gates (`cli.common.MaxAedOption` and the others)."""
+    import math
+
+    return (
+        ("--max-aed", max_aed, 0.0, math.inf),
+        ("--max-rmse", max_rmse, 0.0, math.inf),
+        ("--min-confidence", min_confidence, 0.0, 1.0),
+    )
+
+
+# the configuration sections each command's options set (for options whose flag names several parameters)
+COMMAND_SECTIONS = {
+    "extract": ("extract",),
+    "detect": ("camera", "lidar"),
+    "match": ("match",),
+    "coarse": ("coarse",),
+}
+
+
+def show_config_defaults(command: Any, name: str = "") -> Any:
+    """The click command of the CLI with each option's configuration key and default appended to its --help
+    text, in every subcommand (the options default to None, so that a config file's values hold unless the
+    option is given). Returns `command`."""
+    defaults = {
+        f"{section}.{key}": value
+        for section, values in dataclasses.asdict(Config()).items()
+        for key, value in values.items()
+    }
+    keys_of: dict[str, list[str]] = {}
+    for key, flag in OPTION_FLAGS.items():
+        keys_of.setdefault(flag, []).append(key)
+    for child_name, child in getattr(command, "commands", {}).items():
+        show_config_defaults(child, child_name)
+    sections = COMMAND_SECTIONS.get(name)
+    for parameter in command.params:
+        help_text = getattr(parameter, "help", None)
+        if help_text is None or "(config " in help_text:
+            continue
+        keys = [k for flag in parameter.opts for k in keys_of.get(flag, [])]
+        keys = [k for k in keys if sections is None or k.split(".")[0] in sections] or keys
+        if keys:
+            parameter.help = f"{help_text} (config {keys[0]}, default {defaults[keys[0]]})"
+    return command

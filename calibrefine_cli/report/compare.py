@@ -222,3 +222,30 @@ def compare_inputs(
     if baseline is not None:
         with_baseline(compared, load_runs(baseline)[0])
     return compared, documents
+
+
+def write_compare(
+    compared: list[ComparedRun],
+    runs: list[dict[str, Any]],
+    csv_path: Path | None,
+    out: Path | None,
+    force: bool,
+) -> None:
+    """The --compare table as CSV at `csv_path`, and in `out`: compare.json (runs and rows), compare.md
+    (each run's summary) and compare.csv; every file written atomically."""
+    from calibrefine_cli.io.artifacts import atomic_open, write_json
+    from calibrefine_cli.report.build import check_out_dir
+    from calibrefine_cli.report.render import render_markdown
+
+    if csv_path is not None:
+        with atomic_open(csv_path, "w") as stream:
+            stream.write(compare_csv(compared))
+    if out is None:
+        return
+    check_out_dir(out, force)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "compare.json", {"runs": runs, "compared": [run.to_dict() for run in compared]})
+    with atomic_open(out / "compare.md", "w") as stream:
+        stream.write("\n\n".join(render_markdown(run, {}) for run in runs))
+    with atomic_open(out / "compare.csv", "w") as stream:
+        stream.write(compare_csv(compared))
