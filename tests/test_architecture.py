@@ -122,3 +122,17 @@ def test_the_checks_see_a_forbidden_edge_and_a_circle() -> None:
         "calibrefine_cli.io.extract -> calibrefine_cli.pipeline.run (io imports a layer above it)",
         "calibrefine_cli.match.run -> calibrefine_cli.truth.evaluate (an algorithm imports truth/)",
     ]
+
+
+MAX_FUNCTION_LINES = 80
+
+
+def test_no_function_is_longer_than_80_lines() -> None:
+    long = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = (node.end_lineno or node.lineno) - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{path.relative_to(PACKAGE)}:{node.lineno} {node.name} ({lines} lines)")
+    assert long == []

@@ -193,3 +193,23 @@ def bag_line(row: BagResult, done: int, total: int) -> str:
     else:
         text = f"{row.status}: {row.error}"
     return f"[{done}/{total}] {row.site} {Path(row.bag).name}: {text}, {row.seconds:.1f} s"
+
+
+class SummaryWriter:
+    """The finished bags of a batch in input order; the summary files are rewritten after each (`write_summary`),
+    so an interrupted batch leaves a valid summary of what finished."""
+
+    def __init__(self, out: Path, bags: list[str]) -> None:
+        self.out = out
+        self.order = {bag: index for index, bag in enumerate(bags)}
+        self.finished: dict[str, BagResult] = {}
+
+    @property
+    def rows(self) -> list[BagResult]:
+        return sorted(self.finished.values(), key=lambda row: self.order[row.bag])
+
+    def add(self, row: BagResult) -> int:
+        """Record a finished bag and rewrite the summary; the count of finished bags."""
+        self.finished[row.bag] = row
+        write_summary(self.out, self.rows)
+        return len(self.finished)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated
 
 import typer
 
@@ -82,11 +82,30 @@ def config_dump(
     sys.stdout.write(described_yaml(config) if describe else yaml.safe_dump(to_dict(config), sort_keys=False))
 
 
+# the options of `calib simulate`
+SimulateOutOption = Annotated[
+    Path, typer.Option("--out", "-o", help="Bag to write: a ROS2 bag folder (mcap/db3) or a .bag file.")
+]
+SimulateClockOffsetOption = Annotated[
+    float, typer.Option(help="Seconds added to image header stamps (camera clock error).")
+]
+SimulateCameraYawOption = Annotated[
+    float, typer.Option(help="Camera heading, degrees counter-clockwise from east.")
+]
+SimulateBumpFrameOption = Annotated[
+    int | None, typer.Option(help="Sweep from which the camera is turned (decalibration).")
+]
+SimulateImageFormatOption = Annotated[
+    str,
+    typer.Option(
+        help="jpeg | png (CompressedImage) or bgr8 | rgb8 | bgra8 | mono8 | mono16 | yuv422 (Image)."
+    ),
+]
+
+
 @app.command()
 def simulate(
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help="Bag to write: a ROS2 bag folder (mcap/db3) or a .bag file.")
-    ],
+    out: SimulateOutOption,
     seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same bag.")] = 0,
     frames: Annotated[int, typer.Option(help="LiDAR sweeps to simulate.")] = 300,
     objects: Annotated[int, typer.Option(help="Mean number of moving objects in the scene.")] = 14,
@@ -98,27 +117,16 @@ def simulate(
     min_elevation: Annotated[float, typer.Option(help="Lowest LiDAR channel elevation, degrees.")] = -25.0,
     max_elevation: Annotated[float, typer.Option(help="Highest LiDAR channel elevation, degrees.")] = 15.0,
     camera_rate: Annotated[float, typer.Option(help="Camera rate, Hz.")] = 15.0,
-    clock_offset: Annotated[
-        float, typer.Option(help="Seconds added to image header stamps (camera clock error).")
-    ] = 0.0,
+    clock_offset: SimulateClockOffsetOption = 0.0,
     camera_height: Annotated[float, typer.Option(help="Camera height above the road, m.")] = 6.6,
-    camera_yaw: Annotated[
-        float, typer.Option(help="Camera heading, degrees counter-clockwise from east.")
-    ] = 45.0,
+    camera_yaw: SimulateCameraYawOption = 45.0,
     camera_pitch: Annotated[float, typer.Option(help="Camera downward tilt, degrees.")] = 16.0,
     focal: Annotated[float, typer.Option(help="Focal length in pixels at 1920 px width.")] = 1150.0,
     k1: Annotated[float, typer.Option(help="Radial distortion k1 (0: none).")] = 0.0,
     k2: Annotated[float, typer.Option(help="Radial distortion k2.")] = 0.0,
-    bump_frame: Annotated[
-        int | None, typer.Option(help="Sweep from which the camera is turned (decalibration).")
-    ] = None,
+    bump_frame: SimulateBumpFrameOption = None,
     bump_deg: Annotated[float, typer.Option(help="Pan of the camera from --bump-frame on, degrees.")] = 0.5,
-    image_format: Annotated[
-        str,
-        typer.Option(
-            help="jpeg | png (CompressedImage) or bgr8 | rgb8 | bgra8 | mono8 | mono16 | yuv422 (Image)."
-        ),
-    ] = "jpeg",
+    image_format: SimulateImageFormatOption = "jpeg",
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
     bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",
     compress: Annotated[bool, typer.Option(help="zstd-compress messages (ROS2 bags).")] = False,
@@ -468,70 +476,72 @@ def coarse(
         emit_json(result.manifest)
 
 
+# the options of `calib refine`
+RefineBagsOption = Annotated[
+    list[Path] | None,
+    typer.Argument(
+        metavar="BAG",
+        help="A bag: run every stage it needs (cached). Several bags or work dirs of one site: one joint H "
+        "in --work. Omit to refine --work.",
+    ),
+]
+RefineWorkOption = Annotated[
+    Path | None,
+    typer.Option("--work", "-w", help="Work directory (default with a bag: <bag>.calib beside it)."),
+]
+RefineTimeOffsetOption = Annotated[
+    float | None, typer.Option(help="Seconds added to image stamps (camera clock correction; default 0).")
+]
+RefineModelOption = Annotated[
+    Path | None,
+    typer.Option(help="CFD checkpoint for this site, or `default` (skips label-free training)."),
+]
+RefineAttentionOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--attention/--no-attention",
+        help="Run the attention refinement after Algorithm 1 (default: attention.enabled, off).",
+    ),
+]
+RefineAttentionEveryOption = Annotated[
+    int | None,
+    typer.Option(
+        help="Online schedule: retrain the attention model every K frames and at decalibration flags (0: once over the bag)."
+    ),
+]
+RefineTokensOption = Annotated[
+    int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")
+]
+
+
 @app.command()
 def refine(
-    bags: Annotated[
-        list[Path] | None,
-        typer.Argument(
-            metavar="BAG",
-            help="A bag: run every stage it needs (cached). Several bags or work dirs of one site: one joint H "
-            "in --work. Omit to refine --work.",
-        ),
-    ] = None,
-    work: Annotated[
-        Path | None,
-        typer.Option("--work", "-w", help="Work directory (default with a bag: <bag>.calib beside it)."),
-    ] = None,
+    bags: RefineBagsOption = None,
+    work: RefineWorkOption = None,
     interval: Annotated[int | None, typer.Option(help="Recalibrate every N frames.")] = None,
     gate: Annotated[float | None, typer.Option(help="Greedy-match gate, pixels.")] = None,
-    time_offset: Annotated[
-        float | None, typer.Option(help="Seconds added to image stamps (camera clock correction; default 0).")
-    ] = None,
+    time_offset: RefineTimeOffsetOption = None,
     max_dt: Annotated[float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = None,
-    model: Annotated[
-        Path | None,
-        typer.Option(help="CFD checkpoint for this site, or `default` (skips label-free training)."),
-    ] = None,
+    model: RefineModelOption = None,
     epochs: Annotated[int | None, typer.Option(help="CFD training epochs (label-free).")] = None,
-    attention: Annotated[
-        bool | None,
-        typer.Option(
-            "--attention/--no-attention",
-            help="Run the attention refinement after Algorithm 1 (default: attention.enabled, off).",
-        ),
-    ] = None,
+    attention: RefineAttentionOption = None,
     attention_epochs: Annotated[int | None, typer.Option(help="Attention training epochs.")] = None,
-    attention_every: Annotated[
-        int | None,
-        typer.Option(
-            help="Online schedule: retrain the attention model every K frames and at decalibration flags (0: once over the bag)."
-        ),
-    ] = None,
-    tokens: Annotated[
-        int | None, typer.Option(help="Most image/LiDAR points per frame in the attention model.")
-    ] = None,
+    attention_every: RefineAttentionEveryOption = None,
+    tokens: RefineTokensOption = None,
     device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N for the learned stages.")] = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
     quiet: QuietOption = False,
 ) -> None:
     """Iterative refinement (Algorithm 1), then optionally attention; given a bag, runs every stage it needs."""
+    from rich.markup import escape
+
     from calibrefine_cli.cli.options import build_config
     from calibrefine_cli.errors import InputError
-    from calibrefine_cli.pipeline import default_work_dir, run_pipeline
+    from calibrefine_cli.pipeline import refine_targets, run_pipeline
+    from calibrefine_cli.report.render import refine_summary
 
-    inputs = list(bags or [])
-    if not inputs and work is None:
-        raise InputError("give a bag (calib refine BAG) or a work directory (calib refine --work DIR)")
-    if len(inputs) > 1 and work is None:
-        raise InputError(
-            f"{len(inputs)} captures calibrate jointly into one work directory: add --work DIR (e.g. --work site.calib)"
-        )
-    bag = inputs[0] if len(inputs) == 1 else None
-    captures = inputs if len(inputs) > 1 else None
-    if work is None:
-        assert bag is not None
-        work = default_work_dir(bag)
+    bag, captures, work = refine_targets(list(bags or []), work)
     config = build_config(
         work,
         extract={"time_offset_s": time_offset, "max_dt_s": max_dt},
@@ -550,94 +560,86 @@ def refine(
     console.quiet = quiet
     with progress_bars(not quiet) as progress:
         summary = run_pipeline(bag, work, config, force, progress, on_stage=stage_line, captures=captures)
-    console.print(
-        f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px; saved {summary['calibration_file']}"
-    )
-    scores = summary["stage_scores"]
-    last = "attention" if "attention" in scores else "refine"
-    if summary["stage"] != {"refine": "iterative"}.get(last, last):
+    lines, warnings = refine_summary(summary)
+    for line in lines:
+        console.print(line, markup=False)
+    for line in warnings:
         alerts.print(
-            f"[yellow]note:[/yellow] the {last} stage explains the frames worse than the {summary['stage']} one "
-            f"(score {scores[last]['score_px']:.2f} against the chosen {min(s['score_px'] for s in scores.values()):.2f} px, "
-            "refine/choice.py), so the result is the earlier H"
+            f"[yellow]{line.split(':', 1)[0]}:[/yellow]{escape(line.split(':', 1)[1])}", soft_wrap=True
         )
-    from calibrefine_cli.match.evidence import LOW_CONFIDENCE
-
-    evidence = summary.get("evidence") or {}
-    if evidence.get("confidence") is not None and evidence["confidence"] < LOW_CONFIDENCE:
-        alerts.print(
-            f"[yellow]warning:[/yellow] low confidence {evidence['confidence']:.2f} (weakest: {evidence.get('weakest', '?')}): "
-            "the detections support this H only weakly; check its overlay (calib report) or record more frames "
-            "with more moving objects",
-            soft_wrap=True,
-        )
-    truth = summary.get("truth")
-    if truth:
-        parts = [
-            f"{name} {values['aed_px']:.2f}" for name, values in truth.items() if isinstance(values, dict)
-        ]
-        console.print("truth-pair AED px: " + ", ".join(parts))
     if json_output:
         emit_json(summary)
 
 
+# the options of `calib report`
+ReportWorksOption = Annotated[
+    list[Path] | None, typer.Argument(help="With --compare: the work directories to compare.")
+]
+ReportWorkOption = Annotated[
+    Path | None, typer.Option("--work", "-w", help="Work directory of a finished run.")
+]
+ReportOutOption = Annotated[
+    Path | None, typer.Option("--out", "-o", help="Report folder (default: <work>/report).")
+]
+ReportCompareOption = Annotated[
+    bool,
+    typer.Option(
+        "--compare",
+        help="One table across the given results: work dirs, metrics.json files, batch summaries (summary.json/.csv/.parquet) or batch folders.",
+    ),
+]
+ReportBaselineOption = Annotated[
+    Path | None,
+    typer.Option(help="With --compare: a metrics.json, batch summary or work dir to print deltas against."),
+]
+ReportCsvPathOption = Annotated[
+    Path | None,
+    typer.Option("--csv", help="With --compare: write the table as CSV (full paths, unrounded)."),
+]
+ReportMaxRegressionOption = Annotated[
+    float | None,
+    typer.Option(
+        help="With --baseline: exit 1 when a run's AED exceeds its baseline's by more than this, px."
+    ),
+]
+ReportCameraInfoOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="ROS camera_info YAML with K, for the 6-DoF extrinsic (default: the bag's CameraInfo)."
+    ),
+]
+ReportMinPairsOption = Annotated[
+    int | None,
+    typer.Option(help="CI gate: exit 1 when the chosen H matches fewer camera boxes (scored frames)."),
+]
+ReportMinCoverageOption = Annotated[
+    float | None,
+    typer.Option(
+        help="CI gate: exit 1 when the chosen H's matches cover a smaller share of the image (0..1, cells 1/8 of its width)."
+    ),
+]
+ReportFiguresOption = Annotated[
+    bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")
+]
+
+
 @app.command()
 def report(
-    works: Annotated[
-        list[Path] | None, typer.Argument(help="With --compare: the work directories to compare.")
-    ] = None,
-    work: Annotated[
-        Path | None, typer.Option("--work", "-w", help="Work directory of a finished run.")
-    ] = None,
-    out: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Report folder (default: <work>/report).")
-    ] = None,
-    compare: Annotated[
-        bool,
-        typer.Option(
-            "--compare",
-            help="One table across the given results: work dirs, metrics.json files, batch summaries (summary.json/.csv/.parquet) or batch folders.",
-        ),
-    ] = False,
-    baseline: Annotated[
-        Path | None,
-        typer.Option(
-            help="With --compare: a metrics.json, batch summary or work dir to print deltas against."
-        ),
-    ] = None,
-    csv_path: Annotated[
-        Path | None,
-        typer.Option("--csv", help="With --compare: write the table as CSV (full paths, unrounded)."),
-    ] = None,
-    max_regression: Annotated[
-        float | None,
-        typer.Option(
-            help="With --baseline: exit 1 when a run's AED exceeds its baseline's by more than this, px."
-        ),
-    ] = None,
-    camera_info: Annotated[
-        Path | None,
-        typer.Option(
-            help="ROS camera_info YAML with K, for the 6-DoF extrinsic (default: the bag's CameraInfo)."
-        ),
-    ] = None,
+    works: ReportWorksOption = None,
+    work: ReportWorkOption = None,
+    out: ReportOutOption = None,
+    compare: ReportCompareOption = False,
+    baseline: ReportBaselineOption = None,
+    csv_path: ReportCsvPathOption = None,
+    max_regression: ReportMaxRegressionOption = None,
+    camera_info: ReportCameraInfoOption = None,
     max_aed: MaxAedOption = None,
     max_rmse: MaxRmseOption = None,
     min_confidence: MinConfidenceOption = None,
-    min_pairs: Annotated[
-        int | None,
-        typer.Option(help="CI gate: exit 1 when the chosen H matches fewer camera boxes (scored frames)."),
-    ] = None,
-    min_coverage: Annotated[
-        float | None,
-        typer.Option(
-            help="CI gate: exit 1 when the chosen H's matches cover a smaller share of the image (0..1, cells 1/8 of its width)."
-        ),
-    ] = None,
+    min_pairs: ReportMinPairsOption = None,
+    min_coverage: ReportMinCoverageOption = None,
     junit: JunitOption = None,
-    figures: Annotated[
-        bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")
-    ] = True,
+    figures: ReportFiguresOption = True,
     force: ForceOption = False,
     json_output: JsonOption = False,
 ) -> None:
@@ -646,8 +648,14 @@ def report(
     from calibrefine_cli.errors import InputError
     from calibrefine_cli.io.artifacts import atomic_open
     from calibrefine_cli.report.build import build_report
-    from calibrefine_cli.report.compare import compare_inputs, regressions, write_compare
-    from calibrefine_cli.report.render import gate_failures, junit_xml
+    from calibrefine_cli.report.compare import (
+        compare_inputs,
+        compare_table,
+        compare_targets,
+        regressions,
+        write_compare,
+    )
+    from calibrefine_cli.report.render import gate_dict, gate_failures, junit_xml
 
     check_bounds(
         *gate_bounds(max_aed, max_rmse, min_confidence),
@@ -655,31 +663,14 @@ def report(
         ("--min-coverage", min_coverage, 0.0, 1.0),
         ("--max-regression", max_regression, 0.0, math.inf),
     )
-    bounds = {
-        "aed_px": max_aed,
-        "rmse_px": max_rmse,
-        "confidence": min_confidence,
-        "pairs": None if min_pairs is None else float(min_pairs),
-        "coverage": min_coverage,
-    }
+    bounds = gate_dict(max_aed, max_rmse, min_confidence, min_pairs, min_coverage)
     if compare:
-        targets = list(works or []) + ([work] if work else [])
-        if len(targets) < 2 and baseline is None:
-            raise InputError(
-                "--compare needs two results, or one and --baseline FILE: calib report --compare A B ... "
-                "(work dirs, metrics.json files, batch summaries)"
-            )
-        if max_regression is not None and baseline is None:
-            raise InputError(
-                "--max-regression needs --baseline FILE (the metrics.json or batch summary to compare to)"
-            )
-        compared, runs = compare_inputs(targets, baseline)
+        compared, runs = compare_inputs(compare_targets(works, work, baseline, max_regression), baseline)
         console.print(compare_table(compared))
         write_compare(compared, runs, csv_path, out, force)
-        if max_regression is not None:
-            regressed = regressions(compared, max_regression)
-            if regressed:
-                raise QualityGateError("; ".join(regressed))
+        regressed = regressions(compared, max_regression) if max_regression is not None else []
+        if regressed:
+            raise QualityGateError("; ".join(regressed))
     else:
         if works:
             raise InputError("work directories as arguments need --compare; for one run use --work DIR")
@@ -687,9 +678,9 @@ def report(
             raise InputError("give the run to report on: calib report --work DIR")
         target_out = out or WorkDir(work).report
         runs = [build_report(work, target_out, camera_info, force, figures)]
-        metrics = runs[0]
         console.print(
-            f"report: {target_out / 'report.html'} (final {metrics['stage']}: AED {metrics['aed_px']:.2f} px, RMSE {metrics['rmse_px']:.2f} px)"
+            f"report: {target_out / 'report.html'} (final {runs[0]['stage']}: AED {runs[0]['aed_px']:.2f} px, "
+            f"RMSE {runs[0]['rmse_px']:.2f} px)"
         )
     if junit is not None:
         with atomic_open(junit, "w") as stream:
@@ -699,45 +690,6 @@ def report(
     failures = [line for run in runs for line in gate_failures(run, bounds)]
     if failures:
         raise QualityGateError("; ".join(failures))
-
-
-def compare_table(compared: list[Any]) -> Any:
-    """The --compare table: every value, paths folded (never cut) when the console is narrow."""
-    from rich.table import Table
-
-    table = Table(title="calibration runs")
-    columns = (
-        ("name", "name"),
-        ("status", "status"),
-        ("stage", "stage"),
-        ("AED px", "aed_px"),
-        ("dAED px", "delta_aed_px"),
-        ("RMSE px", "rmse_px"),
-        ("dRMSE px", "delta_rmse_px"),
-        ("pairs", "pairs"),
-        ("confidence", "confidence"),
-        ("truth AED px", "truth_aed_px"),
-        ("bag or work", "path"),
-    )
-    for title, _ in columns:
-        table.add_column(title, overflow="fold")
-    for run in compared:
-        values = {**run.to_dict(), "path": run.bag or run.work or run.source}
-        cells = []
-        for _, key in columns:
-            value = values[key]
-            signed = key.startswith("delta") and value is not None
-            cells.append(
-                "-"
-                if value is None
-                else f"{value:+.2f}"
-                if signed
-                else f"{value:.2f}"
-                if isinstance(value, float)
-                else str(value)
-            )
-        table.add_row(*cells)
-    return table
 
 
 def main() -> None:

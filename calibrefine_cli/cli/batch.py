@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -22,47 +22,60 @@ from calibrefine_cli.cli.common import (
     progress_bars,
 )
 
+# the options of `calib batch`
+BatchBagsOption = Annotated[
+    list[str],
+    typer.Argument(
+        metavar="BAGS...",
+        help="Bags, quoted globs ('logs/*.mcap') or manifest files (CSV/YAML: bag, site, time_offset_s, max_dt_s, camera_detections, lidar_detections, model).",
+    ),
+]
+BatchOutOption = Annotated[
+    Path,
+    typer.Option(
+        "--out", "-o", help="Folder of the batch: OUT/<site>/<bag>.calib work dirs and the summary."
+    ),
+]
+BatchJobsOption = Annotated[
+    int, typer.Option("--jobs", "-j", help="Worker processes on this machine (1: in this process).")
+]
+BatchSchedulerOption = Annotated[
+    str | None,
+    typer.Option(
+        help="Run the bags on a Dask distributed cluster: a scheduler address (tcp://host:8786) or `local` (a LocalCluster of --jobs workers); needs the cluster extra.",
+    ),
+]
+BatchSiteOption = Annotated[
+    str | None,
+    typer.Option(help="Site of the bags given outside a manifest (default: each bag's folder name)."),
+]
+BatchSiteModelsOption = Annotated[
+    bool,
+    typer.Option(
+        "--site-models/--no-site-models",
+        help="Train one label-free matcher per site of 2+ bags on their pooled detections and calibrate each bag with it.",
+    ),
+]
+BatchReportsOption = Annotated[
+    bool, typer.Option("--reports/--no-reports", help="Write each bag's HTML report.")
+]
+BatchModelOption = Annotated[
+    Path | None, typer.Option(help="CFD checkpoint for every bag, or `default` (no label-free training).")
+]
+BatchJsonlOption = Annotated[
+    bool, typer.Option("--jsonl", help="Print one JSON object per finished bag to stdout.")
+]
+
 
 def batch(
-    bags: Annotated[
-        list[str],
-        typer.Argument(
-            metavar="BAGS...",
-            help="Bags, quoted globs ('logs/*.mcap') or manifest files (CSV/YAML: bag, site, time_offset_s, max_dt_s, camera_detections, lidar_detections, model).",
-        ),
-    ],
-    out: Annotated[
-        Path,
-        typer.Option(
-            "--out", "-o", help="Folder of the batch: OUT/<site>/<bag>.calib work dirs and the summary."
-        ),
-    ] = Path("batch.calib"),
-    jobs: Annotated[
-        int, typer.Option("--jobs", "-j", help="Worker processes on this machine (1: in this process).")
-    ] = 1,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            help="Run the bags on a Dask distributed cluster: a scheduler address (tcp://host:8786) or `local` (a LocalCluster of --jobs workers); needs the cluster extra.",
-        ),
-    ] = None,
-    site: Annotated[
-        str | None,
-        typer.Option(help="Site of the bags given outside a manifest (default: each bag's folder name)."),
-    ] = None,
-    site_models: Annotated[
-        bool,
-        typer.Option(
-            "--site-models/--no-site-models",
-            help="Train one label-free matcher per site of 2+ bags on their pooled detections and calibrate each bag with it.",
-        ),
-    ] = True,
-    reports: Annotated[
-        bool, typer.Option("--reports/--no-reports", help="Write each bag's HTML report.")
-    ] = True,
-    model: Annotated[
-        Path | None, typer.Option(help="CFD checkpoint for every bag, or `default` (no label-free training).")
-    ] = None,
+    bags: BatchBagsOption,
+    out: BatchOutOption = Path("batch.calib"),
+    jobs: BatchJobsOption = 1,
+    scheduler: BatchSchedulerOption = None,
+    site: BatchSiteOption = None,
+    site_models: BatchSiteModelsOption = True,
+    reports: BatchReportsOption = True,
+    model: BatchModelOption = None,
     time_offset: Annotated[float | None, typer.Option(help="Seconds added to image stamps.")] = None,
     max_dt: Annotated[float | None, typer.Option(help="Largest stamp gap for a sweep-image pair, s.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu, cuda or cuda:N for the learned stages.")] = None,
@@ -70,9 +83,7 @@ def batch(
     max_rmse: MaxRmseOption = None,
     min_confidence: MinConfidenceOption = None,
     junit: JunitOption = None,
-    jsonl: Annotated[
-        bool, typer.Option("--jsonl", help="Print one JSON object per finished bag to stdout.")
-    ] = False,
+    jsonl: BatchJsonlOption = False,
     json_output: JsonOption = False,
     force: ForceOption = False,
     quiet: QuietOption = False,
@@ -80,11 +91,10 @@ def batch(
     """Calibrate many bags: each as `calib refine BAG` would, in OUT/<site>/<bag>.calib, with a summary
     (summary.parquet/.csv/.json, index.html). Exit 2 when a bag could not be calibrated, 1 when one fails a gate."""
     from calibrefine_cli.batch.inputs import batch_items
-    from calibrefine_cli.batch.run import BagResult, dask_executor, exit_status, local_executor, run_batch
-    from calibrefine_cli.batch.summary import bag_line, batch_junit, gate_problems, write_summary
+    from calibrefine_cli.batch.run import BagResult, dask_executor, local_executor, run_batch
+    from calibrefine_cli.batch.summary import SummaryWriter, bag_line
     from calibrefine_cli.cli.options import build_config, check_bounds, gate_bounds
     from calibrefine_cli.errors import InputError
-    from calibrefine_cli.io.artifacts import atomic_open
 
     check_bounds(*gate_bounds(max_aed, max_rmse, min_confidence), ("--jobs", jobs, 1, 256))
     items = batch_items(bags, site)
@@ -97,18 +107,15 @@ def batch(
         attention={"device": device},
     )
     out.mkdir(parents=True, exist_ok=True)
-    order = {str(item.bag): index for index, item in enumerate(items)}
-    finished: dict[str, BagResult] = {}
+    summary = SummaryWriter(out, [str(item.bag) for item in items])
 
     def on_result(row: BagResult) -> None:
-        finished[row.bag] = row
-        rows = sorted(finished.values(), key=lambda r: order[r.bag])
-        write_summary(out, rows)
+        done = summary.add(row)
         if jsonl:
             sys.stdout.write(json.dumps(row.to_dict(), allow_nan=False, default=str) + "\n")
             sys.stdout.flush()
         if not quiet:
-            console.print(bag_line(row, len(finished), len(items)), markup=False)
+            console.print(bag_line(row, done, len(items)), markup=False)
 
     pool = dask_executor(scheduler, jobs) if scheduler else local_executor(jobs)
     with progress_bars(not quiet) as progress, pool as executor:
@@ -119,10 +126,27 @@ def batch(
         def counted(row: BagResult) -> None:
             on_result(row)
             if total:
-                total(len(finished), len(items))
+                total(len(summary.rows), len(items))
 
         rows = run_batch(items, out, config, executor, counted, force, reports, site_models)
-    failures = {row.bag: gate_problems(row, max_aed, max_rmse, min_confidence) for row in rows}
+    _finish(rows, out, (max_aed, max_rmse, min_confidence), junit, json_output, quiet)
+
+
+def _finish(
+    rows: list[Any],
+    out: Path,
+    gates: tuple[float | None, float | None, float | None],
+    junit: Path | None,
+    json_output: bool,
+    quiet: bool,
+) -> None:
+    """The batch's JUnit file, --json object and closing lines; exit 2 when a bag has no result, 1 when one
+    fails a gate."""
+    from calibrefine_cli.batch.run import exit_status
+    from calibrefine_cli.batch.summary import batch_junit, gate_problems
+    from calibrefine_cli.io.artifacts import atomic_open
+
+    failures = {row.bag: gate_problems(row, *gates) for row in rows}
     if junit is not None:
         with atomic_open(junit, "w") as stream:
             stream.write(batch_junit(rows, failures))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign
 from calibrefine_cli.detect.lidar import Clusters
 from calibrefine_cli.detect.sweeps import ImportedBoxes, LidarPipeline, sample_indices
 from calibrefine_cli.errors import AmbiguousError, InputError
-from calibrefine_cli.io.artifacts import rows_by_frame, write_json, write_npz, write_table
+from calibrefine_cli.io.artifacts import rows_by_frame
 from calibrefine_cli.io.extract import FrameStore
 
 Progress = Callable[[int, int], None]
@@ -82,161 +83,6 @@ def require_background_capture(store: FrameStore, camera: CameraDetectConfig) ->
     )
 
 
-def detect_frames(
-    store: FrameStore,
-    out_dir: Path,
-    camera: CameraDetectConfig,
-    lidar: LidarDetectConfig,
-    progress: Progress | None = None,
-) -> dict[str, Any]:
-    """Detect objects in every frame and write camera/lidar tables, crops, point samples, ground.
-
-    Bags of at least `lidar.parallel_min_frames` frames detect LiDAR objects in a second (spawned)
-    process while this one detects camera objects, with the next image decoded on a thread; on 2 cores
-    the two detectors then take about the time of the slower one. The results are the same either way
-    (each frame's point samples come from a generator seeded by the frame index)."""
-    import time
-
-    count = len(store)
-    timings = {"camera_s": 0.0, "lidar_s": 0.0, "decode_s": 0.0}
-    started = time.perf_counter()
-    imported_lidar: ImportedBoxes | None = None
-    unmatched_lidar_rows = 0
-    if lidar.detector == "import":
-        if lidar.detections_file is None:
-            raise InputError("--lidar-detector import needs --lidar-detections FILE")
-        imported_lidar, unmatched_lidar_rows = _import_lidar(Path(lidar.detections_file), store)
-    elif lidar.detector != "background":
-        raise InputError(f"unknown LiDAR detector '{lidar.detector}'; choose background or import")
-    imported_camera: dict[int, CameraDetections] | None = None
-    unmatched_camera_rows = 0
-    if camera.detector == "import":
-        if camera.detections_file is None:
-            raise InputError("--camera-detector import needs --camera-detections FILE")
-        imported_camera, unmatched_camera_rows = _import_camera(Path(camera.detections_file), store)
-    elif camera.detector not in ("yolo", "background"):
-        raise InputError(f"unknown camera detector '{camera.detector}'; choose background, yolo or import")
-    if camera.detector == "background":
-        require_background_capture(store, camera)
-    in_worker = 0 <= lidar.parallel_min_frames <= count
-    # the background detector works at half size or less: decode large JPEGs at half size (DCT scaling,
-    # ~2x cheaper). Crops then come from the half-size image too, which costs matching accuracy below
-    # ~1600 px width (measured on 640x360: truth-pair AED 6.25 -> 6.44 px), so smaller images decode whole.
-    reduction = (
-        2 if camera.detector == "background" and camera.scale <= 0.5 and store.image_size[0] >= 1600 else 1
-    )
-    runner = _LidarRunner(store.directory, lidar, imported_lidar, in_worker)
-    try:
-        # up to `ahead` requests stay in flight from the start: the worker detects sweeps while the camera
-        # background is still being built, and its queued replies stay bounded (~0.4 MB per request)
-        chunk, ahead = 16, 8  # sweeps per request, requests in flight
-        requests = [list(range(start, min(start + chunk, count))) for start in range(0, count, chunk)]
-        for frames in requests[:ahead]:
-            runner.request(frames)
-        next_request = min(ahead, len(requests))
-        camera_model: Any = None
-        if camera.detector == "yolo":
-            camera_model = YoloDetector(camera.weights)
-        elif camera.detector == "background":
-            with ThreadPoolExecutor(2) as decoders:  # JPEG decoding releases the GIL
-                sampled = list(
-                    decoders.map(
-                        lambda frame: store.image(frame, reduction),
-                        sample_indices(count, camera.background_frames),
-                    )
-                )
-            camera_model = BackgroundModel(sampled, camera, store.image_size)
-        ground, lidar_background_s = runner.result()
-        background_s = time.perf_counter() - started
-
-        camera_rows: dict[str, list[Any]] = {
-            k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
-        }
-        lidar_rows: dict[str, list[Any]] = {k: [] for k in LIDAR_ROW_COLUMNS}
-        crops: list[np.ndarray] = []
-        samples: list[np.ndarray] = []
-        ready: deque[Clusters] = deque()
-
-        def decode(frame: int) -> tuple[np.ndarray, float]:
-            tick = time.perf_counter()
-            return store.image(frame, reduction), time.perf_counter() - tick
-
-        loop_started = time.perf_counter()
-        with ThreadPoolExecutor(1) as decoder:
-            next_image = decoder.submit(decode, 0) if count else None
-            for frame in range(count):
-                assert next_image is not None
-                image, seconds = next_image.result()
-                timings["decode_s"] += seconds
-                if frame + 1 < count:
-                    next_image = decoder.submit(decode, frame + 1)
-                tick = time.perf_counter()
-                if imported_camera is not None:
-                    detections = imported_camera.get(frame, CameraDetections.empty())
-                else:
-                    detections = camera_model.detect(image)
-                crops.append(
-                    crop_boxes(image, detections.boxes, camera.crop_px, image.shape[1] / store.image_size[0])
-                )
-                _append_boxes(camera_rows, frame, detections)
-                timings["camera_s"] += time.perf_counter() - tick
-                if not ready:
-                    clusters_of_frames, read_s, detect_s = runner.result()
-                    ready.extend(clusters_of_frames)
-                    timings["decode_s"] += read_s
-                    timings["lidar_s"] += detect_s
-                    if next_request < len(requests):
-                        runner.request(requests[next_request])
-                        next_request += 1
-                clusters = ready.popleft()
-                samples.append(clusters.samples)
-                _append_clusters(lidar_rows, frame, clusters)
-                if progress:
-                    progress(frame + 1, count)
-        frames_wall_s = time.perf_counter() - loop_started
-    finally:
-        runner.close()
-    write_table(out_dir / "camera.parquet", {k: np.array(v) for k, v in camera_rows.items()})
-    lidar_table = {k: np.array(v) for k, v in lidar_rows.items()}
-    lidar_table["rect_x"], lidar_table["rect_y"] = lidar_table["fx"].copy(), lidar_table["fy"].copy()
-    if lidar.detector == "background" and lidar.footprint_completion and len(lidar_table["frame"]):
-        lidar_table["fx"], lidar_table["fy"] = _completed_footprints(
-            lidar_table, np.concatenate(samples), count, lidar.footprint_size_percentile
-        ).T
-    write_table(out_dir / "lidar.parquet", lidar_table)
-    write_npz(
-        out_dir / "crops.npz",
-        {
-            "crops": np.concatenate(crops)
-            if crops
-            else np.zeros((0, camera.crop_px, camera.crop_px, 3), np.uint8)
-        },
-    )
-    write_npz(
-        out_dir / "points.npz",
-        {"points": np.concatenate(samples) if samples else np.zeros((0, lidar.sample_points, 4), np.float32)},
-    )
-    write_json(
-        out_dir / "ground.json",
-        {"equation": "z = a*x + b*y + c (LiDAR frame, m)", "a": ground[0], "b": ground[1], "c": ground[2]},
-    )
-    return {
-        "frames": count,
-        "camera_detections": len(camera_rows["frame"]),
-        "lidar_detections": len(lidar_rows["frame"]),
-        "imported_rows_without_frame": {"camera": unmatched_camera_rows, "lidar": unmatched_lidar_rows},
-        "lidar_worker_process": in_worker,
-        # busy seconds of each part (they overlap: LiDAR in the worker, decoding on a thread) ...
-        "timings_s": {k: round(v, 3) for k, v in timings.items()},
-        # ... and the wall time of the background models (built side by side) and of the frame loop
-        "wall_s": {
-            "background_s": round(background_s, 3),
-            "lidar_background_s": round(lidar_background_s, 3),
-            "frames_s": round(frames_wall_s, 3),
-        },
-    }
-
-
 LIDAR_ROW_COLUMNS = (
     "frame",
     "det",
@@ -254,6 +100,217 @@ LIDAR_ROW_COLUMNS = (
     "label",
     "score",
 )
+
+
+@dataclass
+class Detections:
+    """The detect stage's output (detect/*.parquet, crops.npz, points.npz, ground.json)."""
+
+    camera: dict[
+        str, np.ndarray
+    ]  # camera.parquet: frame, det, box u0 v0 u1 v1, center u v (px), label, score
+    lidar: dict[str, np.ndarray]  # lidar.parquet: LIDAR_ROW_COLUMNS and rect_x, rect_y
+    crops: np.ndarray  # (Nc, S, S, 3) uint8 BGR box crops
+    points: np.ndarray  # (Nl, P, 4) float32 point samples of the clusters
+    ground: tuple[float, float, float]  # z = a x + b y + c, LiDAR frame, m
+    counts: dict[str, Any]
+
+
+def _imported_boxes(
+    store: FrameStore, camera: CameraDetectConfig, lidar: LidarDetectConfig
+) -> tuple[dict[int, CameraDetections] | None, ImportedBoxes | None, dict[str, int]]:
+    """The box files of the import detectors (None where a side detects), and their rows on no frame."""
+    imported_lidar: ImportedBoxes | None = None
+    unmatched = {"camera": 0, "lidar": 0}
+    if lidar.detector == "import":
+        if lidar.detections_file is None:
+            raise InputError("--lidar-detector import needs --lidar-detections FILE")
+        imported_lidar, unmatched["lidar"] = _import_lidar(Path(lidar.detections_file), store)
+    elif lidar.detector != "background":
+        raise InputError(f"unknown LiDAR detector '{lidar.detector}'; choose background or import")
+    imported_camera: dict[int, CameraDetections] | None = None
+    if camera.detector == "import":
+        if camera.detections_file is None:
+            raise InputError("--camera-detector import needs --camera-detections FILE")
+        imported_camera, unmatched["camera"] = _import_camera(Path(camera.detections_file), store)
+    elif camera.detector not in ("yolo", "background"):
+        raise InputError(f"unknown camera detector '{camera.detector}'; choose background, yolo or import")
+    if camera.detector == "background":
+        require_background_capture(store, camera)
+    return imported_camera, imported_lidar, unmatched
+
+
+def _camera_model(store: FrameStore, camera: CameraDetectConfig, reduction: int) -> Any:
+    """The camera detector: YOLO weights, the background model of sampled frames, or None (imported boxes)."""
+    if camera.detector == "yolo":
+        return YoloDetector(camera.weights)
+    if camera.detector == "background":
+        with ThreadPoolExecutor(2) as decoders:  # JPEG decoding releases the GIL
+            sampled = list(
+                decoders.map(
+                    lambda frame: store.image(frame, reduction),
+                    sample_indices(len(store), camera.background_frames),
+                )
+            )
+        return BackgroundModel(sampled, camera, store.image_size)
+    return None
+
+
+@dataclass
+class _FrameRows:
+    """What the frame loop gathers, frame by frame."""
+
+    camera: dict[str, list[Any]] = field(
+        default_factory=lambda: {
+            k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
+        }
+    )
+    lidar: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in LIDAR_ROW_COLUMNS})
+    crops: list[np.ndarray] = field(default_factory=list)
+    samples: list[np.ndarray] = field(default_factory=list)
+
+    def stacked(self, crop_px: int, sample_points: int) -> tuple[np.ndarray, np.ndarray]:
+        """(crops (Nc, S, S, 3) uint8, point samples (Nl, P, 4) float32) of all frames."""
+        crops = np.concatenate(self.crops) if self.crops else np.zeros((0, crop_px, crop_px, 3), np.uint8)
+        points = np.concatenate(self.samples) if self.samples else np.zeros((0, sample_points, 4), np.float32)
+        return crops, points
+
+
+def _detect_loop(
+    store: FrameStore,
+    camera: CameraDetectConfig,
+    camera_model: Any,
+    imported_camera: dict[int, CameraDetections] | None,
+    runner: _LidarRunner,
+    requests: tuple[list[list[int]], int],
+    reduction: int,
+    timings: dict[str, float],
+    progress: Progress | None,
+) -> _FrameRows:
+    """Camera detection of every frame here (the next image decoded on a thread), LiDAR clusters from the
+    runner, whose requests are topped up as replies are consumed (requests: all, and the next to send)."""
+    import time
+
+    count = len(store)
+    rows = _FrameRows()
+    ready: deque[Clusters] = deque()
+    pending, next_request = requests
+
+    def decode(frame: int) -> tuple[np.ndarray, float]:
+        tick = time.perf_counter()
+        return store.image(frame, reduction), time.perf_counter() - tick
+
+    with ThreadPoolExecutor(1) as decoder:
+        next_image = decoder.submit(decode, 0) if count else None
+        for frame in range(count):
+            assert next_image is not None
+            image, seconds = next_image.result()
+            timings["decode_s"] += seconds
+            if frame + 1 < count:
+                next_image = decoder.submit(decode, frame + 1)
+            tick = time.perf_counter()
+            if imported_camera is not None:
+                detections = imported_camera.get(frame, CameraDetections.empty())
+            else:
+                detections = camera_model.detect(image)
+            rows.crops.append(
+                crop_boxes(image, detections.boxes, camera.crop_px, image.shape[1] / store.image_size[0])
+            )
+            _append_boxes(rows.camera, frame, detections)
+            timings["camera_s"] += time.perf_counter() - tick
+            if not ready:
+                clusters_of_frames, read_s, detect_s = runner.result()
+                ready.extend(clusters_of_frames)
+                timings["decode_s"] += read_s
+                timings["lidar_s"] += detect_s
+                if next_request < len(pending):
+                    runner.request(pending[next_request])
+                    next_request += 1
+            clusters = ready.popleft()
+            rows.samples.append(clusters.samples)
+            _append_clusters(rows.lidar, frame, clusters)
+            if progress:
+                progress(frame + 1, count)
+    return rows
+
+
+def detect_frames(
+    store: FrameStore,
+    camera: CameraDetectConfig,
+    lidar: LidarDetectConfig,
+    progress: Progress | None = None,
+) -> Detections:
+    """Detect objects in every frame: camera and LiDAR tables, crops, point samples, the ground plane.
+
+    Bags of at least `lidar.parallel_min_frames` frames detect LiDAR objects in a second (spawned)
+    process while this one detects camera objects, with the next image decoded on a thread; on 2 cores
+    the two detectors then take about the time of the slower one. The results are the same either way
+    (each frame's point samples come from a generator seeded by the frame index)."""
+    import time
+
+    count = len(store)
+    timings = {"camera_s": 0.0, "lidar_s": 0.0, "decode_s": 0.0}
+    started = time.perf_counter()
+    imported_camera, imported_lidar, unmatched = _imported_boxes(store, camera, lidar)
+    in_worker = 0 <= lidar.parallel_min_frames <= count
+    # the background detector works at half size or less: decode large JPEGs at half size (DCT scaling,
+    # ~2x cheaper). Crops then come from the half-size image too, which costs matching accuracy below
+    # ~1600 px width (measured on 640x360: truth-pair AED 6.25 -> 6.44 px), so smaller images decode whole.
+    reduction = (
+        2 if camera.detector == "background" and camera.scale <= 0.5 and store.image_size[0] >= 1600 else 1
+    )
+    runner = _LidarRunner(store.directory, lidar, imported_lidar, in_worker)
+    try:
+        # up to `ahead` requests stay in flight from the start: the worker detects sweeps while the camera
+        # background is still being built, and its queued replies stay bounded (~0.4 MB per request)
+        chunk, ahead = 16, 8  # sweeps per request, requests in flight
+        requests = [list(range(start, min(start + chunk, count))) for start in range(0, count, chunk)]
+        for frames in requests[:ahead]:
+            runner.request(frames)
+        camera_model = _camera_model(store, camera, reduction)
+        ground, lidar_background_s = runner.result()
+        background_s = time.perf_counter() - started
+        loop_started = time.perf_counter()
+        rows = _detect_loop(
+            store,
+            camera,
+            camera_model,
+            imported_camera,
+            runner,
+            (requests, min(ahead, len(requests))),
+            reduction,
+            timings,
+            progress,
+        )
+        frames_wall_s = time.perf_counter() - loop_started
+    finally:
+        runner.close()
+    lidar_table = {k: np.array(v) for k, v in rows.lidar.items()}
+    lidar_table["rect_x"], lidar_table["rect_y"] = lidar_table["fx"].copy(), lidar_table["fy"].copy()
+    if lidar.detector == "background" and lidar.footprint_completion and len(lidar_table["frame"]):
+        lidar_table["fx"], lidar_table["fy"] = _completed_footprints(
+            lidar_table, np.concatenate(rows.samples), count, lidar.footprint_size_percentile
+        ).T
+    counts = {
+        "frames": count,
+        "camera_detections": len(rows.camera["frame"]),
+        "lidar_detections": len(rows.lidar["frame"]),
+        "imported_rows_without_frame": unmatched,
+        "lidar_worker_process": in_worker,
+        # busy seconds of each part (they overlap: LiDAR in the worker, decoding on a thread) ...
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        # ... and the wall time of the background models (built side by side) and of the frame loop
+        "wall_s": {
+            "background_s": round(background_s, 3),
+            "lidar_background_s": round(lidar_background_s, 3),
+            "frames_s": round(frames_wall_s, 3),
+        },
+    }
+    crops, points = rows.stacked(camera.crop_px, lidar.sample_points)
+    plane = (float(ground[0]), float(ground[1]), float(ground[2]))
+    return Detections(
+        {k: np.array(v) for k, v in rows.camera.items()}, lidar_table, crops, points, plane, counts
+    )
 
 
 def _completed_footprints(

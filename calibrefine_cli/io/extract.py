@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import mmap
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -104,148 +104,202 @@ def compressed_size(payload: bytes, encoding: str, topic: str) -> tuple[int, int
         ) from error
 
 
+@dataclass
+class _Scan:
+    """The first pass over a bag: every header stamp of the two topics and the first CameraInfo."""
+
+    clouds: np.ndarray  # (C,) int64 ns
+    images: np.ndarray  # (I,) int64 ns
+    camera_info: dict[str, Any] | None
+    cloud_frame_id: str
+
+
+def _scan(reader: Any, bag: Path, topics: Any) -> _Scan:
+    cloud_stamps: list[int] = []
+    image_stamps: list[int] = []
+    camera_info: dict[str, Any] | None = None
+    cloud_frame_id = ""
+    wanted = [topics.image, topics.cloud] + ([topics.camera_info] if topics.camera_info else [])
+    for topic, message in iter_messages(reader, bag, wanted):
+        if topic == topics.cloud:
+            cloud_stamps.append(stamp_ns(message))
+            cloud_frame_id = cloud_frame_id or str(message.header.frame_id)
+        elif topic == topics.image:
+            image_stamps.append(stamp_ns(message))
+        elif camera_info is None:
+            camera_info = {
+                "width": int(message.width),
+                "height": int(message.height),
+                "K": np.asarray(message.k if hasattr(message, "k") else message.K, float).reshape(3, 3),
+                "D": np.asarray(message.d if hasattr(message, "d") else message.D, float),
+                "distortion_model": str(message.distortion_model),
+                "frame_id": str(message.header.frame_id),
+            }
+    if not cloud_stamps:
+        raise BagError(f"{bag}: topic {topics.cloud} has no messages; the bag holds no LiDAR sweeps")
+    if not image_stamps:
+        raise BagError(f"{bag}: topic {topics.image} has no messages; the bag holds no images")
+    scan = _Scan(
+        np.asarray(cloud_stamps, np.int64), np.asarray(image_stamps, np.int64), camera_info, cloud_frame_id
+    )
+    for topic, stamps in ((topics.cloud, scan.clouds), (topics.image, scan.images)):
+        distinct = np.unique(stamps).size
+        if stamps.size > 1 and distinct * 2 <= stamps.size:
+            raise BagError(
+                f"{bag}: topic {topic}: {stamps.size - distinct} of its {stamps.size} messages repeat another's "
+                f"header stamp (first {int(stamps[0])} ns); sweeps and images are paired by header stamp, so the "
+                "driver must stamp each message with its capture time: fix the stamps and re-record"
+            )
+    return scan
+
+
+def _paired_clouds(bag: Path, scan: _Scan, config: ExtractConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(the paired cloud indices (F,), each cloud's nearest image index or -1 (C,)); an error when none pairs."""
+    clouds, images = scan.clouds, scan.images
+    nearest = pair_stamps(clouds, images, config.time_offset_s, config.max_dt_s)
+    paired = np.flatnonzero(nearest >= 0)
+    if config.max_frames is not None:
+        paired = paired[: config.max_frames]
+    if paired.size == 0:
+        gap = float(np.min(np.abs(images[:, None] + config.time_offset_s * 1e9 - clouds[None, :])) / 1e9)
+        raise BagError(
+            f"{bag}: no sweep has an image within --max-dt {config.max_dt_s} s (nearest gap {gap:.3f} s); "
+            "raise --max-dt or correct the clock with --time-offset"
+        )
+    return paired, nearest
+
+
+@dataclass
+class _Blobs:
+    """Where each frame's image and cloud landed in images.bin / clouds.bin."""
+
+    image_slot: dict[int, tuple[int, int, str, int, int]] = field(
+        default_factory=dict
+    )  # offset, size, enc, w, h
+    cloud_slot: dict[int, tuple[int, int, int]] = field(default_factory=dict)  # offset, points, dropped
+    grey_samples: list[np.ndarray] = field(default_factory=list)  # 16-bit pixel samples
+
+
+def _copy_frames(
+    reader: Any,
+    bag: Path,
+    topics: Any,
+    out_dir: Path,
+    paired: np.ndarray,
+    nearest: np.ndarray,
+    progress: Progress | None,
+) -> _Blobs:
+    """The second pass: the paired sweeps (float32 points) and images (as recorded) into the blob files."""
+    wanted_images: dict[int, list[int]] = {int(nearest[index]): [] for index in paired}
+    for frame, paired_index in enumerate(paired):
+        wanted_images[int(nearest[paired_index])].append(frame)
+    frame_of_cloud = {int(paired_index): frame for frame, paired_index in enumerate(paired)}
+    blobs = _Blobs()
+    cloud_index = image_index = -1
+    image_position = cloud_position = done = 0
+    with (
+        atomic_open(out_dir / "images.bin") as image_stream,
+        atomic_open(out_dir / "clouds.bin") as cloud_stream,
+    ):
+        for topic, message in iter_messages(reader, bag, [topics.image, topics.cloud]):
+            if topic == topics.cloud:
+                cloud_index += 1
+                cloud_frame = frame_of_cloud.get(cloud_index)
+                if cloud_frame is None:
+                    continue
+                try:
+                    points, dropped = cloud_to_array(message)
+                except InputError as error:
+                    raise BagError(f"{bag}: topic {topics.cloud}, message {cloud_index}: {error}") from error
+                cloud_stream.write(points.astype(np.float32).tobytes())
+                blobs.cloud_slot[cloud_frame] = (cloud_position, points.shape[0], dropped)
+                cloud_position += points.shape[0]
+                done += 1
+                if progress:
+                    progress(done, int(paired.size))
+                continue
+            image_index += 1
+            frames = wanted_images.get(image_index)
+            if not frames:
+                continue
+            payload, encoding, width, height = _image_record(message, topics.image_type, topics.image)
+            if width == 0:
+                width, height = compressed_size(payload, encoding, topics.image)
+            image_stream.write(payload)
+            if encoding in SIXTEEN_BIT:  # every 32nd pixel each way, for the bag's 8-bit map
+                counts = np.frombuffer(payload, "<u2", width * height).reshape(height, width)
+                blobs.grey_samples.append(counts[::32, ::32].ravel())
+            for frame in frames:
+                blobs.image_slot[frame] = (image_position, len(payload), encoding, width, height)
+            image_position += len(payload)
+    return blobs
+
+
+def _frames_table(
+    scan: _Scan, paired: np.ndarray, nearest: np.ndarray, dt: np.ndarray, blobs: _Blobs
+) -> dict[str, np.ndarray]:
+    """frames.parquet: per frame its stamps, stamp gap and where its image and cloud are stored."""
+    count = int(paired.size)
+    image, cloud = blobs.image_slot, blobs.cloud_slot
+    columns = {
+        "frame": np.arange(count, dtype=np.int64),
+        "cloud_stamp_ns": scan.clouds[paired],
+        "image_stamp_ns": scan.images[nearest[paired]],
+        "dt_s": dt.astype(np.float64),
+        "image_offset": np.array([image[f][0] for f in range(count)], np.int64),
+        "image_size": np.array([image[f][1] for f in range(count)], np.int64),
+        "image_encoding": np.array([image[f][2] for f in range(count)]),
+        "image_width": np.array([image[f][3] for f in range(count)], np.int64),
+        "image_height": np.array([image[f][4] for f in range(count)], np.int64),
+        "cloud_offset": np.array([cloud[f][0] for f in range(count)], np.int64),
+        "cloud_points": np.array([cloud[f][1] for f in range(count)], np.int64),
+        "cloud_nonfinite_dropped": np.array([cloud[f][2] for f in range(count)], np.int64),
+    }
+    samples = blobs.grey_samples
+    grey_range = sixteen_bit_range(np.concatenate(samples)) if samples else (np.nan, np.nan)
+    columns["image_grey_low"] = np.full(count, grey_range[0], np.float64)
+    columns["image_grey_high"] = np.full(count, grey_range[1], np.float64)
+    return columns
+
+
 def extract_bag(
     bag: Path, out_dir: Path, config: ExtractConfig, progress: Progress | None = None
 ) -> dict[str, Any]:
     """Pair the bag's sweeps with images and write the extract artifacts; returns counts and stats."""
     with open_bag(bag) as reader:
         topics = find_topics(reader, bag, config.image_topic, config.cloud_topic)
-        cloud_stamps: list[int] = []
-        image_stamps: list[int] = []
-        camera_info: dict[str, Any] | None = None
-        cloud_frame_id = ""
-        wanted = [topics.image, topics.cloud] + ([topics.camera_info] if topics.camera_info else [])
-        for topic, message in iter_messages(reader, bag, wanted):
-            if topic == topics.cloud:
-                cloud_stamps.append(stamp_ns(message))
-                cloud_frame_id = cloud_frame_id or str(message.header.frame_id)
-            elif topic == topics.image:
-                image_stamps.append(stamp_ns(message))
-            elif camera_info is None:
-                camera_info = {
-                    "width": int(message.width),
-                    "height": int(message.height),
-                    "K": np.asarray(message.k if hasattr(message, "k") else message.K, float).reshape(3, 3),
-                    "D": np.asarray(message.d if hasattr(message, "d") else message.D, float),
-                    "distortion_model": str(message.distortion_model),
-                    "frame_id": str(message.header.frame_id),
-                }
-        if not cloud_stamps:
-            raise BagError(f"{bag}: topic {topics.cloud} has no messages; the bag holds no LiDAR sweeps")
-        if not image_stamps:
-            raise BagError(f"{bag}: topic {topics.image} has no messages; the bag holds no images")
-        clouds = np.asarray(cloud_stamps, np.int64)
-        images = np.asarray(image_stamps, np.int64)
-        for topic, stamps in ((topics.cloud, clouds), (topics.image, images)):
-            distinct = np.unique(stamps).size
-            if stamps.size > 1 and distinct * 2 <= stamps.size:
-                raise BagError(
-                    f"{bag}: topic {topic}: {stamps.size - distinct} of its {stamps.size} messages repeat another's "
-                    f"header stamp (first {int(stamps[0])} ns); sweeps and images are paired by header stamp, so the "
-                    "driver must stamp each message with its capture time: fix the stamps and re-record"
-                )
-        nearest = pair_stamps(clouds, images, config.time_offset_s, config.max_dt_s)
-        paired = np.flatnonzero(nearest >= 0)
-        if config.max_frames is not None:
-            paired = paired[: config.max_frames]
-        if paired.size == 0:
-            gap = float(np.min(np.abs(images[:, None] + config.time_offset_s * 1e9 - clouds[None, :])) / 1e9)
-            raise BagError(
-                f"{bag}: no sweep has an image within --max-dt {config.max_dt_s} s (nearest gap {gap:.3f} s); "
-                "raise --max-dt or correct the clock with --time-offset"
-            )
-        dt_all = (images[nearest[paired]] + round(config.time_offset_s * 1e9) - clouds[paired]) / 1e9
-        wanted_images: dict[int, list[int]] = {int(nearest[index]): [] for index in paired}
-        for frame, paired_index in enumerate(paired):
-            wanted_images[int(nearest[paired_index])].append(frame)
-        frame_of_cloud = {int(paired_index): frame for frame, paired_index in enumerate(paired)}
-        count = int(paired.size)
-        image_slot: dict[int, tuple[int, int, str, int, int]] = {}
-        cloud_slot: dict[int, tuple[int, int, int]] = {}
-        cloud_index = -1
-        image_index = -1
-        image_position = 0
-        cloud_position = 0
-        done = 0
-        grey_samples: list[np.ndarray] = []
-        with (
-            atomic_open(out_dir / "images.bin") as image_stream,
-            atomic_open(out_dir / "clouds.bin") as cloud_stream,
-        ):
-            for topic, message in iter_messages(reader, bag, [topics.image, topics.cloud]):
-                if topic == topics.cloud:
-                    cloud_index += 1
-                    cloud_frame = frame_of_cloud.get(cloud_index)
-                    if cloud_frame is None:
-                        continue
-                    try:
-                        points, dropped = cloud_to_array(message)
-                    except InputError as error:
-                        raise BagError(
-                            f"{bag}: topic {topics.cloud}, message {cloud_index}: {error}"
-                        ) from error
-                    cloud_stream.write(points.astype(np.float32).tobytes())
-                    cloud_slot[cloud_frame] = (cloud_position, points.shape[0], dropped)
-                    cloud_position += points.shape[0]
-                    done += 1
-                    if progress:
-                        progress(done, count)
-                else:
-                    image_index += 1
-                    frames = wanted_images.get(image_index)
-                    if not frames:
-                        continue
-                    payload, encoding, width, height = _image_record(message, topics.image_type, topics.image)
-                    if width == 0:
-                        width, height = compressed_size(payload, encoding, topics.image)
-                    image_stream.write(payload)
-                    if encoding in SIXTEEN_BIT:  # every 32nd pixel each way, for the bag's 8-bit map
-                        counts = np.frombuffer(payload, "<u2", width * height).reshape(height, width)
-                        grey_samples.append(counts[::32, ::32].ravel())
-                    for frame in frames:
-                        image_slot[frame] = (image_position, len(payload), encoding, width, height)
-                    image_position += len(payload)
-    missing = [frame for frame in range(count) if frame not in image_slot or frame not in cloud_slot]
+        scan = _scan(reader, bag, topics)
+        paired, nearest = _paired_clouds(bag, scan, config)
+        dt = (scan.images[nearest[paired]] + round(config.time_offset_s * 1e9) - scan.clouds[paired]) / 1e9
+        blobs = _copy_frames(reader, bag, topics, out_dir, paired, nearest, progress)
+    count = int(paired.size)
+    missing = [
+        frame for frame in range(count) if frame not in blobs.image_slot or frame not in blobs.cloud_slot
+    ]
     if missing:
         raise BagError(
             f"{bag}: {len(missing)} paired messages could not be read back; the bag may be corrupt"
         )
-    columns = {
-        "frame": np.arange(count, dtype=np.int64),
-        "cloud_stamp_ns": clouds[paired],
-        "image_stamp_ns": images[nearest[paired]],
-        "dt_s": dt_all.astype(np.float64),
-        "image_offset": np.array([image_slot[f][0] for f in range(count)], np.int64),
-        "image_size": np.array([image_slot[f][1] for f in range(count)], np.int64),
-        "image_encoding": np.array([image_slot[f][2] for f in range(count)]),
-        "image_width": np.array([image_slot[f][3] for f in range(count)], np.int64),
-        "image_height": np.array([image_slot[f][4] for f in range(count)], np.int64),
-        "cloud_offset": np.array([cloud_slot[f][0] for f in range(count)], np.int64),
-        "cloud_points": np.array([cloud_slot[f][1] for f in range(count)], np.int64),
-        "cloud_nonfinite_dropped": np.array([cloud_slot[f][2] for f in range(count)], np.int64),
-    }
-    grey_range = sixteen_bit_range(np.concatenate(grey_samples)) if grey_samples else (np.nan, np.nan)
-    columns["image_grey_low"] = np.full(count, grey_range[0], np.float64)
-    columns["image_grey_high"] = np.full(count, grey_range[1], np.float64)
+    columns = _frames_table(scan, paired, nearest, dt, blobs)
     write_table(out_dir / "frames.parquet", columns)
-    if camera_info is not None:
-        write_json(out_dir / "camera_info.json", camera_info)
+    if scan.camera_info is not None:
+        write_json(out_dir / "camera_info.json", scan.camera_info)
     elif (out_dir / "camera_info.json").exists():
         (out_dir / "camera_info.json").unlink()
     stats = PairingStats(
-        clouds=int(clouds.size),
-        images=int(images.size),
+        clouds=int(scan.clouds.size),
+        images=int(scan.images.size),
         pairs=count,
-        dropped=int(clouds.size - np.count_nonzero(nearest >= 0)),
-        dt_abs_median_s=float(np.median(np.abs(dt_all))),
-        dt_abs_max_s=float(np.max(np.abs(dt_all))),
+        dropped=int(scan.clouds.size - np.count_nonzero(nearest >= 0)),
+        dt_abs_median_s=float(np.median(np.abs(dt))),
+        dt_abs_max_s=float(np.max(np.abs(dt))),
     )
     return {
         "topics": {"image": topics.image, "cloud": topics.cloud, "camera_info": topics.camera_info},
         "pairing": stats.__dict__,
         "nonfinite_points_dropped": int(columns["cloud_nonfinite_dropped"].sum()),
         "frames": count,
-        "cloud_frame_id": cloud_frame_id,
+        "cloud_frame_id": scan.cloud_frame_id,
     }
 
 

@@ -248,6 +248,35 @@ def distinct_from(H: np.ndarray, others: list[np.ndarray], xy: np.ndarray, dista
     return True
 
 
+def _spread_frames(frames: list[int], count: int) -> list[int]:
+    """Up to `count` of `frames`, spread evenly over them."""
+    if not frames:
+        return []
+    picks = np.unique(np.linspace(0, len(frames) - 1, min(len(frames), count)).round().astype(int))
+    return [frames[i] for i in picks]
+
+
+def _shortlist(
+    det: DetectionSet,
+    pool: np.ndarray,
+    track_count: int,
+    score_frames: np.ndarray,
+    gate_px: float,
+    block: float,
+) -> list[int]:
+    """Indices into pool (K, 3, 3) of the best 200 by the quick block-coverage score on `score_frames`, and of
+    the best 60 of each source (the first track_count are track-pair hypotheses)."""
+    camera, lidar, _, _ = _padded(det)
+    scorer = _QuickScorer(camera[score_frames], lidar[score_frames], gate_px, block)
+    quick = np.concatenate([scorer(pool[i : i + _SCORE_CHUNK]) for i in range(0, len(pool), _SCORE_CHUNK)])
+    source_track = np.arange(len(pool)) < track_count
+    shortlist: list[int] = []
+    for mask, count in ((np.ones(len(pool), bool), 200), (source_track, 60), (~source_track, 60)):
+        index = np.flatnonzero(mask)
+        shortlist.extend(index[np.argsort(-quick[index], kind="stable")[:count]].tolist())
+    return sorted(set(shortlist))
+
+
 def bootstrap(
     det: DetectionSet,
     gate_px: float = 40.0,
@@ -272,16 +301,7 @@ def bootstrap(
         det, gate_px, hypotheses, rng, lidar_track_gate_m, camera_track_gate_px, min_track
     )
     frames_with_both = det.paired_frames()
-    sampled_frames = (
-        [
-            frames_with_both[i]
-            for i in np.unique(
-                np.linspace(0, len(frames_with_both) - 1, min(len(frames_with_both), 64)).round().astype(int)
-            )
-        ]
-        if frames_with_both
-        else []
-    )
+    sampled_frames = _spread_frames(frames_with_both, 64)
     frame_H = frame_hypotheses(
         [det.camera_uv[det.camera_rows[f]] for f in sampled_frames],
         [det.lidar_xy[det.lidar_rows[f]] for f in sampled_frames],
@@ -298,16 +318,8 @@ def bootstrap(
             f"{candidate_count} tracked object pairs give no camera-like assignment of 4 boxes; record more frames "
             "with more objects in view of both sensors"
         )
-    camera, lidar, _, _ = _padded(det)
     score_frames = np.linspace(0, det.frames - 1, min(det.frames, 80)).round().astype(int)
-    scorer = _QuickScorer(camera[score_frames], lidar[score_frames], gate_px, block)
-    quick = np.concatenate([scorer(pool[i : i + _SCORE_CHUNK]) for i in range(0, len(pool), _SCORE_CHUNK)])
-    source_track = np.arange(len(pool)) < len(track_H)
-    shortlist: list[int] = []
-    for mask, count in ((np.ones(len(pool), bool), 200), (source_track, 60), (~source_track, 60)):
-        index = np.flatnonzero(mask)
-        shortlist.extend(index[np.argsort(-quick[index], kind="stable")[:count]].tolist())
-    shortlist = sorted(set(shortlist))
+    shortlist = _shortlist(det, pool, len(track_H), score_frames, gate_px, block)
     subset = sorted({int(f) for f in score_frames})
     support_of = SupportScorer(det, gate_px, box_fraction, up)
     ranked = sorted(shortlist, key=lambda i: (-support_of(pool[i], subset).score, i))

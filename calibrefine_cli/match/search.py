@@ -233,6 +233,51 @@ class Support:
     )
 
 
+def _frame_matches(
+    H: np.ndarray,
+    uv: np.ndarray,
+    xy: np.ndarray,
+    camera_heights: np.ndarray,
+    lidar_heights: np.ndarray,
+    gates: np.ndarray,
+    image_size: tuple[int, int],
+    camera: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One frame of `assignment_support`: (K,) weights of the kept matches, their LiDAR and camera indices, and
+    the LiDAR objects projected inside the image that no box explains. camera: (focal px, scale) of H."""
+    from calibrefine_cli.geometry.homography import project, projective_depth
+    from calibrefine_cli.geometry.sampling import greedy_match
+
+    focal, scale = camera
+    width, height = image_size
+    depth = projective_depth(H, xy)
+    projected = project(H, xy)
+    projected[depth <= 0] = np.nan
+    inside = (
+        (projected[:, 0] > 0.05 * width)
+        & (projected[:, 0] < 0.95 * width)
+        & (projected[:, 1] > 0.05 * height)
+        & (projected[:, 1] < 0.95 * height)
+    )
+    if len(uv) == 0:
+        empty = np.zeros(0, np.int64)
+        return np.zeros(0), empty, empty, int(inside.sum())
+    distance = np.linalg.norm(projected[:, None, :] - uv[None, :, :], axis=2)
+    distance = np.where(np.isfinite(distance), distance, np.inf)
+    relative = distance / gates[None, :]
+    matched = np.array(greedy_match(relative, 1.0), np.int64).reshape(-1, 2)
+    lidar_index, camera_index = matched[:, 0], matched[:, 1]
+    weight = 1.0 - relative[lidar_index, camera_index]  # matched pairs are in front: depth > 0
+    if np.isfinite(focal):
+        predicted = focal * scale * lidar_heights[lidar_index] / depth[lidar_index]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            weight = weight * height_consistency(camera_heights[camera_index] / predicted)
+    kept = weight > 0
+    matched_lidar = np.zeros(len(xy), bool)
+    matched_lidar[lidar_index[kept]] = True
+    return weight[kept], lidar_index[kept], camera_index[kept], int((inside & ~matched_lidar).sum())
+
+
 def assignment_support(
     H: np.ndarray,
     camera_uv: list[np.ndarray],
@@ -258,13 +303,9 @@ def assignment_support(
 
     Per frame f: camera_uv[f] (C, 2), camera_heights[f] (C,), gates[f] (C,), lidar_xy[f] (L, 2), lidar_heights[f] (L,).
     Rows in the returned pairs are positions within each frame's arrays."""
-    from calibrefine_cli.geometry.homography import project, projective_depth
-    from calibrefine_cli.geometry.sampling import greedy_match
-
     camera = camera_of(H[None], image_size, up)
     focal, scale = float(camera.focal_px[0]), float(camera.scale[0])
-    width, height = image_size
-    total = matched_weight = 0.0
+    matched_weight = 0.0
     matches = misses = boxes = 0
     pairs: list[tuple[int, int, int]] = []
     matched_uv: list[np.ndarray] = []
@@ -273,39 +314,14 @@ def assignment_support(
         if len(xy) == 0:
             continue
         boxes += len(uv)
-        depth = projective_depth(H, xy)
-        projected = project(H, xy)
-        projected[depth <= 0] = np.nan
-        inside = (
-            (projected[:, 0] > 0.05 * width)
-            & (projected[:, 0] < 0.95 * width)
-            & (projected[:, 1] > 0.05 * height)
-            & (projected[:, 1] < 0.95 * height)
+        weight, lidar_index, camera_index, missed = _frame_matches(
+            H, uv, xy, camera_heights[frame], lidar_heights[frame], gates[frame], image_size, (focal, scale)
         )
-        if len(uv) == 0:
-            misses += int(inside.sum())
-            continue
-        distance = np.linalg.norm(projected[:, None, :] - uv[None, :, :], axis=2)
-        distance = np.where(np.isfinite(distance), distance, np.inf)
-        relative = distance / gates[frame][None, :]
-        matched = np.array(greedy_match(relative, 1.0), np.int64).reshape(-1, 2)
-        lidar_index, camera_index = matched[:, 0], matched[:, 1]
-        weight = 1.0 - relative[lidar_index, camera_index]  # matched pairs are in front: depth > 0
-        if np.isfinite(focal):
-            predicted = focal * scale * lidar_heights[frame][lidar_index] / depth[lidar_index]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                weight = weight * height_consistency(camera_heights[frame][camera_index] / predicted)
-        kept = weight > 0
-        matched_weight += float(weight[kept].sum())
-        matches += int(kept.sum())
-        matched_lidar = np.zeros(len(xy), bool)
-        matched_lidar[lidar_index[kept]] = True
-        pairs.extend(
-            (frame, int(c), int(lidar))
-            for c, lidar in zip(camera_index[kept], lidar_index[kept], strict=True)
-        )
-        matched_uv.extend(uv[camera_index[kept]])
-        misses += int((inside & ~matched_lidar).sum())
+        matched_weight += float(weight.sum())
+        matches += len(weight)
+        misses += missed
+        pairs.extend((frame, int(c), int(lidar)) for c, lidar in zip(camera_index, lidar_index, strict=True))
+        matched_uv.extend(uv[camera_index])
     total = matched_weight - miss_weight * misses - unexplained_weight * (boxes - matches)
     return Support(
         total,

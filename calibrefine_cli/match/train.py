@@ -160,6 +160,39 @@ def frame_logits(
 
 
 @fixed_threads
+def _positive_weight(data: TrainingData, training: list[int]) -> float:
+    """The loss weight of a "same" pair: differ pairs per same pair over the training frames, 1 to 50."""
+    det = data.detections
+    positives = sum(
+        1
+        for f in training
+        for c in det.camera_rows[f]
+        for lidar_row in _lidar_rows(data, f)
+        if (int(c), int(lidar_row)) in data.positives
+    )
+    pairs_total = sum(len(det.camera_rows[f]) * len(_lidar_rows(data, f)) for f in training)
+    return min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1)))
+
+
+def _resume(
+    checkpoint: Path | None,
+    epochs: int,
+    model: CommonFeatureDiscriminator,
+    ema: CommonFeatureDiscriminator,
+    optimizer: torch.optim.Optimizer,
+) -> tuple[int, list[dict[str, Any]]]:
+    """(The first epoch to train, the history so far): an unfinished checkpoint's states are loaded."""
+    if checkpoint is None or not checkpoint.exists():
+        return 0, []
+    state = load_checkpoint(checkpoint)
+    if state.get("finished_epochs", 0) < epochs and state.get("optimizer") is not None:
+        model.load_state_dict(state["model_state"])
+        ema.load_state_dict(state["ema_state"])
+        optimizer.load_state_dict(state["optimizer"])
+        return int(state["finished_epochs"]), list(state.get("history", []))
+    return 0, []
+
+
 def train_cfd(
     data: TrainingData,
     settings: TrainSettings,
@@ -195,25 +228,8 @@ def train_cfd(
     epochs = epochs_to_run(settings, len(training))
     total_steps = max(1, batches_per_epoch * epochs)
     warmup = max(1, int(settings.warmup_ratio * total_steps))
-    start_epoch, history = 0, []
-    if checkpoint is not None and checkpoint.exists():
-        state = load_checkpoint(checkpoint)
-        if state.get("finished_epochs", 0) < epochs and state.get("optimizer") is not None:
-            model.load_state_dict(state["model_state"])
-            ema.load_state_dict(state["ema_state"])
-            optimizer.load_state_dict(state["optimizer"])
-            start_epoch, history = int(state["finished_epochs"]), list(state.get("history", []))
-    positives = sum(
-        1
-        for f in training
-        for c in det.camera_rows[f]
-        for lidar_row in _lidar_rows(data, f)
-        if (int(c), int(lidar_row)) in data.positives
-    )
-    pairs_total = sum(len(det.camera_rows[f]) * len(_lidar_rows(data, f)) for f in training)
-    pos_weight = torch.tensor(
-        min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1))), device=device
-    )
+    start_epoch, history = _resume(checkpoint, epochs, model, ema, optimizer)
+    pos_weight = torch.tensor(_positive_weight(data, training), device=device)
     rng = np.random.default_rng(settings.seed)
     started = time.perf_counter()
     step = start_epoch * batches_per_epoch

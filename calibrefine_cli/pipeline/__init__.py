@@ -5,7 +5,7 @@ artifacts; the algorithms never see a work directory. See docs/architecture.md."
 from calibrefine_cli.io.workdir import bag_path_of, default_work_dir
 from calibrefine_cli.pipeline.pool import run_pool
 from calibrefine_cli.pipeline.preload import LATER_STAGE_MODULES, preload_in_background
-from calibrefine_cli.pipeline.run import run_pipeline
+from calibrefine_cli.pipeline.run import refine_targets, run_pipeline
 from calibrefine_cli.pipeline.stage import ProgressFactory, StageResult, upstream
 from calibrefine_cli.pipeline.stages import (
     run_attention,
@@ -23,6 +23,7 @@ __all__ = [
     "bag_path_of",
     "default_work_dir",
     "preload_in_background",
+    "refine_targets",
     "run_attention",
     "run_coarse",
     "run_detect",

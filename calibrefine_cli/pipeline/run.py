@@ -22,6 +22,25 @@ from calibrefine_cli.pipeline.stages import (
 )
 
 
+def refine_targets(inputs: list[Path], work: Path | None) -> tuple[Path | None, list[Path] | None, Path]:
+    """(bag, captures, work dir) of `calib refine [BAG ...] [--work DIR]`: one bag (work default
+    `<bag>.calib`), several captures of one site (need --work), or none (refine --work)."""
+    from calibrefine_cli.errors import InputError
+
+    if not inputs and work is None:
+        raise InputError("give a bag (calib refine BAG) or a work directory (calib refine --work DIR)")
+    if len(inputs) > 1 and work is None:
+        raise InputError(
+            f"{len(inputs)} captures calibrate jointly into one work directory: add --work DIR (e.g. --work site.calib)"
+        )
+    bag = inputs[0] if len(inputs) == 1 else None
+    captures = inputs if len(inputs) > 1 else None
+    if work is None:
+        assert bag is not None
+        work = default_work_dir(bag)
+    return bag, captures, work
+
+
 @holds_work_lock
 def run_pipeline(
     bag: Path | None,

@@ -63,16 +63,25 @@ def run_detect(
     if stage.is_current():
         return stage.skipped()
     from calibrefine_cli.detect.run import detect_frames
+    from calibrefine_cli.io.artifacts import write_json, write_npz, write_table
     from calibrefine_cli.io.extract import FrameStore
     from calibrefine_cli.pipeline.preload import preload_in_background
 
     if preload is not None:
         preload.extend(filter(None, [preload_in_background()]))
-    stage_dir = stage.begin()
-    counts = detect_frames(
-        FrameStore(WorkDir(work).extract), stage_dir, config.camera, config.lidar, progress("detect")
+    stage.begin()
+    found = detect_frames(FrameStore(WorkDir(work).extract), config.camera, config.lidar, progress("detect"))
+    write_table(WorkDir(work).camera_table, found.camera)
+    write_table(WorkDir(work).lidar_table, found.lidar)
+    write_npz(WorkDir(work).crops, {"crops": found.crops})
+    write_npz(WorkDir(work).points, {"points": found.points})
+    a, b, c = found.ground
+    write_json(
+        WorkDir(work).ground, {"equation": "z = a*x + b*y + c (LiDAR frame, m)", "a": a, "b": b, "c": c}
     )
-    return stage.finish(["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"], counts)
+    return stage.finish(
+        ["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"], found.counts
+    )
 
 
 def _match_inputs(work: Path, params: dict[str, Any]) -> dict[str, str]:

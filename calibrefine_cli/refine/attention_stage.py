@@ -151,15 +151,17 @@ def smoothed_corrections(H: np.ndarray, framewise: np.ndarray, window: int) -> n
     return smoothed / np.abs(smoothed[:, 2:3, 2:3])
 
 
-def refine_with_attention(
+def _train_on_schedule(
     data: Any,
     H: np.ndarray,
     config: AttentionConfig,
     gate_px: float,
-    flags: list[int],
-    progress: Any = None,
-) -> dict[str, Any]:
-    """Train on the bag itself and judge on held-out frames; returns matrices, decisions and the model."""
+    schedule: list[tuple[int, str]],
+    training: np.ndarray,
+    progress: Any,
+) -> tuple[Any, list[dict[str, float]], list[dict[str, Any]], np.ndarray]:
+    """(The model, its last training history, the updates, frame-wise H* (F, 3, 3)): at each update frame the
+    model is (re)trained on the training frames before it, warm-started, and predicts up to the next update."""
     from calibrefine_cli.refine.attention import (
         AttentionModelConfig,
         AttentionSettings,
@@ -170,15 +172,6 @@ def refine_with_attention(
     model_config = narrowed(AttentionModelConfig, config)
     settings = narrowed(AttentionSettings, config)
     frames = len(data)
-    usable = data.pair_mask.any(axis=1)
-    heldout = (np.arange(frames) % config.holdout_every == config.holdout_every // 2) & usable
-    training = usable & ~heldout
-    if int(data.pair_mask[heldout].sum()) < 5:
-        raise DegenerateError(
-            f"attention refinement needs matched points on held-out frames to judge H*; only {int(data.pair_mask[heldout].sum())} "
-            "found; record more frames"
-        )
-    schedule = update_frames(frames, config.every_k_frames, flags)
     framewise = np.repeat(H[None], frames, axis=0)
     model: Any = None
     history: list[dict[str, float]] = []
@@ -206,6 +199,66 @@ def refine_with_attention(
                 "seconds": round(time.perf_counter() - started, 2),
             }
         )
+    return model, history, updates, framewise
+
+
+def _judge_on_heldout(
+    data: Any,
+    H: np.ndarray,
+    framewise: np.ndarray,
+    global_H: np.ndarray,
+    heldout_rows: np.ndarray,
+    keep_margin: float,
+) -> tuple[tuple[bool, bool], dict[str, Any]]:
+    """((keep frame-wise H*, keep global H*), the held-out report): each is kept only when it lowers the
+    block-balanced held-out AED of H by keep_margin."""
+    base_errors, weights = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
+    frame_errors, _ = pair_errors(data, heldout_rows, framewise[heldout_rows])
+    global_errors, _ = pair_errors(data, heldout_rows, np.repeat(global_H[None], len(heldout_rows), axis=0))
+    # the judge is the block-balanced held-out AED, the quantity the loss lowers; a gain within noise is no
+    # gain: H* must beat H by keep_margin (a 0.07 % "gain" on 50 held-out pairs of a small bag was 3.6 %
+    # worse against truth)
+    bar = (1.0 - keep_margin) * weighted_aed(base_errors, weights)
+    kept = (bool(weighted_aed(frame_errors, weights) < bar), bool(weighted_aed(global_errors, weights) < bar))
+    report = {
+        "frames": len(heldout_rows),
+        "pairs": len(base_errors),
+        "aed_iterative_px": aed(base_errors),
+        "aed_framewise_px": aed(frame_errors),
+        "aed_global_px": aed(global_errors),
+        "rmse_iterative_px": rmse(base_errors),
+        "rmse_framewise_px": rmse(frame_errors),
+        "rmse_global_px": rmse(global_errors),
+        "balanced_aed_iterative_px": weighted_aed(base_errors, weights),
+        "balanced_aed_framewise_px": weighted_aed(frame_errors, weights),
+        "balanced_aed_global_px": weighted_aed(global_errors, weights),
+    }
+    return kept, report
+
+
+def refine_with_attention(
+    data: Any,
+    H: np.ndarray,
+    config: AttentionConfig,
+    gate_px: float,
+    flags: list[int],
+    progress: Any = None,
+) -> dict[str, Any]:
+    """Train on the bag itself and judge on held-out frames; returns matrices, decisions and the model."""
+    from calibrefine_cli.refine.attention import predict_homographies
+
+    frames = len(data)
+    usable = data.pair_mask.any(axis=1)
+    heldout = (np.arange(frames) % config.holdout_every == config.holdout_every // 2) & usable
+    training = usable & ~heldout
+    if int(data.pair_mask[heldout].sum()) < 5:
+        raise DegenerateError(
+            f"attention refinement needs matched points on held-out frames to judge H*; only {int(data.pair_mask[heldout].sum())} "
+            "found; record more frames"
+        )
+    model, history, updates, framewise = _train_on_schedule(
+        data, H, config, gate_px, update_frames(frames, config.every_k_frames, flags), training, progress
+    )
     if model is None:
         raise DegenerateError("attention refinement: no update had enough matched points to train on")
     framewise = smoothed_corrections(H, framewise, config.smooth_window_frames)
@@ -218,15 +271,8 @@ def refine_with_attention(
     global_H = H @ mean_delta
     global_H /= abs(global_H[2, 2])
     heldout_rows = np.flatnonzero(heldout)
-    base_errors, weights = pair_errors(data, heldout_rows, np.repeat(H[None], len(heldout_rows), axis=0))
-    frame_errors, _ = pair_errors(data, heldout_rows, framewise[heldout_rows])
-    global_errors, _ = pair_errors(data, heldout_rows, np.repeat(global_H[None], len(heldout_rows), axis=0))
-    # the judge is the block-balanced held-out AED, the quantity the loss lowers; a gain within noise is no
-    # gain: H* must beat H by keep_margin (a 0.07 % "gain" on 50 held-out pairs of a small bag was 3.6 %
-    # worse against truth)
-    bar = (1.0 - config.keep_margin) * weighted_aed(base_errors, weights)
-    keep_framewise = weighted_aed(frame_errors, weights) < bar
-    keep_global = weighted_aed(global_errors, weights) < bar
+    kept, report = _judge_on_heldout(data, H, framewise, global_H, heldout_rows, config.keep_margin)
+    keep_framewise, keep_global = kept
     if not keep_framewise:
         framewise = np.repeat(H[None], frames, axis=0)
     return {
@@ -237,19 +283,7 @@ def refine_with_attention(
         "global_H": global_H if keep_global else H,
         "kept_framewise": bool(keep_framewise),
         "kept_global": bool(keep_global),
-        "heldout": {
-            "frames": len(heldout_rows),
-            "pairs": len(base_errors),
-            "aed_iterative_px": aed(base_errors),
-            "aed_framewise_px": aed(frame_errors),
-            "aed_global_px": aed(global_errors),
-            "rmse_iterative_px": rmse(base_errors),
-            "rmse_framewise_px": rmse(frame_errors),
-            "rmse_global_px": rmse(global_errors),
-            "balanced_aed_iterative_px": weighted_aed(base_errors, weights),
-            "balanced_aed_framewise_px": weighted_aed(frame_errors, weights),
-            "balanced_aed_global_px": weighted_aed(global_errors, weights),
-        },
+        "heldout": report,
         "inference_ms_per_frame": inference_ms,
     }
 

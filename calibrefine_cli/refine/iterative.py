@@ -97,6 +97,168 @@ class RefineResult:
     segments: list[Segment] = field(default_factory=list)
 
 
+@dataclass
+class _Run:
+    """The state of one pass of Algorithm 1 with its monitor (`iterative_refinement`)."""
+
+    det: DetectionSet
+    config: RefineConfig
+    H_best: np.ndarray
+    accumulated: list[tuple[int, int, int]]
+    monitor: ChangeMonitor
+    result: RefineResult
+    residual_log: list[Entry] = field(default_factory=list)  # per frame: camera points, residuals under H
+    start_frame: int = 0  # first frame of the current accumulation (moves on a decalibration flag)
+    adopted_frame: int = 0  # frame from which the H in force has been used
+    recovering_since: int | None = None
+    prior: tuple[np.ndarray, list[tuple[int, int, int]], int, int] | None = None  # state before the last flag
+    persisted: int = 0
+    segment_start: int = 0  # first frame of the H in force (moves on at a verified flag)
+
+    def rebaseline(self, first: int, frame: int) -> None:
+        """The monitor's baseline: frames first..frame re-matched under the H in force."""
+        self.adopted_frame = first
+        self.residual_log = _residual_entries(
+            self.H_best, self.det, range(first, frame + 1), self.config.gate_px
+        )
+        self.monitor.reset()
+
+    def flag(self, frame: int, offset: np.ndarray) -> None:
+        """A decalibration flag: move the projection by the measured image shift, then re-acquire pairs."""
+        self.recovering_since = frame
+        self.result.flags.append({"flagged_frame": frame, "reconverged_frame": None})
+        self.prior = (self.H_best, self.accumulated, self.start_frame, self.adopted_frame)
+        translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+        self.H_best = translation @ self.H_best
+        self.H_best /= abs(self.H_best[2, 2])
+        self.adopted_frame = frame + 1
+        self.monitor.reset()
+        self.accumulated = []
+        self.start_frame = frame + 1
+
+    def ready_to_verify(self, frame: int) -> bool:
+        config = self.config
+        return self.recovering_since is not None and (
+            frame == self.det.frames - 1
+            or (
+                frame - self.start_frame >= config.monitor_window
+                and (
+                    len(self.accumulated) >= config.monitor_refit_pairs
+                    or frame - self.start_frame >= 3 * config.monitor_window
+                )
+            )
+        )
+
+    def verify(self, frame: int) -> None:
+        """Verify the last flag: the matrix before it, the shifted one and a refit compete on the frames since; the
+        refit uses every other frame and all are scored on the others, so none is judged in-sample."""
+        assert self.prior is not None
+        prior_H, prior_accumulated, prior_start, prior_adopted = self.prior
+        config, det, flag = self.config, self.det, self.result.flags[-1]
+        self.recovering_since = None
+        if frame - self.start_frame < config.monitor_window:
+            # the recording ends too soon after the flag to verify it: keep the matrix before it
+            flag.update({"verified_frame": frame, "dismissed": True, "unverified": True})
+            self.H_best, self.start_frame = prior_H, prior_start
+            self.accumulated = prior_accumulated + self.accumulated
+            return
+        candidates = {"before_flag": prior_H, "shifted": self.H_best}
+        fit_pairs = [p for p in self.accumulated if (p[0] - self.start_frame) % 2 == 0]
+        with contextlib.suppress(DegenerateError):
+            candidates["refit"] = recalibrate(det, fit_pairs, config)
+        frames_since = list(range(self.start_frame + 1, frame + 1, 2))
+        scores = {
+            name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px)
+            for name, H in candidates.items()
+        }
+        winner = min(scores, key=lambda name: scores[name])
+        flag["verified_frame"] = frame
+        if winner == "before_flag":
+            # a false alarm: the old matrix still explains the new frames best; restore its state
+            flag["dismissed"] = True
+            self.H_best, self.start_frame = prior_H, prior_start
+            self.rebaseline(max(prior_adopted, frame + 1 - config.monitor_baseline_frames), frame)
+            self.accumulated = prior_accumulated + self.accumulated
+            return
+        flag["dismissed"] = False
+        flag["recalibrated_frame"] = frame
+        if winner == "refit":  # final matrix from all the pairs since the flag
+            with contextlib.suppress(DegenerateError):
+                candidates["refit"] = recalibrate(det, self.accumulated, config)
+        self.H_best = candidates[winner]
+        self.result.segments.append(Segment(self.segment_start, self.start_frame - 1, prior_H))
+        self.segment_start = self.start_frame
+        # the monitor's baseline: the frames since the flag, re-matched under the new matrix
+        self.rebaseline(self.start_frame, frame)
+
+    def reconverged(self, frame: int) -> bool:
+        """Whether the last verified flag re-converges at this frame: its window residual is back under
+        `monitor_min_shift_px` with the new H."""
+        flags, config = self.result.flags, self.config
+        return (
+            bool(flags)
+            and not flags[-1].get("dismissed")
+            and flags[-1]["reconverged_frame"] is None
+            and self.recovering_since is None
+            and frame - self.adopted_frame >= config.monitor_window // 2
+            and _window_median_norm(self.residual_log, frame, config.monitor_window // 2)
+            <= config.monitor_min_shift_px
+        )
+
+    def step(self, frame: int) -> None:
+        """One frame of Algorithm 1: match, block-sample, accumulate, test for a change, recalibrate every N."""
+        det, config = self.det, self.config
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        uv = det.camera_uv[camera_rows]
+        xy = det.lidar_xy[lidar_rows]
+        lidar_index, camera_index = frame_matches(self.H_best, xy, uv, config.gate_px)
+        matched = len(lidar_index) > 0
+        residuals = uv[camera_index] - project(self.H_best, xy[lidar_index]) if matched else np.zeros((0, 2))
+        if matched:
+            kept = block_sample(uv[camera_index], det.image_size, config.block_px, config.block_stride)
+            self.accumulated.extend(
+                (frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept
+            )
+        self.residual_log.append(Entry(frame, uv[camera_index] if matched else np.zeros((0, 2)), residuals))
+        verdict = self.monitor.test([e for e in self.residual_log if e.frame >= self.adopted_frame], frame)
+        exceeded = (
+            self.recovering_since is None and verdict.tested and verdict.statistic > config.monitor_threshold
+        )
+        if not exceeded:
+            self.persisted = 0
+        elif matched:
+            self.persisted += 1  # frames with new matches in a row that still show the shift
+        flagged = exceeded and self.persisted >= config.monitor_persist
+        if flagged:
+            self.flag(frame, verdict.global_shift)
+        elif self.ready_to_verify(frame):
+            self.verify(frame)
+        elif self.reconverged(frame):
+            self.result.flags[-1]["reconverged_frame"] = frame
+        self.result.monitor.append(
+            {
+                "frame": frame,
+                "matches": len(lidar_index),
+                "shift_px": float(np.hypot(*verdict.shift)),
+                "statistic": verdict.statistic,
+                "region": verdict.region,
+                "flagged": flagged,
+                "recovering": self.recovering_since is not None,
+            }
+        )
+        if (frame + 1) % config.interval_frames == 0 and self.recovering_since is None:
+            previous = self.H_best
+            self.H_best = _recalibration_step(
+                det, self.H_best, self.accumulated, self.start_frame, frame, config, self.result
+            )
+            if self.H_best is not previous:
+                # re-match the recent frames under the new matrix so the monitor keeps a baseline (no blind warm-up)
+                self.rebaseline(
+                    max(self.start_frame, frame + 1 - config.monitor_baseline_frames - config.monitor_window),
+                    frame,
+                )
+
+
 def iterative_refinement(
     det: DetectionSet,
     H0: np.ndarray,
@@ -109,157 +271,26 @@ def iterative_refinement(
     initial_pairs: (frame, camera row, lidar row) of the coarse calibration, the paper's initial
     accumulated set A (dropped, like every accumulated pair, when a decalibration is flagged)."""
     H_best = H0.copy()
-    accumulated: list[tuple[int, int, int]] = list(initial_pairs or [])
-    residual_log: list[Entry] = []  # per frame: camera points and residual vectors under the H in force
-    monitor = ChangeMonitor(monitor_settings(config), det.image_size)
     result = RefineResult(H_best)
-    start_frame = 0  # first frame of the current accumulation (moves on a decalibration flag)
-    adopted_frame = 0  # frame from which the H in force has been used
-    recovering_since: int | None = None
-    prior_H, prior_accumulated, prior_start, prior_adopted = H_best, accumulated, 0, 0
-    persisted = 0
-    segment_start = 0  # first frame of the H in force (moves on at a verified flag)
+    run = _Run(
+        det,
+        config,
+        H_best,
+        list(initial_pairs or []),
+        ChangeMonitor(monitor_settings(config), det.image_size),
+        result,
+    )
     for frame in range(det.frames):
-        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
-        uv = det.camera_uv[camera_rows]
-        xy = det.lidar_xy[lidar_rows]
-        lidar_index, camera_index = frame_matches(H_best, xy, uv, config.gate_px)
-        residuals = (
-            uv[camera_index] - project(H_best, xy[lidar_index]) if len(lidar_index) else np.zeros((0, 2))
-        )
-        if len(lidar_index):
-            kept = block_sample(uv[camera_index], det.image_size, config.block_px, config.block_stride)
-            accumulated.extend(
-                (frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept
-            )
-        residual_log.append(
-            Entry(frame, uv[camera_index] if len(lidar_index) else np.zeros((0, 2)), residuals)
-        )
-        verdict = monitor.test([e for e in residual_log if e.frame >= adopted_frame], frame)
-        offset = verdict.global_shift
-        flagged = False
-        exceeded = (
-            recovering_since is None and verdict.tested and verdict.statistic > config.monitor_threshold
-        )
-        if not exceeded:
-            persisted = 0
-        elif len(lidar_index):
-            persisted += 1  # frames with new matches in a row that still show the shift
-        if exceeded and persisted >= config.monitor_persist:
-            flagged = True
-            recovering_since = frame
-            result.flags.append({"flagged_frame": frame, "reconverged_frame": None})
-            # first-order recovery: move the projection by the measured image shift, then re-acquire pairs
-            prior_H, prior_accumulated, prior_start, prior_adopted = (
-                H_best,
-                accumulated,
-                start_frame,
-                adopted_frame,
-            )
-            translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
-            H_best = translation @ H_best
-            H_best /= abs(H_best[2, 2])
-            adopted_frame = frame + 1
-            monitor.reset()
-            accumulated = []
-            start_frame = frame + 1
-        elif recovering_since is not None and (
-            frame == det.frames - 1
-            or (
-                frame - start_frame >= config.monitor_window
-                and (
-                    len(accumulated) >= config.monitor_refit_pairs
-                    or frame - start_frame >= 3 * config.monitor_window
-                )
-            )
-        ):
-            if frame - start_frame < config.monitor_window:
-                # the recording ends too soon after the flag to verify it: keep the matrix before it
-                result.flags[-1].update({"verified_frame": frame, "dismissed": True, "unverified": True})
-                recovering_since = None
-                H_best, start_frame = prior_H, prior_start
-                accumulated = prior_accumulated + accumulated
-            else:
-                # verify the flag: the matrix before it, the shifted one and a refit compete on the frames since;
-                # the refit uses every other frame and all are scored on the others, so none is judged in-sample
-                candidates = {"before_flag": prior_H, "shifted": H_best}
-                fit_pairs = [p for p in accumulated if (p[0] - start_frame) % 2 == 0]
-                with contextlib.suppress(DegenerateError):
-                    candidates["refit"] = recalibrate(det, fit_pairs, config)
-                frames_since = list(range(start_frame + 1, frame + 1, 2))
-                scores = {
-                    name: fair_score(H, det, frames_since, config.gate_px, config.score_cap_px)
-                    for name, H in candidates.items()
-                }
-                winner = min(scores, key=lambda name: scores[name])
-                recovering_since = None
-                result.flags[-1]["verified_frame"] = frame
-                if winner == "before_flag":
-                    # a false alarm: the old matrix still explains the new frames best; restore its state
-                    result.flags[-1]["dismissed"] = True
-                    H_best, start_frame = prior_H, prior_start
-                    adopted_frame = max(prior_adopted, frame + 1 - config.monitor_baseline_frames)
-                    residual_log = _residual_entries(
-                        H_best, det, range(adopted_frame, frame + 1), config.gate_px
-                    )
-                    monitor.reset()
-                    accumulated = prior_accumulated + accumulated
-                else:
-                    result.flags[-1]["dismissed"] = False
-                    result.flags[-1]["recalibrated_frame"] = frame
-                    if winner == "refit":  # final matrix from all the pairs since the flag
-                        with contextlib.suppress(DegenerateError):
-                            candidates["refit"] = recalibrate(det, accumulated, config)
-                    H_best = candidates[winner]
-                    result.segments.append(Segment(segment_start, start_frame - 1, prior_H))
-                    segment_start = start_frame
-                    # the monitor's baseline: the frames since the flag, re-matched under the new matrix
-                    adopted_frame = start_frame
-                    residual_log = _residual_entries(
-                        H_best, det, range(adopted_frame, frame + 1), config.gate_px
-                    )
-                    monitor.reset()
-        elif (
-            result.flags
-            and not result.flags[-1].get("dismissed")
-            and result.flags[-1]["reconverged_frame"] is None
-            and recovering_since is None
-        ) and (
-            frame - adopted_frame >= config.monitor_window // 2
-            and _window_median_norm(residual_log, frame, config.monitor_window // 2)
-            <= config.monitor_min_shift_px
-        ):
-            result.flags[-1]["reconverged_frame"] = frame
-        result.monitor.append(
-            {
-                "frame": frame,
-                "matches": len(lidar_index),
-                "shift_px": float(np.hypot(*verdict.shift)),
-                "statistic": verdict.statistic,
-                "region": verdict.region,
-                "flagged": flagged,
-                "recovering": recovering_since is not None,
-            }
-        )
-        if (frame + 1) % config.interval_frames == 0 and recovering_since is None:
-            previous = H_best
-            H_best = _recalibration_step(det, H_best, accumulated, start_frame, frame, config, result)
-            if H_best is not previous:
-                # re-match the recent frames under the new matrix so the monitor keeps a baseline (no blind warm-up)
-                adopted_frame = max(
-                    start_frame, frame + 1 - config.monitor_baseline_frames - config.monitor_window
-                )
-                residual_log = _residual_entries(H_best, det, range(adopted_frame, frame + 1), config.gate_px)
-                monitor.reset()
+        run.step(frame)
         if callable(progress):
             progress(frame + 1, det.frames)
-    result.H = H_best
-    result.segments.append(Segment(segment_start, det.frames - 1, H_best))
-    result.pairs = accumulated
-    if accumulated:
-        xy = det.lidar_xy[[p[2] for p in accumulated]]
-        uv = det.camera_uv[[p[1] for p in accumulated]]
-        result.final_errors = reprojection_errors(H_best, xy, uv)
+    result.H = run.H_best
+    result.segments.append(Segment(run.segment_start, det.frames - 1, run.H_best))
+    result.pairs = run.accumulated
+    if run.accumulated:
+        xy = det.lidar_xy[[p[2] for p in run.accumulated]]
+        uv = det.camera_uv[[p[1] for p in run.accumulated]]
+        result.final_errors = reprojection_errors(run.H_best, xy, uv)
     return result
 
 

@@ -249,3 +249,60 @@ def write_compare(
         stream.write("\n\n".join(render_markdown(run, {}) for run in runs))
     with atomic_open(out / "compare.csv", "w") as stream:
         stream.write(compare_csv(compared))
+
+
+def compare_targets(
+    works: list[Path] | None, work: Path | None, baseline: Path | None, max_regression: float | None
+) -> list[Path]:
+    """The results `calib report --compare` reads (arguments, then --work), checked: two, or one and a
+    baseline; --max-regression only with a baseline."""
+    targets = list(works or []) + ([work] if work else [])
+    if len(targets) < 2 and baseline is None:
+        raise InputError(
+            "--compare needs two results, or one and --baseline FILE: calib report --compare A B ... "
+            "(work dirs, metrics.json files, batch summaries)"
+        )
+    if max_regression is not None and baseline is None:
+        raise InputError(
+            "--max-regression needs --baseline FILE (the metrics.json or batch summary to compare to)"
+        )
+    return targets
+
+
+def compare_table(compared: list[ComparedRun]) -> Any:
+    """The --compare table: every value, paths folded (never cut) when the console is narrow."""
+    from rich.table import Table
+
+    table = Table(title="calibration runs")
+    columns = (
+        ("name", "name"),
+        ("status", "status"),
+        ("stage", "stage"),
+        ("AED px", "aed_px"),
+        ("dAED px", "delta_aed_px"),
+        ("RMSE px", "rmse_px"),
+        ("dRMSE px", "delta_rmse_px"),
+        ("pairs", "pairs"),
+        ("confidence", "confidence"),
+        ("truth AED px", "truth_aed_px"),
+        ("bag or work", "path"),
+    )
+    for title, _ in columns:
+        table.add_column(title, overflow="fold")
+    for run in compared:
+        values = {**run.to_dict(), "path": run.bag or run.work or run.source}
+        cells = []
+        for _, key in columns:
+            value = values[key]
+            signed = key.startswith("delta") and value is not None
+            cells.append(
+                "-"
+                if value is None
+                else f"{value:+.2f}"
+                if signed
+                else f"{value:.2f}"
+                if isinstance(value, float)
+                else str(value)
+            )
+        table.add_row(*cells)
+    return table

@@ -165,6 +165,56 @@ def low_confidence_warning(metrics: dict[str, Any]) -> str | None:
     return None
 
 
+def gate_dict(
+    max_aed: float | None,
+    max_rmse: float | None,
+    min_confidence: float | None,
+    min_pairs: int | None,
+    min_coverage: float | None,
+) -> dict[str, float | None]:
+    """The bounds `gate_failures` and `junit_xml` check, by metric (None: no gate)."""
+    return {
+        "aed_px": max_aed,
+        "rmse_px": max_rmse,
+        "confidence": min_confidence,
+        "pairs": None if min_pairs is None else float(min_pairs),
+        "coverage": min_coverage,
+    }
+
+
+def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """The lines `calib refine` prints for a `run_pipeline` summary: (results, warnings). A warning says when
+    a later stage explained the frames worse than the chosen one, or when the confidence is low."""
+    lines = [
+        f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px; "
+        f"saved {summary['calibration_file']}"
+    ]
+    warnings = []
+    scores = summary["stage_scores"]
+    last = "attention" if "attention" in scores else "refine"
+    if summary["stage"] != {"refine": "iterative"}.get(last, last):
+        best = min(s["score_px"] for s in scores.values())
+        warnings.append(
+            f"note: the {last} stage explains the frames worse than the {summary['stage']} one "
+            f"(score {scores[last]['score_px']:.2f} against the chosen {best:.2f} px, refine/choice.py), "
+            "so the result is the earlier H"
+        )
+    evidence = summary.get("evidence") or {}
+    if evidence.get("confidence") is not None and evidence["confidence"] < LOW_CONFIDENCE:
+        warnings.append(
+            f"warning: low confidence {evidence['confidence']:.2f} (weakest: {evidence.get('weakest', '?')}): "
+            "the detections support this H only weakly; check its overlay (calib report) or record more frames "
+            "with more moving objects"
+        )
+    truth = summary.get("truth")
+    if truth:
+        parts = [
+            f"{name} {values['aed_px']:.2f}" for name, values in truth.items() if isinstance(values, dict)
+        ]
+        lines.append("truth-pair AED px: " + ", ".join(parts))
+    return lines, warnings
+
+
 def truth_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | None:
     truth = metrics.get("truth")
     if not truth:
@@ -204,16 +254,9 @@ def _image(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
 
 
-def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dict[str, Any]) -> str:
-    """The self-contained report (every image embedded as a data URI)."""
-    parts = [
-        f"<!doctype html><html><head><meta charset='utf-8'><title>calibrefine report</title><style>{STYLE}</style></head><body>"
-    ]
-    parts.append("<h1>LiDAR-camera calibration report</h1>")
-    parts.append(
-        f"<p class='sub'>{html.escape(str(metrics.get('bag') or metrics['work']))} &middot; calibrefine {html.escape(metrics['tool_version'])}"
-        f" &middot; {metrics['frames']} frames &middot; {metrics['image_width']}x{metrics['image_height']} px</p>"
-    )
+def _html_summary(metrics: dict[str, Any]) -> list[str]:
+    """The cards, the stage table, the warning box, the evidence and the truth tables."""
+    parts: list[str] = []
     truth = metrics.get("truth") or {}
     cards = [
         ("final stage", metrics["stage"]),
@@ -252,6 +295,12 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
             + f" ({truth.get('pairs')} pairs).</p>"
             + _table(*rows)
         )
+    return parts
+
+
+def _html_figures(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[str]:
+    """The overlays, trajectories, error distributions and the refinement's evolution."""
+    parts: list[str] = []
     parts.append(
         "<h2>Overlays</h2><p class='note'>LiDAR points projected with the final H, colored by range; green circles:"
         " camera box centers; red crosses: LiDAR object centers projected with H.</p>"
@@ -270,6 +319,12 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
             f"<p>No recalibration interval completed: the bag has {metrics['frames']} frames and the interval is"
             f" {interval} frames (--interval).</p>"
         )
+    return parts
+
+
+def _html_monitor(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[str]:
+    """The decalibration monitor's flags, its plot and the dismissed flags."""
+    parts: list[str] = []
     flags = metrics.get("decalibration_flags") or []
     parts.append("<h2>Decalibration monitor</h2>")
     if flags:
@@ -299,6 +354,12 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
             )
             + ".</p>"
         )
+    return parts
+
+
+def _html_matcher(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[str]:
+    """The matcher's source and scores, and the timing profile."""
+    parts: list[str] = []
     matcher = metrics.get("matcher") or {}
     if matcher:
         parts.append("<h2>Matcher (Common Feature Discriminator)</h2>")
@@ -322,6 +383,12 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
         )
         if "timing" in figures:
             parts.append(_image(figures["timing"], "timing"))
+    return parts
+
+
+def _html_exports(metrics: dict[str, Any], exports: dict[str, Any]) -> list[str]:
+    """H, the 6-DoF extrinsic and its ROS forms, the files and the configuration."""
+    parts: list[str] = []
     parts.append("<h2>Exports</h2>")
     parts.append(
         "<p>H maps LiDAR ground-plane points (x, y, 1) in metres to pixels (u, v, 1):</p><pre>"
@@ -355,6 +422,24 @@ def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dic
         + html.escape(json.dumps(metrics.get("configuration"), indent=1))
         + "</pre>"
     )
+    return parts
+
+
+def render_html(metrics: dict[str, Any], figures: dict[str, bytes], exports: dict[str, Any]) -> str:
+    """The self-contained report (every image embedded as a data URI)."""
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>calibrefine report</title><style>{STYLE}</style></head><body>"
+    ]
+    parts.append("<h1>LiDAR-camera calibration report</h1>")
+    parts.append(
+        f"<p class='sub'>{html.escape(str(metrics.get('bag') or metrics['work']))} &middot; calibrefine {html.escape(metrics['tool_version'])}"
+        f" &middot; {metrics['frames']} frames &middot; {metrics['image_width']}x{metrics['image_height']} px</p>"
+    )
+    parts += _html_summary(metrics)
+    parts += _html_figures(metrics, figures)
+    parts += _html_monitor(metrics, figures)
+    parts += _html_matcher(metrics, figures)
+    parts += _html_exports(metrics, exports)
     parts.append("</body></html>")
     return "\n".join(parts)
 

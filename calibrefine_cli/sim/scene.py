@@ -150,31 +150,29 @@ def _rotate(points: np.ndarray, quarter_turns: int) -> np.ndarray:
     return points @ rotation.T
 
 
-def make_agents(
+LANE_OF = {
+    "straight_inner": "inner",
+    "left": "inner",
+    "straight_outer": "outer",
+    "right": "outer",
+    "bike": "bike",
+}
+
+
+def _queued_agents(
     rng: np.random.Generator,
-    duration_s: float,
-    mean_objects: int,
-    queued_vehicles: int = 0,
-    queue_release_s: float = float("inf"),
+    base: dict[str, np.ndarray],
+    count: int,
+    release_s: float,
+    lane_free_at: dict[tuple[int, str], float],
 ) -> list[Agent]:
-    """Agents whose schedule keeps about `mean_objects` in the scene over [0, duration_s], plus `queued_vehicles`
-    cars standing in queues at the four stop bars from the start until `queue_release_s` (s), when they drive on
-    (stopped traffic at a red light; inf: they stand through the whole recording)."""
-    base = _eastbound_routes()
-    lane_of = {
-        "straight_inner": "inner",
-        "left": "inner",
-        "straight_outer": "outer",
-        "right": "outer",
-        "bike": "bike",
-    }
-    lane_speed: dict[tuple[int, str], float] = {}
-    lane_free_at: dict[tuple[int, str], float] = {}
+    """`count` cars standing in queues at the four stop bars until `release_s`; the lanes they block are free
+    for moving traffic after (lane_free_at, updated)."""
     agents: list[Agent] = []
     queue_length: dict[tuple[int, str], float] = {}
-    for index in range(queued_vehicles):  # round robin over the arms' two straight lanes
+    for index in range(count):  # round robin over the arms' two straight lanes
         arm, name = index % 4, ("straight_inner", "straight_outer")[(index // 4) % 2]
-        lane = (arm, lane_of[name])
+        lane = (arm, LANE_OF[name])
         route = _rotate(base[name], arm)
         cumulative = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
         size = tuple(float(value * rng.uniform(0.92, 1.08)) for value in CLASS_SIZE["car"])
@@ -196,65 +194,90 @@ def make_agents(
                 float(rng.uniform(0.2, 0.8)),
                 (color[0], color[1], color[2]),
                 hold_distance=stop,
-                hold_until=queue_release_s,
+                hold_until=release_s,
             )
         )
         # moving traffic in a queued lane waits until the queue has driven off
-        lane_free_at[lane] = max(
-            lane_free_at.get(lane, -1e9), queue_release_s + queue_length[lane] / speed + 1.0
-        )
+        lane_free_at[lane] = max(lane_free_at.get(lane, -1e9), release_s + queue_length[lane] / speed + 1.0)
+    return agents
+
+
+def _arriving_agent(
+    rng: np.random.Generator,
+    base: dict[str, np.ndarray],
+    identifier: int,
+    time: float,
+    lane_speed: dict[tuple[int, str], float],
+    lane_free_at: dict[tuple[int, str], float],
+) -> Agent:
+    """One agent arriving at `time` (s): its class, arm, route, speed (one per lane) and start, which waits
+    for the lane to be free (lane_speed and lane_free_at, updated)."""
+    kind = str(rng.choice(CLASSES, p=[CLASS_MIX[c] for c in CLASSES]))
+    arm = int(rng.integers(0, 4))
+    if kind == "pedestrian":
+        route = _rotate(base["crosswalk"], arm)
+        if rng.random() < 0.5:
+            route = route[::-1]
+        speed = float(rng.uniform(*CLASS_SPEED[kind]))
+        start = time
+    else:
+        if kind == "cyclist":
+            name = "bike"
+        else:
+            name = str(
+                rng.choice(["straight_inner", "straight_outer", "right", "left"], p=[0.35, 0.35, 0.15, 0.15])
+            )
+        lane = (arm, LANE_OF[name])
+        route = _rotate(base[name], arm)
+        if lane not in lane_speed:
+            low, high = CLASS_SPEED["cyclist"] if name == "bike" else (8.0, 11.5)
+            lane_speed[lane] = float(rng.uniform(low, high))
+        speed = lane_speed[lane]
+        length = CLASS_SIZE[kind][0]
+        start = max(time, lane_free_at.get(lane, -1e9))
+        lane_free_at[lane] = start + (length + 8.0) / speed + 1.0
+    size = tuple(float(value * rng.uniform(0.92, 1.08)) for value in CLASS_SIZE[kind])
+    cumulative = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    color = tuple(int(c) for c in rng.integers(30, 230, 3))
+    reflectivity = float(rng.uniform(0.2, 0.8))
+    return Agent(
+        identifier,
+        kind,
+        route,
+        cumulative,
+        start,
+        speed,
+        (size[0], size[1], size[2]),
+        reflectivity,
+        (color[0], color[1], color[2]),
+    )
+
+
+def make_agents(
+    rng: np.random.Generator,
+    duration_s: float,
+    mean_objects: int,
+    queued_vehicles: int = 0,
+    queue_release_s: float = float("inf"),
+) -> list[Agent]:
+    """Agents whose schedule keeps about `mean_objects` in the scene over [0, duration_s], plus `queued_vehicles`
+    cars standing in queues at the four stop bars from the start until `queue_release_s` (s), when they drive on
+    (stopped traffic at a red light; inf: they stand through the whole recording). mean_objects 0: no moving
+    traffic."""
+    base = _eastbound_routes()
+    lane_speed: dict[tuple[int, str], float] = {}
+    lane_free_at: dict[tuple[int, str], float] = {}
+    agents = _queued_agents(rng, base, queued_vehicles, queue_release_s, lane_free_at)
+    if mean_objects <= 0:
+        return agents
     preroll = 14.0
     # mean dwell of an agent in the scene (s), for the arrival rate that keeps mean_objects present
     mean_dwell = 13.0
     rate = mean_objects / mean_dwell
     time = -preroll
-    identifier = len(agents)
     while time < duration_s:
         time += float(rng.exponential(1.0 / rate))
-        kind = str(rng.choice(CLASSES, p=[CLASS_MIX[c] for c in CLASSES]))
-        arm = int(rng.integers(0, 4))
-        if kind == "pedestrian":
-            route = _rotate(base["crosswalk"], arm)
-            if rng.random() < 0.5:
-                route = route[::-1]
-            speed = float(rng.uniform(*CLASS_SPEED[kind]))
-            start = time
-        else:
-            if kind == "cyclist":
-                name = "bike"
-            else:
-                name = str(
-                    rng.choice(
-                        ["straight_inner", "straight_outer", "right", "left"], p=[0.35, 0.35, 0.15, 0.15]
-                    )
-                )
-            lane = (arm, lane_of[name])
-            route = _rotate(base[name], arm)
-            if lane not in lane_speed:
-                low, high = CLASS_SPEED["cyclist"] if name == "bike" else (8.0, 11.5)
-                lane_speed[lane] = float(rng.uniform(low, high))
-            speed = lane_speed[lane]
-            length = CLASS_SIZE[kind][0]
-            start = max(time, lane_free_at.get(lane, -1e9))
-            lane_free_at[lane] = start + (length + 8.0) / speed + 1.0
-        size = tuple(float(value * rng.uniform(0.92, 1.08)) for value in CLASS_SIZE[kind])
-        cumulative = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
-        color = tuple(int(c) for c in rng.integers(30, 230, 3))
-        reflectivity = float(rng.uniform(0.2, 0.8))
-        agents.append(
-            Agent(
-                identifier,
-                kind,
-                route,
-                cumulative,
-                start,
-                speed,
-                (size[0], size[1], size[2]),
-                reflectivity,
-                (color[0], color[1], color[2]),
-            )
-        )
-        identifier += 1
+        agents.append(_arriving_agent(rng, base, len(agents), time, lane_speed, lane_free_at))
     return agents
 
 

@@ -295,12 +295,8 @@ class _BagSink:
         self.writer.close()
 
 
-def simulate(
-    config: SimConfig, out: Path, progress: Progress | None = None, force: bool = False
-) -> dict[str, Any]:
-    """Simulate `config.frames` sweeps and the camera frames between them into a bag at `out`."""
-    import shutil
-
+def _check_config(config: SimConfig, out: Path) -> None:
+    """An InputError for an option outside its range (the message names the option)."""
     if config.bag_format not in FORMATS:
         raise InputError(f"unknown --format '{config.bag_format}'; choose one of {', '.join(FORMATS)}")
     if config.bag_format == "bag" and out.suffix != ".bag":
@@ -330,7 +326,13 @@ def simulate(
             raise InputError(f"{option} {value:g}: give a value from {low:g} to {high:g}")
     if config.lidar_min_elevation_deg >= config.lidar_max_elevation_deg:
         raise InputError("--min-elevation must be below --max-elevation")
-    truth_file, objects_file = truth_paths(out)
+
+
+def _writable_out(config: SimConfig, out: Path, force: bool) -> Path:
+    """The path the bag writer writes: `out`, or a hidden folder beside a single .mcap file (moved to `out`
+    when done). An existing `out` is removed only with force."""
+    import shutil
+
     if out.exists() or out.is_symlink():  # a dangling link too: the bag writer would refuse it
         if not force:
             raise InputError(f"{out}: already exists; pass --force to overwrite it or choose another --out")
@@ -342,7 +344,34 @@ def simulate(
     written = out.parent / f".{out.stem}.partial" if single_file else out
     if written != out and written.exists():
         shutil.rmtree(written)
-    rng = np.random.default_rng(config.seed)
+    return written
+
+
+@dataclass
+class _World:
+    """The simulated site: sensors, their poses, the agents and static boxes, the renderer."""
+
+    config: SimConfig
+    lidar: LidarModel
+    camera: CameraModel
+    agents: list[Any]
+    statics: list[Any]
+    texture: np.ndarray
+    texture_to_world: np.ndarray
+    renderer: Renderer
+    T_world_lidar: np.ndarray
+    T_world_camera: np.ndarray
+    T_world_camera_bumped: np.ndarray
+    directions_lidar: np.ndarray  # (R, 3) ray directions, LiDAR frame
+    rings: np.ndarray
+    fractions: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return self.config.frames / self.config.lidar_rate_hz
+
+
+def _world(config: SimConfig, rng: np.random.Generator) -> _World:
     lidar = LidarModel(
         channels=config.channels,
         azimuth_steps=config.azimuth_steps,
@@ -358,130 +387,99 @@ def simulate(
         distortion_k1=config.distortion_k1,
         distortion_k2=config.distortion_k2,
     )
-    K = camera.intrinsics()
-    D = camera.distortion()
     duration = config.frames / config.lidar_rate_hz
     agents = make_agents(rng, duration, config.objects, config.queued_vehicles, config.queue_release_s)
     statics = static_boxes()
     texture, texture_to_world = ground_texture()
     renderer = Renderer(camera, texture, texture_to_world, config.seed)
     T_world_lidar, T_world_camera = _poses(config)
-    T_lidar_world = np.linalg.inv(T_world_lidar)
     directions_lidar, rings, fractions = lidar.directions()
-    directions_world = directions_lidar @ T_world_lidar[:3, :3].T
-    origin = T_world_lidar[:3, 3]
-    bump_time = None if config.bump_frame is None else config.bump_frame / config.lidar_rate_hz
-    T_world_camera_bumped = _pan(T_world_camera, config.bump_deg)
-
-    sweep_times = np.arange(config.frames) / config.lidar_rate_hz
-    image_count = int(np.floor((duration - config.camera_phase_s) * config.camera_rate_hz)) + 1
-    image_times = config.camera_phase_s + np.arange(max(image_count, 1)) / config.camera_rate_hz
-    events = sorted(
-        [(t, 0, i) for i, t in enumerate(sweep_times)] + [(t, 1, j) for j, t in enumerate(image_times)]
+    return _World(
+        config,
+        lidar,
+        camera,
+        agents,
+        statics,
+        texture,
+        texture_to_world,
+        renderer,
+        T_world_lidar,
+        T_world_camera,
+        _pan(T_world_camera, config.bump_deg),
+        directions_lidar,
+        rings,
+        fractions,
     )
-    base_ns = 1_700_000_000_000_000_000
-    rendered: dict[int, Any] = {}
-    lidar_rows: list[dict[str, Any]] = []
-    nearest_image = np.abs(image_times[None, :] - sweep_times[:, None]).argmin(axis=1)
-    done = 0
-    finished = False
-    sink: _BagSink | None = None
-    try:
-        sink = _BagSink(written, config.bag_format, config.image_format, config.compress)
-        sink.camera_info(base_ns, base_ns, K, D, camera.width, camera.height)
-        for time, kind, index in events:
-            log_ns = base_ns + round(time * 1e9)
-            present = agent_boxes(agents, time)
-            boxes = statics + [box for _, box in present]
-            if kind == 0:
-                distance, which = cast_rays(origin, directions_world, boxes, lidar.max_range_m)
-                hit = np.isfinite(distance)
-                noisy = distance[hit] + rng.normal(0, lidar.range_noise_m, int(hit.sum()))
-                points = directions_lidar[hit] * noisy[:, None]
-                world = origin + directions_world[hit] * distance[hit][:, None]
-                owner = which[hit]
-                intensity = np.empty(len(owner), np.float32)
-                on_ground = owner == -1
-                brightness = texture_brightness(
-                    texture, texture_to_world, world[on_ground, 0], world[on_ground, 1]
-                )
-                intensity[on_ground] = 5.0 + 90.0 * brightness**2
-                reflect = np.array([box.reflectivity for box in boxes] + [0.0])
-                intensity[~on_ground] = 100.0 * reflect[owner[~on_ground]]
-                intensity += rng.normal(0, 2.0, len(intensity)).astype(np.float32)
-                columns = {
-                    "x": points[:, 0].astype(np.float32),
-                    "y": points[:, 1].astype(np.float32),
-                    "z": points[:, 2].astype(np.float32),
-                    "intensity": np.clip(intensity, 0, 255).astype(np.float32),
-                    "ring": rings[hit].astype(np.uint16),
-                    "time": (fractions[hit] / lidar.rate_hz).astype(np.float32),
-                }
-                sink.cloud(log_ns, log_ns, columns)
-                for slot, (agent, box) in enumerate(present):
-                    mask = owner == len(statics) + slot
-                    center_world = np.array([box.x, box.y, box.z0 + box.height / 2, 1.0])
-                    center = T_lidar_world @ center_world
-                    yaw_lidar = box.yaw - np.radians(config.lidar_yaw_deg)
-                    hits = int(mask.sum())
-                    lidar_rows.append(
-                        {
-                            "frame": index,
-                            "cloud_stamp_ns": log_ns,
-                            "object_id": agent.identifier,
-                            "class": agent.kind,
-                            "class_index": CLASS_INDEX[agent.kind],
-                            "cx": center[0],
-                            "cy": center[1],
-                            "cz": center[2],
-                            "sx": box.length,
-                            "sy": box.width,
-                            "sz": box.height,
-                            "yaw": float(np.arctan2(np.sin(yaw_lidar), np.cos(yaw_lidar))),
-                            "hits": hits,
-                            "hit_cx": float(points[mask, 0].mean()) if hits else np.nan,
-                            "hit_cy": float(points[mask, 1].mean()) if hits else np.nan,
-                            "image": int(nearest_image[index]),
-                        }
-                    )
-                done += 1
-                if progress:
-                    progress(done, config.frames)
-            else:
-                pose = (
-                    T_world_camera_bumped
-                    if bump_time is not None and time >= bump_time - 1e-9
-                    else T_world_camera
-                )
-                T_camera_world = np.linalg.inv(pose)
-                gain = 1.0 + 0.12 * np.sin(2 * np.pi * time / 17.0) + 0.02 * float(rng.normal())
-                frame = renderer.render(
-                    T_camera_world[:3, :3],
-                    T_camera_world[:3, 3],
-                    statics,
-                    [(agent.identifier, box) for agent, box in present],
-                    gain,
-                    index,
-                )
-                stamp = log_ns + round(config.clock_offset_s * 1e9)
-                sink.image(log_ns, stamp, frame.image, config.jpeg_quality)
-                if index in set(nearest_image.tolist()):
-                    rendered[index] = (stamp, frame.boxes, frame.visible_boxes, frame.visibility)
-        finished = True
-    finally:
-        # interrupted or failed (even while the writer was opening): a partial bag must not look valid
-        if sink is not None:
-            if finished:
-                sink.close()
-            else:
-                with contextlib.suppress(Exception):
-                    sink.close()
-        if finished and written != out:
-            (written / f"{written.name}.mcap").replace(out)
-        if written != out and written.exists():
-            shutil.rmtree(written)
-        if not finished and out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
+
+
+def _sweep(
+    world: _World,
+    rng: np.random.Generator,
+    present: list[Any],
+    index: int,
+    log_ns: int,
+    nearest_image: np.ndarray,
+) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
+    """One LiDAR sweep: the cloud's columns and a truth row per present agent."""
+    lidar, config = world.lidar, world.config
+    boxes = world.statics + [box for _, box in present]
+    directions_world = world.directions_lidar @ world.T_world_lidar[:3, :3].T
+    origin = world.T_world_lidar[:3, 3]
+    distance, which = cast_rays(origin, directions_world, boxes, lidar.max_range_m)
+    hit = np.isfinite(distance)
+    noisy = distance[hit] + rng.normal(0, lidar.range_noise_m, int(hit.sum()))
+    points = world.directions_lidar[hit] * noisy[:, None]
+    ground_points = origin + directions_world[hit] * distance[hit][:, None]
+    owner = which[hit]
+    intensity = np.empty(len(owner), np.float32)
+    on_ground = owner == -1
+    brightness = texture_brightness(
+        world.texture, world.texture_to_world, ground_points[on_ground, 0], ground_points[on_ground, 1]
+    )
+    intensity[on_ground] = 5.0 + 90.0 * brightness**2
+    reflect = np.array([box.reflectivity for box in boxes] + [0.0])
+    intensity[~on_ground] = 100.0 * reflect[owner[~on_ground]]
+    intensity += rng.normal(0, 2.0, len(intensity)).astype(np.float32)
+    columns = {
+        "x": points[:, 0].astype(np.float32),
+        "y": points[:, 1].astype(np.float32),
+        "z": points[:, 2].astype(np.float32),
+        "intensity": np.clip(intensity, 0, 255).astype(np.float32),
+        "ring": world.rings[hit].astype(np.uint16),
+        "time": (world.fractions[hit] / lidar.rate_hz).astype(np.float32),
+    }
+    T_lidar_world = np.linalg.inv(world.T_world_lidar)
+    rows = []
+    for slot, (agent, box) in enumerate(present):
+        mask = owner == len(world.statics) + slot
+        center = T_lidar_world @ np.array([box.x, box.y, box.z0 + box.height / 2, 1.0])
+        yaw_lidar = box.yaw - np.radians(config.lidar_yaw_deg)
+        hits = int(mask.sum())
+        rows.append(
+            {
+                "frame": index,
+                "cloud_stamp_ns": log_ns,
+                "object_id": agent.identifier,
+                "class": agent.kind,
+                "class_index": CLASS_INDEX[agent.kind],
+                "cx": center[0],
+                "cy": center[1],
+                "cz": center[2],
+                "sx": box.length,
+                "sy": box.width,
+                "sz": box.height,
+                "yaw": float(np.arctan2(np.sin(yaw_lidar), np.cos(yaw_lidar))),
+                "hits": hits,
+                "hit_cx": float(points[mask, 0].mean()) if hits else np.nan,
+                "hit_cy": float(points[mask, 1].mean()) if hits else np.nan,
+                "image": int(nearest_image[index]),
+            }
+        )
+    return columns, rows
+
+
+def _object_table(lidar_rows: list[dict[str, Any]], rendered: dict[int, Any]) -> dict[str, np.ndarray]:
+    """<bag>.objects.parquet: each sweep's truth rows with the boxes of its nearest image."""
     rows = []
     for row in lidar_rows:
         stamp, boxes_2d, visible_boxes, visibility = rendered[row["image"]]
@@ -497,19 +495,23 @@ def simulate(
                 row[prefix + key] = float(value)
         row["visibility"] = float(visibility.get(row["object_id"], 0.0))
         rows.append(row)
-    columns = {key: np.array([row[key] for row in rows]) for key in (rows[0] if rows else {})}
     if not rows:
-        columns = {"frame": np.zeros(0, np.int64), "object_id": np.zeros(0, np.int64)}
-    write_table(objects_file, columns)
-    T_camera_lidar = np.linalg.inv(T_world_camera) @ T_world_lidar
-    rotation = T_world_lidar[:3, :3]
-    translation = T_world_lidar[:3, 3]
+        return {"frame": np.zeros(0, np.int64), "object_id": np.zeros(0, np.int64)}
+    return {key: np.array([row[key] for row in rows]) for key in rows[0]}
+
+
+def _truth_document(world: _World, image_topic: str, images: int) -> dict[str, Any]:
+    """<bag>.truth.json: intrinsics, poses, the ground plane, H and the bump's after-state."""
+    config, camera = world.config, world.camera
+    K, D = camera.intrinsics(), camera.distortion()
+    T_camera_lidar = np.linalg.inv(world.T_world_camera) @ world.T_world_lidar
+    rotation = world.T_world_lidar[:3, :3]
+    translation = world.T_world_lidar[:3, 3]
     plane = np.array(
         [-rotation[2, 0] / rotation[2, 2], -rotation[2, 1] / rotation[2, 2], -translation[2] / rotation[2, 2]]
     )
-    H_gt = ground_homography(K, T_camera_lidar, plane)
-    T_camera_lidar_bumped = np.linalg.inv(T_world_camera_bumped) @ T_world_lidar
-    truth = {
+    T_camera_lidar_bumped = np.linalg.inv(world.T_world_camera_bumped) @ world.T_world_lidar
+    return {
         "description": "calibrefine simulator truth; see docs/simulator.md",
         "config": asdict(config),
         "image_width": camera.width,
@@ -517,15 +519,15 @@ def simulate(
         "K": K.tolist(),
         "D": D.tolist(),
         "T_camera_lidar": T_camera_lidar.tolist(),
-        "T_world_lidar": T_world_lidar.tolist(),
-        "T_world_camera": T_world_camera.tolist(),
+        "T_world_lidar": world.T_world_lidar.tolist(),
+        "T_world_camera": world.T_world_camera.tolist(),
         "ground_plane_lidar": {
             "a": plane[0],
             "b": plane[1],
             "c": plane[2],
             "equation": "z = a*x + b*y + c (LiDAR frame, m)",
         },
-        "H_pixel_from_lidar_ground": H_gt.tolist(),
+        "H_pixel_from_lidar_ground": ground_homography(K, T_camera_lidar, plane).tolist(),
         "bump": None
         if config.bump_frame is None
         else {
@@ -534,17 +536,101 @@ def simulate(
             "T_camera_lidar_after": T_camera_lidar_bumped.tolist(),
             "H_pixel_from_lidar_ground_after": ground_homography(K, T_camera_lidar_bumped, plane).tolist(),
         },
-        "topics": {"cloud": "/lidar/points", "image": sink.image_topic, "camera_info": "/camera/camera_info"},
+        "topics": {"cloud": "/lidar/points", "image": image_topic, "camera_info": "/camera/camera_info"},
         "sweeps": config.frames,
-        "images": len(image_times),
+        "images": images,
     }
+
+
+def _record(
+    world: _World, rng: np.random.Generator, sink: _BagSink, progress: Progress | None
+) -> tuple[list[dict[str, Any]], dict[int, Any], int]:
+    """Every sweep and image in time order into the bag; (truth rows of the sweeps, the rendered boxes of the
+    images nearest a sweep, the image count)."""
+    config, camera = world.config, world.camera
+    sweep_times = np.arange(config.frames) / config.lidar_rate_hz
+    image_count = int(np.floor((world.duration_s - config.camera_phase_s) * config.camera_rate_hz)) + 1
+    image_times = config.camera_phase_s + np.arange(max(image_count, 1)) / config.camera_rate_hz
+    events = sorted(
+        [(t, 0, i) for i, t in enumerate(sweep_times)] + [(t, 1, j) for j, t in enumerate(image_times)]
+    )
+    base_ns = 1_700_000_000_000_000_000
+    bump_time = None if config.bump_frame is None else config.bump_frame / config.lidar_rate_hz
+    nearest_image = np.abs(image_times[None, :] - sweep_times[:, None]).argmin(axis=1)
+    wanted_images = set(nearest_image.tolist())
+    rendered: dict[int, Any] = {}
+    lidar_rows: list[dict[str, Any]] = []
+    done = 0
+    sink.camera_info(base_ns, base_ns, camera.intrinsics(), camera.distortion(), camera.width, camera.height)
+    for time, kind, index in events:
+        log_ns = base_ns + round(time * 1e9)
+        present = agent_boxes(world.agents, time)
+        if kind == 0:
+            columns, rows = _sweep(world, rng, present, index, log_ns, nearest_image)
+            sink.cloud(log_ns, log_ns, columns)
+            lidar_rows.extend(rows)
+            done += 1
+            if progress:
+                progress(done, config.frames)
+            continue
+        bumped = bump_time is not None and time >= bump_time - 1e-9
+        T_camera_world = np.linalg.inv(world.T_world_camera_bumped if bumped else world.T_world_camera)
+        gain = 1.0 + 0.12 * np.sin(2 * np.pi * time / 17.0) + 0.02 * float(rng.normal())
+        frame = world.renderer.render(
+            T_camera_world[:3, :3],
+            T_camera_world[:3, 3],
+            world.statics,
+            [(agent.identifier, box) for agent, box in present],
+            gain,
+            index,
+        )
+        stamp = log_ns + round(config.clock_offset_s * 1e9)
+        sink.image(log_ns, stamp, frame.image, config.jpeg_quality)
+        if index in wanted_images:
+            rendered[index] = (stamp, frame.boxes, frame.visible_boxes, frame.visibility)
+    return lidar_rows, rendered, len(image_times)
+
+
+def simulate(
+    config: SimConfig, out: Path, progress: Progress | None = None, force: bool = False
+) -> dict[str, Any]:
+    """Simulate `config.frames` sweeps and the camera frames between them into a bag at `out`, with the truth
+    files beside it (`truth_paths`)."""
+    import shutil
+
+    _check_config(config, out)
+    truth_file, objects_file = truth_paths(out)
+    written = _writable_out(config, out, force)
+    rng = np.random.default_rng(config.seed)
+    world = _world(config, rng)
+    finished = False
+    sink: _BagSink | None = None
+    try:
+        sink = _BagSink(written, config.bag_format, config.image_format, config.compress)
+        lidar_rows, rendered, images = _record(world, rng, sink, progress)
+        finished = True
+    finally:
+        # interrupted or failed (even while the writer was opening): a partial bag must not look valid
+        if sink is not None:
+            if finished:
+                sink.close()
+            else:
+                with contextlib.suppress(Exception):
+                    sink.close()
+        if finished and written != out:
+            (written / f"{written.name}.mcap").replace(out)
+        if written != out and written.exists():
+            shutil.rmtree(written)
+        if not finished and out.exists():
+            shutil.rmtree(out) if out.is_dir() else out.unlink()
+    write_table(objects_file, _object_table(lidar_rows, rendered))
     with open(truth_file, "w") as stream:
-        json.dump(truth, stream, indent=2)
+        json.dump(_truth_document(world, sink.image_topic, images), stream, indent=2)
     return {
         "bag": str(out),
         "truth": str(truth_file),
         "objects": str(objects_file),
         "sweeps": config.frames,
-        "images": len(image_times),
-        "agents": len(agents),
+        "images": images,
+        "agents": len(world.agents),
     }
