@@ -11,6 +11,7 @@ import typer
 
 from calibrefine_cli import __version__
 from calibrefine_cli.cli.common import (
+    BagWorkOption,
     ForceOption,
     JsonOption,
     JunitOption,
@@ -177,7 +178,7 @@ def simulate(
 @app.command()
 def extract(
     bag: Annotated[Path, typer.Argument(help="A .bag, .db3 or .mcap log, or a ROS2 bag folder.")],
-    work: WorkOption = Path("work"),
+    work: BagWorkOption = None,
     image_topic: Annotated[
         str | None, typer.Option(help="Image topic (default: the only Image/CompressedImage topic).")
     ] = None,
@@ -196,8 +197,9 @@ def extract(
 ) -> None:
     """Pair LiDAR sweeps with images by header stamp and write them to the work directory."""
     from calibrefine_cli.cli.options import build_config
-    from calibrefine_cli.pipeline import run_extract
+    from calibrefine_cli.pipeline import default_work_dir, run_extract
 
+    work = work or default_work_dir(bag)
     config = build_config(
         work,
         extract={

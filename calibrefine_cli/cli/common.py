@@ -22,7 +22,11 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+# the work directory: a command given a bag defaults to <bag>.calib beside it, one without a bag to ./work
 WorkOption = Annotated[Path, typer.Option("--work", "-w", help="Work directory holding the stage artifacts.")]
+BagWorkOption = Annotated[
+    Path | None, typer.Option("--work", "-w", help="Work directory (default: <bag>.calib beside the bag).")
+]
 ForceOption = Annotated[
     bool, typer.Option("--force", help="Rerun the stage even if it is up to date; overwrite outputs.")
 ]

@@ -24,7 +24,15 @@ def calibration_document(
     metrics: dict[str, Any],
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    H = np.asarray(H, float) / abs(float(H[2, 2]))  # keeps the orientation: in-view points have w > 0
+    H = np.asarray(H, float)
+    try:
+        calibration_matrix({"H_pixel_from_lidar_ground": H}, Path(stage))
+    except CalibError as error:
+        raise DegenerateError(
+            f"the {stage} fit is not a finite, invertible homography; the correspondences do not determine one "
+            "(record more frames or more moving objects)"
+        ) from error
+    H = H / abs(float(H[2, 2]))  # keeps the orientation: in-view points have w > 0
     document = {
         "calibrefine_version": __version__,
         "stage": stage,

@@ -108,6 +108,21 @@ def stage_pairs(work: Path, with_height: bool = False) -> Any:
     return (*out, det.lidar_xyz[rows_l, 2]) if with_height else out
 
 
+def run_configuration(work: Path) -> dict[str, Any]:
+    """The parameters each finished stage ran with, shaped like `calib config dump` (the detect stage's
+    `camera` and `lidar` sections at the top), so that `calib --config` accepts the block as it is."""
+    configuration: dict[str, Any] = {}
+    for stage in TIMED:
+        params = (load_manifest(WorkDir(work).stage(stage)) or {}).get("params")
+        if not params:
+            continue
+        if stage == "detect":  # a pooled work dir's detect params name its captures instead
+            configuration.update({side: params[side] for side in ("camera", "lidar") if side in params})
+        else:
+            configuration[stage] = params
+    return configuration
+
+
 def collect(work: Path) -> dict[str, Any]:
     """metrics.json content: final H and metrics, per-stage table, truth, matcher, timing, configuration."""
     from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
@@ -152,11 +167,7 @@ def collect(work: Path) -> dict[str, Any]:
                 "ms_per_frame": 1000 * seconds / frame_count if frame_count else float("nan"),
             }
     matcher = _matcher_metrics(work)
-    configuration = {
-        stage: (load_manifest(work / stage) or {}).get("params")
-        for stage in TIMED
-        if load_manifest(work / stage)
-    }
+    configuration = run_configuration(work)
     refine_metrics = read_json(WorkDir(work).calibration("refine"))["metrics"] if "refine" in matrices else {}
     return {
         "work": str(work.resolve()),
