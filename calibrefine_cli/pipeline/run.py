@@ -56,7 +56,6 @@ def run_pipeline(
     captures: several captures of one site for one joint H, each a bag (extracted and detected into its own
     default work dir, `default_work_dir`) or a work dir with a finished detect stage; their detections are
     pooled into `work` (`run_pool`) before matching."""
-    from calibrefine_cli.io.artifacts import read_json
 
     results: list[StageResult] = []
 
@@ -91,32 +90,33 @@ def run_pipeline(
             thread.join(timeout=10.0)
     if config.attention.enabled:
         record(run_attention(work, config, False, progress))
+    from calibrefine_cli.refine.files import DIRECTION, Calibration
     from calibrefine_cli.report.collect import stage_choice
 
     chosen, scores = stage_choice(work)
-    document = read_json(work / chosen / "calibration.json")
-    coarse = read_json(WorkDir(work).calibration("coarse"))
-    refine = read_json(WorkDir(work).calibration("refine"))
-    stages = {"coarse": coarse["metrics"], "iterative": refine["metrics"]}
+    paths = WorkDir(work)
+    final = Calibration.load(paths.calibration(chosen))
+    refine = Calibration.load(paths.calibration("refine"))
+    last = Calibration.load(paths.calibration("attention")) if config.attention.enabled else refine
+    stages = {"coarse": Calibration.load(paths.calibration("coarse")).metrics, "iterative": refine.metrics}
     if config.attention.enabled:
-        stages["attention"] = read_json(WorkDir(work).calibration("attention"))["metrics"]
+        stages["attention"] = last.metrics
     return {
-        "H": document["H_pixel_from_lidar_ground"],
-        "H_direction": document["direction"],
-        "stage": document["stage"],
-        "aed_px": document["metrics"]["aed_px"],
-        "rmse_px": document["metrics"]["rmse_px"],
+        "H": final.H.tolist(),
+        "H_direction": DIRECTION,
+        "stage": final.stage,
+        "aed_px": final.metrics["aed_px"],
+        "rmse_px": final.metrics["rmse_px"],
         "pairs": scores[chosen].matched_boxes,
         "coverage": scores[chosen].coverage,
         "stage_scores": {name: score.to_dict() for name, score in scores.items()},
-        "evidence": refine["metrics"].get("evidence"),
+        "evidence": refine.metrics.get("evidence"),
         "stages": stages,
-        # every stage's truth-pair errors (the last stage's document holds them all)
-        "truth": read_json(
-            work / ("attention" if config.attention.enabled else "refine") / "calibration.json"
-        ).get("truth"),
-        "calibration_file": str((work / chosen / "calibration.json").resolve()),
-        "calibration_yaml": str((work / chosen / "calibration.yaml").resolve()),
+        "truth": last.extra.get(
+            "truth"
+        ),  # every stage's truth-pair errors: the last stage's document holds them all
+        "calibration_file": str(paths.calibration(chosen).resolve()),
+        "calibration_yaml": str(paths.calibration(chosen).with_suffix(".yaml").resolve()),
         "work": str(work.resolve()),
         "skipped": [r.stage for r in results if r.skipped],
         "seconds": {r.stage: r.manifest.get("seconds") for r in results},

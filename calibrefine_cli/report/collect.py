@@ -9,10 +9,10 @@ import numpy as np
 
 from calibrefine_cli import __version__
 from calibrefine_cli.errors import InputError
-from calibrefine_cli.io.artifacts import load_manifest, read_json, read_table
+from calibrefine_cli.io.artifacts import load_manifest, read_table
 from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.refine.choice import StageScore
-from calibrefine_cli.refine.files import read_calibration
+from calibrefine_cli.refine.files import DIRECTION, Calibration
 
 STAGES = ("coarse", "refine", "attention")
 STAGE_NAMES = {"coarse": "Coarse", "refine": "Iterative", "attention": "Attention"}
@@ -60,12 +60,12 @@ def stage_choice(work: Path) -> tuple[str, dict[str, StageScore]]:
     refine = scaled_pixels(refine, det.image_size[0])
     frames = list(range(det.frames))
     if "refine" in current:  # the frames the final H holds for: the refine stage's last segment
-        segments = read_json(WorkDir(work).calibration("refine"))["metrics"].get("segments") or []
+        segments = Calibration.load(WorkDir(work).calibration("refine")).metrics.get("segments") or []
         if segments:
             frames = list(range(int(segments[-1]["first_frame"]), int(segments[-1]["last_frame"]) + 1))
     scores = {
         stage: score_stage(
-            read_calibration(work / stage / "calibration.json")[0],
+            Calibration.load(WorkDir(work).calibration(stage)).H,
             det,
             frames,
             refine.gate_px,
@@ -81,7 +81,7 @@ def stage_matrices(work: Path) -> dict[str, np.ndarray]:
     out = {}
     for stage in STAGES:
         if is_current(work, stage):
-            out[stage] = read_calibration(work / stage / "calibration.json")[0]
+            out[stage] = Calibration.load(WorkDir(work).calibration(stage)).H
     return out
 
 
@@ -130,7 +130,7 @@ def collect(work: Path) -> dict[str, Any]:
     if not work.is_dir():
         raise InputError(f"{work}: no such work directory; run `calib refine BAG --work {work}` first")
     final, scores = stage_choice(work)
-    document = read_json(work / final / "calibration.json")
+    final_calibration = Calibration.load(WorkDir(work).calibration(final))
     matrices = stage_matrices(work)
     frames, xy, uv = stage_pairs(work)
     extract = load_manifest(WorkDir(work).extract) or {}
@@ -139,7 +139,7 @@ def collect(work: Path) -> dict[str, Any]:
     )
     table = []
     for stage, H in matrices.items():
-        own = read_json(work / stage / "calibration.json")["metrics"]
+        own = Calibration.load(WorkDir(work).calibration(stage)).metrics
         errors = reprojection_errors(H, xy, uv)
         table.append(
             {
@@ -156,7 +156,7 @@ def collect(work: Path) -> dict[str, Any]:
             }
         )
     # every stage's truth-pair errors: the last current stage's document holds them all
-    truth = read_json(work / current_stages(work)[-1] / "calibration.json").get("truth")
+    truth = Calibration.load(WorkDir(work).calibration(current_stages(work)[-1])).truth
     timings = {}
     for stage in TIMED:
         manifest = load_manifest(work / stage)
@@ -168,18 +168,20 @@ def collect(work: Path) -> dict[str, Any]:
             }
     matcher = _matcher_metrics(work)
     configuration = run_configuration(work)
-    refine_metrics = read_json(WorkDir(work).calibration("refine"))["metrics"] if "refine" in matrices else {}
+    refine_metrics = (
+        Calibration.load(WorkDir(work).calibration("refine")).metrics if "refine" in matrices else {}
+    )
     return {
         "work": str(work.resolve()),
         "bag": extract.get("bag_path"),
         "tool_version": __version__,
         "stage": STAGE_NAMES[final],
-        "H_pixel_from_lidar_ground": np.asarray(document["H_pixel_from_lidar_ground"]).tolist(),
-        "direction": document["direction"],
-        "aed_px": float(document["metrics"]["aed_px"]),
-        "rmse_px": float(document["metrics"]["rmse_px"]),
-        "image_width": int(document["image_width"]),
-        "image_height": int(document["image_height"]),
+        "H_pixel_from_lidar_ground": final_calibration.H.tolist(),
+        "direction": DIRECTION,
+        "aed_px": float(final_calibration.metrics["aed_px"]),
+        "rmse_px": float(final_calibration.metrics["rmse_px"]),
+        "image_width": final_calibration.image_size[0],
+        "image_height": final_calibration.image_size[1],
         "frames": frame_count,
         "stages": table,
         "common_pairs_definition": "every stage's H scored on the same pairs: the iterative stage's accumulated greedy matches",
