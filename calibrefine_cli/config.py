@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from calibrefine_cli.errors import InputError
+
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
@@ -610,3 +612,53 @@ def described_yaml(config: Config) -> str:
             dumped = yaml.safe_dump({key: value}, default_flow_style=True, width=10_000).strip()
             out.append("  " + dumped[1:-1] if dumped.startswith("{") else "  " + dumped)
     return "\n".join(out) + "\n"
+
+
+def read_config_file(path: Path) -> Config:
+    """Defaults updated by a YAML file shaped like `calib config dump` (any subset of its keys).
+
+    Unknown sections or keys and invalid values are errors naming the file, the key and the valid range."""
+    import yaml
+
+    try:
+        text = path.read_text()
+    except IsADirectoryError as error:
+        raise InputError(f"{path}: is a directory, not a config file; give a YAML file") from error
+    except OSError as error:
+        raise InputError(f"{path}: cannot read the config file ({error.strerror})") from error
+    except UnicodeDecodeError as error:
+        raise InputError(
+            f"{path}: not a text file, so not a YAML config; start from `calib config dump`"
+        ) from error
+    try:
+        document = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(error, "problem", None) or "cannot be parsed"
+        raise InputError(
+            f"{path}: not valid YAML{where} ({problem}); start from `calib config dump`"
+        ) from error
+    config = Config()
+    if document is None:
+        return config
+    if not isinstance(document, dict):
+        raise InputError(f"{path}: expected sections such as 'lidar:' at the top; see `calib config dump`")
+    sections = {}
+    for name, values in document.items():
+        if name not in {field.name for field in dataclasses.fields(Config)}:
+            raise InputError(f"{path}: unknown section '{name}'; see `calib config dump` for the sections")
+        section = getattr(config, name)
+        if not isinstance(values, dict):
+            raise InputError(f"{path}: section '{name}' must hold key: value lines")
+        known = {field.name for field in dataclasses.fields(section)}
+        for key, value in values.items():
+            if f"{name}.{key}" in REMOVED_KEYS:
+                raise InputError(f"{path}: '{name}.{key}' was removed: {REMOVED_KEYS[f'{name}.{key}']}")
+            if key not in known:
+                raise InputError(f"{path}: unknown key '{name}.{key}'; see `calib config dump`")
+            problem = value_problem(f"{name}.{key}", value)
+            if problem:
+                raise InputError(f"{path}: '{name}.{key}' {problem}")
+        sections[name] = dataclasses.replace(section, **values)
+    return dataclasses.replace(config, **sections)

@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from calibrefine_cli.config import REMOVED_KEYS, Config, config_problems, value_problem, with_updates
+from calibrefine_cli.config import Config, config_problems, read_config_file, value_problem, with_updates
 from calibrefine_cli.errors import InputError
 
 CONFIG_FILE: list[Path] = []  # set by `calib --config FILE` (the root callback)
@@ -43,56 +43,6 @@ OPTION_FLAGS = {
     "attention.every_k_frames": "--attention-every",
     "attention.tokens": "--tokens",
 }
-
-
-def read_config_file(path: Path) -> Config:
-    """Defaults updated by a YAML file shaped like `calib config dump` (any subset of its keys).
-
-    Unknown sections or keys and invalid values are errors naming the file, the key and the valid range."""
-    import yaml
-
-    try:
-        text = path.read_text()
-    except IsADirectoryError as error:
-        raise InputError(f"{path}: is a directory, not a config file; give a YAML file") from error
-    except OSError as error:
-        raise InputError(f"{path}: cannot read the config file ({error.strerror})") from error
-    except UnicodeDecodeError as error:
-        raise InputError(
-            f"{path}: not a text file, so not a YAML config; start from `calib config dump`"
-        ) from error
-    try:
-        document = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(error, "problem", None) or "cannot be parsed"
-        raise InputError(
-            f"{path}: not valid YAML{where} ({problem}); start from `calib config dump`"
-        ) from error
-    config = Config()
-    if document is None:
-        return config
-    if not isinstance(document, dict):
-        raise InputError(f"{path}: expected sections such as 'lidar:' at the top; see `calib config dump`")
-    sections = {}
-    for name, values in document.items():
-        if name not in {field.name for field in dataclasses.fields(Config)}:
-            raise InputError(f"{path}: unknown section '{name}'; see `calib config dump` for the sections")
-        section = getattr(config, name)
-        if not isinstance(values, dict):
-            raise InputError(f"{path}: section '{name}' must hold key: value lines")
-        known = {field.name for field in dataclasses.fields(section)}
-        for key, value in values.items():
-            if f"{name}.{key}" in REMOVED_KEYS:
-                raise InputError(f"{path}: '{name}.{key}' was removed: {REMOVED_KEYS[f'{name}.{key}']}")
-            if key not in known:
-                raise InputError(f"{path}: unknown key '{name}.{key}'; see `calib config dump`")
-            problem = value_problem(f"{name}.{key}", value)
-            if problem:
-                raise InputError(f"{path}: '{name}.{key}' {problem}")
-        sections[name] = dataclasses.replace(section, **values)
-    return dataclasses.replace(config, **sections)
 
 
 def check_option(key: str, value: Any, flag: str | None = None) -> None:
