@@ -178,7 +178,7 @@ def pseudo_labels(det: DetectionSet, config: MatchConfig, up: float, automatic: 
         gate_px=pixels.bootstrap_gate_px,
         hypotheses=config.bootstrap_hypotheses,
         seed=config.seed,
-        camera_track_gate_px=TRACK_GATE_PX * det.image_size[0] / 1920.0,
+        camera_track_gate_px=TRACK_GATE_PX * (det.image_size[0] / 1920.0),
         frame_samples=config.bootstrap_frame_samples,
         box_fraction=config.support_box_fraction,
         up=up,
@@ -235,7 +235,7 @@ def match_detections(
     pixels = scaled_pixels(config, det.image_size[0])
     scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
     if config.track_window_frames > 0:
-        camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * det.image_size[0] / 1920.0, TRACK_GATE_M)
+        camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * (det.image_size[0] / 1920.0), TRACK_GATE_M)
         scores = smooth_along_tracks(
             scores, camera_track, lidar_track, config.track_window_frames, config.track_own_weight
         )

@@ -159,7 +159,6 @@ def frame_logits(
     return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
 
 
-@fixed_threads
 def _positive_weight(data: TrainingData, training: list[int]) -> float:
     """The loss weight of a "same" pair: differ pairs per same pair over the training frames, 1 to 50."""
     det = data.detections
@@ -193,6 +192,7 @@ def _resume(
     return 0, []
 
 
+@fixed_threads
 def train_cfd(
     data: TrainingData,
     settings: TrainSettings,
