@@ -171,11 +171,18 @@ class CoarseConfig:
     min_sampled: int = 32  # fewer block-sampled pairs than this: keep every block, then all inliers
     min_score: float = 0.9  # matches scored below this stay out of the fit (all are used when fewer than
     # min_sampled reach it): measured over 5 label-free bags, the confident matches give a 1.1 % lower truth AED
+    border_margin_px: float = (
+        2.0  # pixels, any image size: a box this close to an image edge is cut by it; its
+    )
+    # center's coordinate across that edge (v for top and bottom, u for the sides) gets no weight in the robust fit
 
 
 @dataclass(frozen=True)
 class RefineConfig:
     interval_frames: int = 100  # N: recalibrate every N frames
+    border_margin_px: float = (
+        2.0  # pixels (any image size): as coarse.border_margin_px, for the recalibrations
+    )
     gate_px: float = 40.0  # pixels: greedy-match distance gate
     score_cap_px: float = 40.0  # pixels: truncation of the fair selection score
     block_px: int = 40  # pixels: blocks of the block-based sampling (per frame and of the accumulated set)
@@ -418,6 +425,8 @@ LIMITS: dict[str, Limit] = {
     "coarse.block_stride": NON_NEGATIVE,
     "coarse.min_sampled": _at_least(4),
     "coarse.min_score": _share(),
+    "coarse.border_margin_px": NON_NEGATIVE,
+    "refine.border_margin_px": NON_NEGATIVE,
     "refine.interval_frames": COUNT,
     "refine.gate_px": PIXELS,
     "refine.score_cap_px": PIXELS,

@@ -189,13 +189,16 @@ def fit_homography(
     iterations: int = 5000,
     robust: bool = True,
     seed: int = 0,
+    weights: np.ndarray | None = None,
 ) -> HomographyFit:
     """Robust homography from pairs LiDAR (N, 2) [m] -> pixels (N, 2), with degeneracy checks.
 
     RANSAC (OpenCV) gives a start and rejects gross outliers; the reprojection error of every pair is
     then minimized with a robust soft-L1 loss (scipy least_squares, scale threshold_px / 2), so that
     real data whose residuals are not a clean inlier/outlier split (lens distortion, biased centers)
-    are not fitted to one lucky consensus set. Inliers: pairs within threshold_px of the final H.
+    are not fitted to one lucky consensus set. weights (N, 2) in [0, 1] scale each pair's u and v residual in
+    that minimization (0: the coordinate is known to be biased, e.g. the v of a box cut by the image's
+    bottom). Inliers: pairs within threshold_px of the final H.
 
     Raises:
         DegenerateError: too few pairs, collinear or clustered points, or a mapping through infinity.
@@ -222,7 +225,7 @@ def fit_homography(
     H = H / H[2, 2]
     check_mapping(H, xy[inliers])
     if robust:
-        refined = _robust_refinement(H, xy, uv, threshold_px / 2)
+        refined = _robust_refinement(H, xy, uv, threshold_px / 2, weights)
         errors = reprojection_errors(refined, xy, uv)
         kept = errors <= threshold_px
         try:
@@ -255,18 +258,23 @@ def projection_jacobian(parameters: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return matrix.reshape(-1, 8)
 
 
-def _robust_refinement(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: float) -> np.ndarray:
-    """H minimizing the soft-L1 robust sum of reprojection errors over all pairs, from a start H; oriented on xy."""
+def _robust_refinement(
+    H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: float, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """H minimizing the soft-L1 robust sum of reprojection errors over all pairs (each coordinate scaled by
+    weights (N, 2), default 1), from a start H; oriented on xy."""
     from scipy.optimize import least_squares
 
+    scale = np.ones(2 * len(xy)) if weights is None else np.asarray(weights, float).ravel()
+
     def residuals(parameters: np.ndarray) -> np.ndarray:
-        return (_projected(parameters, xy)[0] - uv).ravel()
+        return (_projected(parameters, xy)[0] - uv).ravel() * scale
 
     start = H / H[2, 2]
     solution = least_squares(
         residuals,
         start.ravel()[:8],
-        jac=lambda parameters: projection_jacobian(parameters, xy),
+        jac=lambda parameters: projection_jacobian(parameters, xy) * scale[:, None],
         loss="soft_l1",
         f_scale=scale_px,
         x_scale="jac",

@@ -40,6 +40,16 @@ class DetectionSet:
             lidar_rows=[rows if k else empty for rows, k in zip(self.lidar_rows, keep, strict=True)],
         )
 
+    def center_weights(self, margin_px: float) -> np.ndarray:
+        """(Nc, 2) weights of each camera box center's u and v in a fit: 0 where the image border cuts the box
+        across that axis (left or right edge: u; top or bottom: v), for there the visible center is not the
+        object's; 1 elsewhere."""
+        width, height = self.image_size
+        boxes = self.camera_boxes
+        cut_u = (boxes[:, 0] <= margin_px) | (boxes[:, 2] >= width - 1 - margin_px)
+        cut_v = (boxes[:, 1] <= margin_px) | (boxes[:, 3] >= height - 1 - margin_px)
+        return np.column_stack([~cut_u, ~cut_v]).astype(float)
+
     def paired_frames(self) -> list[int]:
         """The frames with detections in both sensors."""
         return [f for f in range(self.frames) if len(self.camera_rows[f]) and len(self.lidar_rows[f])]

@@ -202,12 +202,15 @@ def run_coarse(
     det = load_detections(work)
     xy = np.column_stack([pairs["x"], pairs["y"]]).astype(float) if len(pairs["frame"]) else np.zeros((0, 2))
     uv = np.column_stack([pairs["u"], pairs["v"]]).astype(float) if len(pairs["frame"]) else np.zeros((0, 2))
+    # a center the image border cuts across an axis is biased along it: that coordinate gets no weight in the fit
+    weights = det.center_weights(config.coarse.border_margin_px)[np.asarray(pairs["camera_row"], np.int64)]
     result = coarse_calibration(
         xy,
         uv,
         det.image_size,
         scaled_pixels(config.coarse, det.image_size[0]),
         np.asarray(pairs["score"], float) if len(pairs["frame"]) else None,
+        weights,
     )
     metrics = result.metrics()
     write_table(

@@ -35,11 +35,13 @@ def coarse_calibration(
     image_size: tuple[int, int],
     config: CoarseConfig,
     scores: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
 ) -> CoarseResult:
     """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit.
 
     Only pairs whose match score (N,) reaches `min_score` enter the fit (all pairs when fewer than
-    `min_sampled` do); errors and inliers cover every pair. Block sampling keeps one inlier per block on
+    `min_sampled` do); errors and inliers cover every pair. weights (N, 2) scale each pair's u and v in the
+    robust refinement (`fit_homography`; 0 for a center coordinate the image border biases). Block sampling keeps one inlier per block on
     every (stride + 1)-th block; when that leaves fewer than `min_sampled` pairs it keeps every block,
     and when even that is too few it uses all inliers.
     """
@@ -48,7 +50,14 @@ def coarse_calibration(
         confident = np.flatnonzero(np.asarray(scores) >= config.min_score)
         if len(confident) >= config.min_sampled:
             fit_index = confident
-    first = fit_homography(xy[fit_index], uv[fit_index], config.ransac_threshold_px, config.ransac_iterations)
+    weight = np.ones((len(xy), 2)) if weights is None else np.asarray(weights, float)
+    first = fit_homography(
+        xy[fit_index],
+        uv[fit_index],
+        config.ransac_threshold_px,
+        config.ransac_iterations,
+        weights=weight[fit_index],
+    )
     inlier_index = fit_index[first.inliers]
     sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, config.block_stride)]
     if len(sampled) < config.min_sampled and config.block_stride > 0:
@@ -59,7 +68,11 @@ def coarse_calibration(
     if len(sampled) >= 8:
         try:
             final = fit_homography(
-                xy[sampled], uv[sampled], config.ransac_threshold_px, config.ransac_iterations
+                xy[sampled],
+                uv[sampled],
+                config.ransac_threshold_px,
+                config.ransac_iterations,
+                weights=weight[sampled],
             )
             H = final.H
         except Exception:

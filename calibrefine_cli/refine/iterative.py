@@ -340,10 +340,12 @@ def recalibrate(det: DetectionSet, pairs: list[tuple[int, int, int]], config: Re
         raise DegenerateError("no accumulated pairs to recalibrate from")
     xy = det.lidar_xy[[p[2] for p in pairs]]
     uv = det.camera_uv[[p[1] for p in pairs]]
+    # a center the image border cuts across an axis is biased along it: that coordinate gets no weight
+    weights = det.center_weights(config.border_margin_px)[[p[1] for p in pairs]]
     kept = block_sample(uv, det.image_size, config.block_px, config.block_stride)
     if len(kept) < 8:
         kept = np.arange(len(pairs))
-    return fit_homography(xy[kept], uv[kept], config.gate_px / 2).H
+    return fit_homography(xy[kept], uv[kept], config.gate_px / 2, weights=weights[kept]).H
 
 
 def _recalibration_step(

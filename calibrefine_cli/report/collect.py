@@ -53,10 +53,10 @@ def stage_choice(work: Path) -> tuple[str, dict[str, StageScore]]:
         raise InputError(
             f"{work}: no finished calibration stage (coarse/refine); run `calib refine` on the bag first"
         )
-    det = load_detections(work)
     params = (load_manifest(WorkDir(work).refine) or {}).get("params") if "refine" in current else None
     known = {f for f in RefineConfig.__dataclass_fields__}
     refine = RefineConfig(**{k: v for k, v in (params or {}).items() if k in known})
+    det = load_detections(work)
     refine = scaled_pixels(refine, det.image_size[0])
     frames = list(range(det.frames))
     if "refine" in current:  # the frames the final H holds for: the refine stage's last segment

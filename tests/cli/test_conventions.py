@@ -95,7 +95,9 @@ def test_the_configuration_block_of_a_run_is_a_config_file(refined_site: Refined
 
 def test_a_command_given_a_bag_works_in_the_bag_calib_folder_beside_it(tmp_path: Path) -> None:
     bag = tmp_path / "site"
-    simulate(SimConfig(seed=4, frames=4, width=320, height=180, channels=8, azimuth_steps=360, objects=4), bag)
+    simulate(
+        SimConfig(seed=4, frames=4, width=320, height=180, channels=8, azimuth_steps=360, objects=4), bag
+    )
     result = run_calib("extract", str(bag), "-q")
     assert result.returncode == 0, result.stderr
     assert (tmp_path / "site.calib" / "extract" / "manifest.json").is_file()

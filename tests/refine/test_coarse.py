@@ -38,3 +38,35 @@ def test_too_few_confident_matches_fall_back_to_all_pairs() -> None:
     assert np.isin(result.sampled, np.arange(10, 120)).any()
     grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
     assert reprojection_errors(result.H, grid, project(H_TRUE, grid)).mean() < 3.0
+
+
+def test_centers_of_boxes_cut_by_the_image_border_have_no_weight_across_it() -> None:
+    """Near objects' boxes cut by the bottom of an 800 px high image: the visible box's center lies above the
+    object's. With no weight on those centers' v (weights) H is within 2.5 px of the truth on a ground grid,
+    and closer than a fit that trusts them."""
+    rng = np.random.default_rng(2)
+    width, height = 1920, 800
+    xy = rng.uniform([8, -20], [45, 20], (400, 2))
+    uv = project(H_TRUE, xy)
+    half = 0.25 * (uv[:, 1] - 250)  # half box height, px: nearer objects (lower in the image) are larger
+    seen = (uv[:, 0] > 0) & (uv[:, 0] < width) & (uv[:, 1] > 0) & (uv[:, 1] - half < height - 1)
+    xy, uv, half = xy[seen], uv[seen], half[seen]
+    boxes = np.column_stack([uv[:, 0] - 0.6 * half, uv[:, 1] - half, uv[:, 0] + 0.6 * half, uv[:, 1] + half])
+    boxes = np.clip(boxes, 0, [width - 1, height - 1, width - 1, height - 1])
+    centers = np.column_stack([boxes[:, [0, 2]].mean(1), boxes[:, [1, 3]].mean(1)]) + rng.normal(
+        0, 2, uv.shape
+    )
+    cut_u = (boxes[:, 0] <= 2) | (boxes[:, 2] >= width - 3)
+    cut_v = boxes[:, 3] >= height - 3
+    assert 20 <= cut_v.sum() <= len(cut_v) // 3
+    weights = np.column_stack([~cut_u, ~cut_v]).astype(float)
+    grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
+
+    def grid_error(center_weights: np.ndarray | None) -> float:
+        H = coarse_calibration(
+            xy, centers, (width, height), CoarseConfig(block_px=40), None, center_weights
+        ).H
+        return float(reprojection_errors(H, grid, project(H_TRUE, grid)).mean())
+
+    trusted, weighted = grid_error(None), grid_error(weights)
+    assert weighted < 2.5 and weighted < 0.6 * trusted
