@@ -23,17 +23,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from calibrefine_cli.sim.simulate import SimConfig, simulate
+from common import OTHER_POSE, SMALL
 
-SMALL = {
-    "width": 640,
-    "height": 360,
-    "channels": 16,
-    "azimuth_steps": 720,
-    "objects": 16,
-    "camera_rate_hz": 15.0,
-}
-OTHER_POSE = {"camera_height": 9.0, "camera_yaw_deg": 30.0, "camera_pitch_deg": 24.0}
+from calibrefine_cli.sim.simulate import SimConfig, simulate
 
 
 def calib(*args: str) -> tuple[float, subprocess.CompletedProcess[str]]:

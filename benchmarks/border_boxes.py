@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common import OTHER_POSE, SMALL
 
 from calibrefine_cli.config import Config, scaled_pixels
 from calibrefine_cli.errors import CalibError
@@ -31,18 +32,10 @@ from calibrefine_cli.refine.iterative import iterative_refinement
 from calibrefine_cli.sim.simulate import SimConfig, simulate
 from calibrefine_cli.truth.evaluate import locate_truth, truth_pairs
 
-SMALL = {
-    "width": 640,
-    "height": 360,
-    "channels": 16,
-    "azimuth_steps": 720,
-    "objects": 16,
-    "camera_rate_hz": 15.0,
-}
 SCENARIOS: dict[str, dict[str, Any]] = {
     # 60 sweeps (6 s) at 640 x 360, 16 channels, a 15 Hz camera: the default pose and a high, turned one
     "north": {**SMALL, "frames": 60},
-    "east": {**SMALL, "frames": 60, "camera_height": 9.0, "camera_yaw_deg": 30.0, "camera_pitch_deg": 24.0},
+    "east": {**SMALL, "frames": 60, **OTHER_POSE},
     # a low camera turned away from the LiDAR's heading, 1280 x 720
     "low": {
         "frames": 100,

@@ -33,3 +33,16 @@ def calib(*args: str) -> subprocess.CompletedProcess[str]:
     if result.returncode != 0:
         raise SystemExit(f"calib {' '.join(args)} failed ({result.returncode}):\n{result.stderr[-2000:]}")
     return result
+
+
+# a small site (640 x 360, 16 channels, a 15 Hz camera) and a second camera pose (9 m high, turned 30 degrees,
+# tilted 24 degrees down), shared by benchmarks/batch.py and benchmarks/border_boxes.py
+SMALL = {
+    "width": 640,
+    "height": 360,
+    "channels": 16,
+    "azimuth_steps": 720,
+    "objects": 16,
+    "camera_rate_hz": 15.0,
+}
+OTHER_POSE = {"camera_height": 9.0, "camera_yaw_deg": 30.0, "camera_pitch_deg": 24.0}
