@@ -36,7 +36,7 @@ def calib(*args: str) -> subprocess.CompletedProcess[str]:
 
 
 # a small site (640 x 360, 16 channels, a 15 Hz camera) and a second camera pose (9 m high, turned 30 degrees,
-# tilted 24 degrees down), shared by benchmarks/batch.py and benchmarks/border_boxes.py
+# tilted 24 degrees down), shared by benchmarks/batch.py and benchmarks/short_capture_fits.py
 SMALL = {
     "width": 640,
     "height": 360,

@@ -180,6 +180,10 @@ class CoarseConfig:
 @dataclass(frozen=True)
 class RefineConfig:
     interval_frames: int = 100  # N: recalibrate every N frames
+    # after the last frame, passes over the final segment's frames: re-match every frame under the H in force and
+    # recalibrate, kept while the fair score improves (0: the paper's online pass only; a capture shorter than N
+    # frames is then never recalibrated)
+    final_passes: int = 10
     border_margin_px: float = (
         2.0  # pixels (any image size): as coarse.border_margin_px, for the recalibrations
     )
@@ -428,6 +432,7 @@ LIMITS: dict[str, Limit] = {
     "coarse.border_margin_px": NON_NEGATIVE,
     "refine.border_margin_px": NON_NEGATIVE,
     "refine.interval_frames": COUNT,
+    "refine.final_passes": NON_NEGATIVE,
     "refine.gate_px": PIXELS,
     "refine.score_cap_px": PIXELS,
     "refine.block_px": COUNT,

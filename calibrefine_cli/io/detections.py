@@ -43,9 +43,11 @@ class DetectionSet:
     def center_weights(self, margin_px: float) -> np.ndarray:
         """(Nc, 2) weights of each camera box center's u and v in a fit: 0 where the image border cuts the box
         across that axis (left or right edge: u; top or bottom: v), for there the visible center is not the
-        object's; 1 elsewhere."""
+        object's; 1 elsewhere (and everywhere when the set holds centers without boxes)."""
         width, height = self.image_size
         boxes = self.camera_boxes
+        if len(boxes) != len(self.camera_uv):
+            return np.ones((len(self.camera_uv), 2))
         cut_u = (boxes[:, 0] <= margin_px) | (boxes[:, 2] >= width - 1 - margin_px)
         cut_v = (boxes[:, 1] <= margin_px) | (boxes[:, 3] >= height - 1 - margin_px)
         return np.column_stack([~cut_u, ~cut_v]).astype(float)

@@ -284,6 +284,10 @@ def iterative_refinement(
         run.step(frame)
         if callable(progress):
             progress(frame + 1, det.frames)
+    if run.recovering_since is None:
+        run.H_best, run.accumulated = final_passes(
+            det, run.H_best, run.accumulated, run.segment_start, config, result
+        )
     result.H = run.H_best
     result.segments.append(Segment(run.segment_start, det.frames - 1, run.H_best))
     result.pairs = run.accumulated
@@ -292,6 +296,67 @@ def iterative_refinement(
         uv = det.camera_uv[[p[1] for p in run.accumulated]]
         result.final_errors = reprojection_errors(run.H_best, xy, uv)
     return result
+
+
+def segment_matches(
+    det: DetectionSet, H: np.ndarray, frames: list[int], config: RefineConfig
+) -> list[tuple[int, int, int]]:
+    """(frame, camera row, lidar row) of H's greedy matches in `frames`, block-sampled per frame as Algorithm 1
+    accumulates them."""
+    pairs: list[tuple[int, int, int]] = []
+    for frame in frames:
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        lidar_index, camera_index = frame_matches(
+            H, det.lidar_xy[lidar_rows], det.camera_uv[camera_rows], config.gate_px
+        )
+        if len(lidar_index):
+            kept = block_sample(
+                det.camera_uv[camera_rows][camera_index], det.image_size, config.block_px, config.block_stride
+            )
+            pairs.extend(
+                (frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept
+            )
+    return pairs
+
+
+def final_passes(
+    det: DetectionSet,
+    H: np.ndarray,
+    accumulated: list[tuple[int, int, int]],
+    first_frame: int,
+    config: RefineConfig,
+    result: RefineResult,
+) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
+    """(H, accumulated pairs) after up to `config.final_passes` offline passes over frames first_frame.. : each
+    re-matches every frame under the H in force and recalibrates from those pairs; a pass is kept only while it
+    lowers the fair score on those frames (the acceptance rule of every recalibration). On a recording shorter than
+    `interval_frames` these are its only recalibrations. Each pass is a row of result.evolution."""
+    frames = list(range(first_frame, det.frames))
+    score = fair_score(H, det, frames, config.gate_px, config.score_cap_px)
+    for _ in range(config.final_passes):
+        pairs = segment_matches(det, H, frames, config)
+        try:
+            candidate = recalibrate(det, pairs, config)
+        except DegenerateError:
+            break
+        candidate_score = fair_score(candidate, det, frames, config.gate_px, config.score_cap_px)
+        updated = candidate_score < score
+        result.evolution.append(
+            {
+                "interval_start": first_frame,
+                "interval_end": det.frames - 1,
+                "pairs": len(pairs),
+                "aed_new_px": _own_pairs_aed(candidate, det, frames, config.gate_px),
+                "aed_best_px": _own_pairs_aed(H, det, frames, config.gate_px),
+                "score_new_px": candidate_score,
+                "score_best_px": score,
+                "updated": bool(updated),
+            }
+        )
+        if not updated:
+            break
+        H, score, accumulated = candidate, candidate_score, pairs
+    return H, accumulated
 
 
 def monitor_settings(config: RefineConfig) -> MonitorSettings:

@@ -46,6 +46,21 @@ def test_algorithm_1_improves_a_perturbed_coarse_matrix() -> None:
     assert not result.flags
 
 
+def test_a_capture_shorter_than_the_interval_is_refined_by_the_final_passes() -> None:
+    """60 frames, interval 100: the online pass never recalibrates; the final passes (re-match every frame, refit,
+    kept while the fair score falls) bring a perturbed matrix to the truth."""
+    det = synthetic(60, np.random.default_rng(3))
+    perturbed = H_TRUE @ np.array([[1.01, 0.004, 0.15], [-0.003, 0.99, 0.1], [0.0, 0.0, 1.0]])
+    online = iterative_refinement(det, perturbed, RefineConfig(interval_frames=100, final_passes=0))
+    assert not online.evolution and np.allclose(online.H, perturbed)
+    result = iterative_refinement(det, perturbed, RefineConfig(interval_frames=100))
+    before, after = truth_aed(perturbed), truth_aed(result.H)
+    assert before > 8.0 and after < 1.5
+    kept = [row for row in result.evolution if row["updated"]]
+    assert kept and all(row["score_new_px"] < row["score_best_px"] for row in kept)
+    assert len(result.pairs) > 100 and np.isclose(result.final_errors.mean(), truth_aed(result.H), atol=3.0)
+
+
 def test_bump_is_flagged_and_recovered() -> None:
     det = synthetic(400, np.random.default_rng(1), bump_frame=150, bump_px=12.0)
     result = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100))

@@ -1,14 +1,18 @@
-"""Box centers cut by the image border: do the fits get better when that coordinate has no weight?
+"""The two fit rules for short and sparse captures, each on and off: the weight of box centers cut by the image
+border, and the final passes of the iterative refinement.
 
-Usage: python benchmarks/border_boxes.py --out DIR [--scenarios east north low crowd] [--seeds 61 62]
-       python benchmarks/border_boxes.py --work DIR.calib [DIR.calib ...]
+Usage: python benchmarks/short_capture_fits.py --out DIR [--scenarios east north low crowd] [--seeds 61 62]
+       python benchmarks/short_capture_fits.py --work DIR.calib [DIR.calib ...]
 
-A camera box the image border cuts shows only part of its object, so its center is off the object's across the
-cut edge (a near car cut by the bottom of the image: its center is too high). The coarse and refine fits give that
-coordinate no weight (`coarse.border_margin_px`, `refine.border_margin_px`). For every bag (simulated here from a
-scenario and a seed, or a finished work dir with simulator truth) the match stage runs once, then the coarse fit
-and the iterative refinement are replayed with the rule off and on; it prints the truth-pair AED of each result
-against the floor (the homography fitted to the true pairs). Bags the label-free search refuses are listed as such.
+- A camera box the image border cuts shows only part of its object, so its center is off the object's across the
+  cut edge (a near car cut by the bottom of the image: its center is too high). The coarse and refine fits give
+  that coordinate no weight (`coarse.border_margin_px`, `refine.border_margin_px`).
+- A capture shorter than `refine.interval_frames` is never recalibrated by the online Algorithm 1; the final
+  passes (`refine.final_passes`) re-match every frame under the H in force and refit while the fair score falls.
+For every bag (simulated here from a scenario and a seed, or a finished work dir with simulator truth) the match
+stage runs once, then the coarse fit and the iterative refinement are replayed: both rules off, the border weight
+only, and both; it prints the truth-pair AED of each result against the floor (the homography fitted to the true
+pairs). Bags the label-free search refuses are listed as such.
 """
 
 from __future__ import annotations
@@ -52,12 +56,14 @@ SCENARIOS: dict[str, dict[str, Any]] = {
 OFF = -1e9  # a margin no box is within: every center keeps its full weight
 
 
-def replay(work: Path, margin: float) -> np.ndarray:
-    """H of the coarse fit and the iterative refinement on the work dir's matches, with border margin `margin`."""
+def replay(work: Path, margin: float, passes: int) -> np.ndarray:
+    """H of the coarse fit and the iterative refinement on the work dir's matches, with border margin `margin` and
+    `passes` final passes."""
     config = Config()
     det = load_detections(work)
     coarse = scaled_pixels(dataclasses.replace(config.coarse, border_margin_px=margin), det.image_size[0])
-    refine = scaled_pixels(dataclasses.replace(config.refine, border_margin_px=margin), det.image_size[0])
+    refine = dataclasses.replace(config.refine, border_margin_px=margin, final_passes=passes)
+    refine = scaled_pixels(refine, det.image_size[0])
     pairs = read_table(work / "match" / "pairs.parquet")
     rows = np.asarray(pairs["camera_row"], np.int64)
     xy = np.column_stack([pairs["x"], pairs["y"]]).astype(float)
@@ -73,9 +79,13 @@ def ratios(work: Path) -> str:
     _, objects = locate_truth(work)
     _, xy, uv = truth_pairs(work, objects)
     floor = aed(reprojection_errors(fit_homography(xy, uv, robust=False).H, xy, uv))
-    off, on = (aed(reprojection_errors(replay(work, margin), xy, uv)) / floor for margin in (OFF, 2.0))
+    passes = Config().refine.final_passes
+    off, border, both = (
+        aed(reprojection_errors(replay(work, margin, count), xy, uv)) / floor
+        for margin, count in ((OFF, 0), (2.0, 0), (2.0, passes))
+    )
     share = float((load_detections(work).center_weights(2.0) < 1).any(axis=1).mean())
-    return f"{off:6.2f} {on:6.2f}   {share:5.2f}   {floor:6.2f}"
+    return f"{off:6.2f} {border:6.2f} {both:6.2f}   {share:5.2f}   {floor:6.2f}"
 
 
 def matched(bag: Path, work: Path) -> bool:
@@ -106,7 +116,8 @@ def main() -> None:
         "--work", nargs="+", type=Path, default=[], help="finished work dirs with simulator truth"
     )
     args = parser.parse_args()
-    print(f"{'bag':22s} {'off':>6s} {'on':>6s}   {'cut':>5s}   {'floor px':>8s}   (truth-pair AED / floor)")
+    header = f"{'bag':22s} {'off':>6s} {'border':>6s} {'both':>6s}   {'cut':>5s}   {'floor px':>8s}"
+    print(header + "   (truth-pair AED / floor; cut: share of camera boxes the border cuts)")
     for work in args.work:
         finished = (work / "match" / "pairs.parquet").is_file()
         print(f"{work.name:22s} {ratios(work) if finished else 'no finished match stage (refused?)'}")
