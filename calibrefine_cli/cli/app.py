@@ -620,6 +620,25 @@ ReportMinCoverageOption = Annotated[
         help="CI gate: exit 1 when the chosen H's matches cover a smaller share of the image (0..1, cells 1/8 of its width)."
     ),
 ]
+ReportParentFrameOption = Annotated[
+    str | None,
+    typer.Option(
+        help="Parent frame of the exported transform (default: the bag's camera frame; with --inverse its LiDAR frame)."
+    ),
+]
+ReportChildFrameOption = Annotated[
+    str | None,
+    typer.Option(
+        help="Child frame of the exported transform (default: the bag's LiDAR frame; with --inverse its camera frame)."
+    ),
+]
+ReportInverseOption = Annotated[
+    bool,
+    typer.Option(
+        "--inverse",
+        help="Export the camera as the child of the LiDAR (T_lidar_camera, as koide3's tool writes it).",
+    ),
+]
 ReportFiguresOption = Annotated[
     bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")
 ]
@@ -642,6 +661,9 @@ def report(
     min_coverage: ReportMinCoverageOption = None,
     junit: JunitOption = None,
     figures: ReportFiguresOption = True,
+    parent_frame: ReportParentFrameOption = None,
+    child_frame: ReportChildFrameOption = None,
+    inverse: ReportInverseOption = False,
     force: ForceOption = False,
     json_output: JsonOption = False,
 ) -> None:
@@ -657,6 +679,7 @@ def report(
         regressions,
         write_compare,
     )
+    from calibrefine_cli.report.exports import FrameOptions
     from calibrefine_cli.report.render import gate_dict, gate_failures, junit_xml
 
     check_bounds(
@@ -679,7 +702,8 @@ def report(
         if work is None:
             raise InputError("give the run to report on: calib report --work DIR")
         target_out = out or WorkDir(work).report
-        runs = [build_report(work, target_out, camera_info, force, figures)]
+        frames = FrameOptions.named(parent_frame, child_frame, inverse)
+        runs = [build_report(work, target_out, camera_info, force, figures, frames)]
         console.print(
             f"report: {target_out / 'report.html'} (final {runs[0]['stage']}: AED {runs[0]['aed_px']:.2f} px, "
             f"RMSE {runs[0]['rmse_px']:.2f} px)"

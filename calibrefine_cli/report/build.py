@@ -10,6 +10,7 @@ import numpy as np
 from calibrefine_cli.errors import ArtifactError
 from calibrefine_cli.io.artifacts import atomic_open, holds_work_lock, read_json, write_json
 from calibrefine_cli.report.collect import STAGE_NAMES, collect, stage_matrices, stage_pairs
+from calibrefine_cli.report.exports import FrameOptions
 
 MARKER = ".calibrefine-report"
 
@@ -75,12 +76,20 @@ def _truth_pairs(work: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None
 
 @holds_work_lock
 def build_report(
-    work: Path, out: Path, camera_info: Path | None = None, force: bool = False, figures: bool = True
+    work: Path,
+    out: Path,
+    camera_info: Path | None = None,
+    force: bool = False,
+    figures: bool = True,
+    frames: FrameOptions | None = None,
 ) -> dict[str, Any]:
-    """Write the report folder; returns the metrics document (also written as metrics.json)."""
+    """Write the report folder; returns the metrics document (also written as metrics.json). frames: the names
+    and direction of the exported transform."""
     from calibrefine_cli.report.exports import (
+        EXTRINSIC_FILES,
         extrinsic_for_work,
         frames_of,
+        ros1_bag,
         write_extrinsic,
         write_homography,
     )
@@ -97,14 +106,16 @@ def build_report(
     H = np.asarray(metrics["H_pixel_from_lidar_ground"], float)
     found = extrinsic_for_work(work, H, camera_info)
     if found is not None:
-        extrinsic, source = found
-        camera_frame, lidar_frame = frames_of(work)
-        exports["extrinsic"] = write_extrinsic(out, extrinsic, source, camera_frame, lidar_frame)
+        extrinsic, camera = found
+        options = frames or FrameOptions()
+        exports["extrinsic"] = write_extrinsic(
+            out, extrinsic, camera, frames_of(work, options), options.inverse, ros1_bag(work)
+        )
         metrics["extrinsic"] = {
             k: exports["extrinsic"][k]
             for k in ("T_camera_lidar", "translation_xyz_m", "quaternion_xyzw", "parent_frame", "child_frame")
         }
-        files += ["extrinsic.json", "extrinsic.yaml", "static_transform_publisher.sh", "urdf_joint.xml"]
+        files += EXTRINSIC_FILES
     files += ["metrics.json", "summary.md", "report.html"]
     exports["files"] = files
     rendered = figures_for(work, metrics) if figures else {}

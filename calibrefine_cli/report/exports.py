@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -11,14 +12,24 @@ import numpy as np
 
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import atomic_open, json_text, read_json, write_json
-from calibrefine_cli.io.workdir import WorkDir
+from calibrefine_cli.io.workdir import WorkDir, bag_path_of
 from calibrefine_cli.report.extrinsic import Extrinsic, camera_info_from_yaml, extrinsic_from_homography
+from calibrefine_cli.report.transforms import FrameTransform, camera_info_yaml
 
 CONVENTIONS = (
     "T_camera_lidar maps points from the LiDAR frame into the camera optical frame: p_camera = R p_lidar + t [m]. "
     "Camera optical frame per REP 103: x right, y down, z forward. LiDAR frame: the bag's cloud frame (REP 103: x forward, y left, z up). "
-    "Quaternion order (x, y, z, w). In TF terms it is the pose of the LiDAR frame (child) in the camera optical frame (parent)."
+    "Quaternion order (x, y, z, w); roll, pitch, yaw about the fixed x, y, z axes."
 )
+
+
+def direction(inverse: bool) -> str:
+    """What the exported TF is, in words."""
+    if inverse:
+        return "The TF is T_lidar_camera = inverse(T_camera_lidar): the pose of the camera frame (child) in the LiDAR frame (parent)."
+    return (
+        "The TF is T_camera_lidar: the pose of the LiDAR frame (child) in the camera optical frame (parent)."
+    )
 
 
 def write_homography(out: Path, document: dict[str, Any]) -> list[Path]:
@@ -46,24 +57,58 @@ def write_homography(out: Path, document: dict[str, Any]) -> list[Path]:
     return [out / "homography.json", out / "homography.yaml", out / "H_pixel_from_lidar_ground.npy"]
 
 
-def intrinsics(work: Path, camera_info: Path | None) -> tuple[np.ndarray, str] | None:
-    """K and where it came from: --camera-info YAML first, else the bag's CameraInfo topic, else None."""
+@dataclass(frozen=True)
+class Intrinsics:
+    """The camera model the exports use, and where it came from."""
+
+    K: np.ndarray  # (3, 3)
+    D: np.ndarray  # (k,) distortion coefficients
+    distortion_model: str
+    width: int
+    height: int
+    source: str
+
+
+@dataclass(frozen=True)
+class FrameOptions:
+    """Names and direction of the exported transform (`calib report --parent-frame/--child-frame/--inverse`)."""
+
+    camera_frame: str | None = None  # None: the bag's CameraInfo frame id, else camera_optical_frame
+    lidar_frame: str | None = None  # None: the bag's cloud frame id, else lidar
+    inverse: bool = False  # publish the camera in the LiDAR frame (T_lidar_camera) instead
+
+    @classmethod
+    def named(cls, parent: str | None, child: str | None, inverse: bool) -> FrameOptions:
+        """From the published transform's parent and child names (the LiDAR is the parent when inverted)."""
+        return cls(child, parent, True) if inverse else cls(parent, child, False)
+
+
+def intrinsics(work: Path, camera_info: Path | None) -> Intrinsics | None:
+    """The camera model: --camera-info YAML first, else the bag's CameraInfo topic, else None."""
+    import yaml
+
     if camera_info is not None:
         if not camera_info.is_file():
             raise InputError(f"{camera_info}: no such camera_info file; give a ROS camera_info YAML")
-        K, _, _, _ = camera_info_from_yaml(camera_info.read_text())
-        return K, str(camera_info)
+        text = camera_info.read_text()
+        K, D, width, height = camera_info_from_yaml(text)
+        model = str((yaml.safe_load(text) or {}).get("distortion_model") or "plumb_bob")
+        return Intrinsics(K, D, model, width, height, str(camera_info))
     stored = WorkDir(work).camera_info
     if stored.exists():
         info = read_json(stored)
         K = np.asarray(info["K"], float)
         if np.any(K):
-            return K, "the bag's CameraInfo topic"
+            D = np.asarray(info.get("D", []), float)
+            model = str(info.get("distortion_model") or "plumb_bob")
+            width, height = int(info.get("width", 0)), int(info.get("height", 0))
+            return Intrinsics(K, D, model, width, height, "the bag's CameraInfo topic")
     return None
 
 
-def frames_of(work: Path) -> tuple[str, str]:
-    """(camera frame id, LiDAR frame id) as recorded in the bag, with REP 103 defaults."""
+def frames_of(work: Path, options: FrameOptions | None = None) -> tuple[str, str]:
+    """(camera frame id, LiDAR frame id): the options', else as recorded in the bag, with REP 103 defaults."""
+    options = options or FrameOptions()
     camera, lidar = "camera_optical_frame", "lidar"
     stored = WorkDir(work).camera_info
     if stored.exists():
@@ -71,67 +116,111 @@ def frames_of(work: Path) -> tuple[str, str]:
     manifest = WorkDir(work).manifest("extract")
     if manifest.exists():
         lidar = read_json(manifest).get("counts", {}).get("cloud_frame_id") or lidar
-    return camera, lidar
+    return options.camera_frame or camera, options.lidar_frame or lidar
+
+
+def ros1_bag(work: Path) -> bool:
+    """Whether the work dir's bag is a ROS 1 .bag (its exports then lead with the ROS 1 forms)."""
+    bag = bag_path_of(work)
+    return bag is not None and bag.suffix == ".bag"
 
 
 def write_extrinsic(
-    out: Path, extrinsic: Extrinsic, source: str, camera_frame: str, lidar_frame: str
+    out: Path,
+    extrinsic: Extrinsic,
+    camera: Intrinsics,
+    frames: tuple[str, str],
+    inverse: bool = False,
+    ros1: bool = False,
 ) -> dict[str, Any]:
-    """extrinsic.json/.yaml, a static_transform_publisher line and a URDF joint; returns the JSON document."""
+    """extrinsic.json/.yaml and what ROS and Autoware users paste (module `report/transforms.py`): the
+    static_transform_publisher lines of ROS 1 and ROS 2 (static_transform_publisher.sh is the bag's), their launch
+    files, a URDF joint, an Autoware sensor_kit_calibration.yaml entry and camera_info.yaml; returns the JSON
+    document. frames: (camera frame, LiDAR frame); inverse: the camera is the child of the LiDAR."""
     import yaml
 
-    x, y, z = (float(v) for v in extrinsic.translation)
-    qx, qy, qz, qw = (float(v) for v in extrinsic.quaternion_xyzw)
-    roll, pitch, yaw = (float(v) for v in extrinsic.rpy)
-    tf_line = (
-        f"ros2 run tf2_ros static_transform_publisher --x {x:.6f} --y {y:.6f} --z {z:.6f} "
-        f"--qx {qx:.9f} --qy {qy:.9f} --qz {qz:.9f} --qw {qw:.9f} --frame-id {camera_frame} --child-frame-id {lidar_frame}"
-    )
-    urdf = (
-        f'<joint name="{camera_frame}_to_{lidar_frame}" type="fixed">\n'
-        f'  <parent link="{camera_frame}"/>\n  <child link="{lidar_frame}"/>\n'
-        f'  <origin xyz="{x:.6f} {y:.6f} {z:.6f}" rpy="{roll:.9f} {pitch:.9f} {yaw:.9f}"/>\n</joint>\n'
-    )
+    camera_frame, lidar_frame = frames
+    transform = FrameTransform.between(extrinsic.T_camera_lidar, camera_frame, lidar_frame, inverse)
+    x, y, z = transform.xyz
     document = {
         "T_camera_lidar": extrinsic.T_camera_lidar.tolist(),
+        "T_lidar_camera": np.linalg.inv(extrinsic.T_camera_lidar).tolist(),
+        "published": "T_lidar_camera (the camera in the LiDAR frame)" if inverse else "T_camera_lidar",
         "translation_xyz_m": [x, y, z],
-        "quaternion_xyzw": [qx, qy, qz, qw],
-        "rpy_rad": [roll, pitch, yaw],
-        "parent_frame": camera_frame,
-        "child_frame": lidar_frame,
-        "conventions": CONVENTIONS,
-        "intrinsics_from": source,
+        "quaternion_xyzw": list(transform.quaternion_xyzw),
+        "rpy_rad": list(transform.rpy),
+        "parent_frame": transform.parent,
+        "child_frame": transform.child,
+        "conventions": f"{CONVENTIONS} {direction(inverse)}",
+        "intrinsics_from": camera.source,
         "decomposition_residual": extrinsic.residual,
         "method": (
             "plane-induced homography decomposition; plane: the LiDAR ground plane fitted by the detect stage, raised to "
             "the median height of the matched object centers (the points H was fitted to)"
         ),
-        "static_transform_publisher": tf_line,
-        "urdf_joint": urdf,
+        "static_transform_publisher": transform.ros1_command() if ros1 else transform.ros2_command(),
+        "static_transform_publisher_ros1": transform.ros1_command(),
+        "static_transform_publisher_ros2": transform.ros2_command(),
+        "urdf_joint": transform.urdf_joint(),
     }
     write_json(out / "extrinsic.json", document)
     with atomic_open(out / "extrinsic.yaml", "w") as stream:
-        stream.write(f"# {CONVENTIONS}\n")
+        stream.write(f"# {document['conventions']}\n")
         yaml.safe_dump(json.loads(json_text(document)), stream, sort_keys=False, default_flow_style=None)
-    with atomic_open(out / "static_transform_publisher.sh", "w", executable=True) as stream:
-        stream.write(f"#!/bin/sh\n# {CONVENTIONS}\n{tf_line}\n")
-    with atomic_open(out / "urdf_joint.xml", "w") as stream:
-        stream.write(f"<!-- {CONVENTIONS} -->\n{urdf}")
+    for name, line in (
+        ("static_transform_publisher.sh", document["static_transform_publisher"]),
+        ("static_transform_publisher_ros1.sh", transform.ros1_command()),
+        ("static_transform_publisher_ros2.sh", transform.ros2_command()),
+    ):
+        with atomic_open(out / name, "w", executable=True) as stream:
+            stream.write(f"#!/bin/sh\n# {document['conventions']}\n{line}\n")
+    for name, text in (
+        ("calibration.launch.xml", transform.ros2_launch()),
+        ("calibration.launch", transform.ros1_launch()),
+        ("urdf_joint.xml", transform.urdf_joint()),
+    ):
+        with atomic_open(out / name, "w") as stream:
+            stream.write(f"<!-- {document['conventions']} -->\n{text}")
+    with atomic_open(out / "sensor_kit_calibration.yaml", "w") as stream:
+        stream.write(
+            "# an entry for Autoware's sensor_kit_calibration.yaml (x, y, z in m; roll, pitch, yaw in rad)\n"
+        )
+        yaml.safe_dump(transform.autoware_entry(), stream, sort_keys=False)
+    with atomic_open(out / "camera_info.yaml", "w") as stream:
+        info = camera_info_yaml(
+            camera.K, camera.D, camera.distortion_model, camera.width, camera.height, camera_frame
+        )
+        yaml.safe_dump(info, stream, sort_keys=False, default_flow_style=None)
     return document
 
 
-def extrinsic_for_work(work: Path, H: np.ndarray, camera_info: Path | None) -> tuple[Extrinsic, str] | None:
-    """The extrinsic of the work dir's H when intrinsics are known (else None)."""
+EXTRINSIC_FILES = [
+    "extrinsic.json",
+    "extrinsic.yaml",
+    "static_transform_publisher.sh",
+    "static_transform_publisher_ros1.sh",
+    "static_transform_publisher_ros2.sh",
+    "calibration.launch.xml",
+    "calibration.launch",
+    "urdf_joint.xml",
+    "sensor_kit_calibration.yaml",
+    "camera_info.yaml",
+]
+
+
+def extrinsic_for_work(
+    work: Path, H: np.ndarray, camera_info: Path | None
+) -> tuple[Extrinsic, Intrinsics] | None:
+    """The extrinsic of the work dir's H when intrinsics are known (else None), with the camera model."""
     from calibrefine_cli.report.collect import stage_pairs
 
     known = intrinsics(work, camera_info)
     if known is None:
         return None
-    K, source = known
     ground = read_json(WorkDir(work).ground)
     a, b, c = float(ground["a"]), float(ground["b"]), float(ground["c"])
     _, xy, _, z = stage_pairs(work, with_height=True)
     # H maps object centers, not ground contacts: the plane it induces is the ground raised to the
     # median height of the matched LiDAR object centers above it
     height = float(np.median(z - (a * xy[:, 0] + b * xy[:, 1] + c))) if len(z) else 0.0
-    return extrinsic_from_homography(H, K, (a, b, c + height), xy), source
+    return extrinsic_from_homography(H, known.K, (a, b, c + height), xy), known

@@ -34,35 +34,18 @@ class Extrinsic:
 
     @property
     def quaternion_xyzw(self) -> np.ndarray:
-        return rotation_to_quaternion(self.T_camera_lidar[:3, :3])
+        """(x, y, z, w) unit quaternion of the rotation, w >= 0 (scipy's Rotation)."""
+        from scipy.spatial.transform import Rotation
+
+        q = Rotation.from_matrix(self.T_camera_lidar[:3, :3]).as_quat()
+        return q if q[3] >= 0 else -q
 
     @property
     def rpy(self) -> np.ndarray:
         """Fixed-axis roll, pitch, yaw (URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll)), radians."""
-        R = self.T_camera_lidar[:3, :3]
-        pitch = np.arcsin(-np.clip(R[2, 0], -1.0, 1.0))
-        roll = np.arctan2(R[2, 1], R[2, 2])
-        yaw = np.arctan2(R[1, 0], R[0, 0])
-        return np.array([roll, pitch, yaw])
+        from scipy.spatial.transform import Rotation
 
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(x, y, z, w) unit quaternion of a rotation matrix, w >= 0."""
-    trace = np.trace(R)
-    if trace > 0:
-        s = 2.0 * np.sqrt(trace + 1.0)
-        q = np.array([(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s])
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = np.zeros(4)
-        q[i] = 0.25 * s
-        q[j] = (R[j, i] + R[i, j]) / s
-        q[k] = (R[k, i] + R[i, k]) / s
-        q[3] = (R[k, j] - R[j, k]) / s
-    q /= np.linalg.norm(q)
-    return q if q[3] >= 0 else -q
+        return Rotation.from_matrix(self.T_camera_lidar[:3, :3]).as_euler("xyz")
 
 
 def extrinsic_from_homography(
