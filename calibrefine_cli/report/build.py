@@ -15,11 +15,18 @@ from calibrefine_cli.report.exports import FrameOptions
 MARKER = ".calibrefine-report"
 
 
-def check_out_dir(out: Path, force: bool) -> None:
-    """A folder that holds anything but an earlier report is only written into with --force."""
+def check_out_dir(out: Path, force: bool, figures: bool = True) -> None:
+    """A folder that holds anything but an earlier report is only written into with --force; nor is a report
+    with figures replaced by one without (figures False)."""
     if out.exists() and any(out.iterdir()) and not (out / MARKER).exists() and not force:
         raise ArtifactError(
             f"{out}: exists and is not a calibrefine report folder; choose another --out or pass --force"
+        )
+    html = out / "report.html"
+    if not figures and not force and html.is_file() and "data:image/png" in html.read_text(errors="replace"):
+        raise ArtifactError(
+            f"{html}: holds a report with figures, which --no-figures would replace with one without; "
+            "choose another --out, or pass --force to replace it"
         )
 
 
@@ -96,7 +103,7 @@ def build_report(
     from calibrefine_cli.report.render import render_html, render_markdown
 
     metrics = collect(work)
-    check_out_dir(out, force)
+    check_out_dir(out, force, figures)
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).touch()
     final_dir = {"Attention": "attention", "Iterative": "refine", "Coarse": "coarse"}[metrics["stage"]]

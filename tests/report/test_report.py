@@ -206,3 +206,19 @@ def test_extrinsic_from_simulated_H_and_true_K_matches_truth() -> None:
 def test_bad_camera_info_is_an_input_error() -> None:
     with pytest.raises(InputError, match="camera_info"):
         camera_info_from_yaml("image_width: 640\n")
+
+
+def test_no_figures_never_replaces_a_report_that_has_figures(
+    refined_site: RefinedSite, tmp_path: Path
+) -> None:
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / ".calibrefine-report").touch()
+    with_figures = "<html><img src='data:image/png;base64,AAAA'></html>"
+    (out / "report.html").write_text(with_figures)
+    refused = run_calib("report", "-w", str(refined_site.work), "--out", str(out), "--no-figures")
+    assert refused.returncode == 2 and "holds a report with figures" in refused.stderr
+    assert (out / "report.html").read_text() == with_figures and not (out / "metrics.json").exists()
+    forced = run_calib("report", "-w", str(refined_site.work), "--out", str(out), "--no-figures", "--force")
+    assert forced.returncode == 0, forced.stderr
+    assert "data:image/png" not in (out / "report.html").read_text()
