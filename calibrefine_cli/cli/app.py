@@ -639,6 +639,12 @@ ReportInverseOption = Annotated[
         help="Export the camera as the child of the LiDAR (T_lidar_camera, as koide3's tool writes it).",
     ),
 ]
+ReportMcapOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="Also write an MCAP that Foxglove opens as it is: images, projected LiDAR points, matched pairs, the TF."
+    ),
+]
 ReportFiguresOption = Annotated[
     bool, typer.Option("--figures/--no-figures", help="Render the plots and overlays.")
 ]
@@ -664,6 +670,7 @@ def report(
     parent_frame: ReportParentFrameOption = None,
     child_frame: ReportChildFrameOption = None,
     inverse: ReportInverseOption = False,
+    mcap: ReportMcapOption = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
 ) -> None:
@@ -703,7 +710,7 @@ def report(
             raise InputError("give the run to report on: calib report --work DIR")
         target_out = out or WorkDir(work).report
         frames = FrameOptions.named(parent_frame, child_frame, inverse)
-        runs = [build_report(work, target_out, camera_info, force, figures, frames)]
+        runs = [build_report(work, target_out, camera_info, force, figures, frames, mcap)]
         console.print(
             f"report: {target_out / 'report.html'} (final {runs[0]['stage']}: AED {runs[0]['aed_px']:.2f} px, "
             f"RMSE {runs[0]['rmse_px']:.2f} px)"

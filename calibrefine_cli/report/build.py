@@ -11,6 +11,7 @@ from calibrefine_cli.errors import ArtifactError
 from calibrefine_cli.io.artifacts import atomic_open, holds_work_lock, read_json, write_json
 from calibrefine_cli.report.collect import STAGE_NAMES, collect, stage_matrices, stage_pairs
 from calibrefine_cli.report.exports import FrameOptions
+from calibrefine_cli.report.transforms import FrameTransform
 
 MARKER = ".calibrefine-report"
 
@@ -89,9 +90,10 @@ def build_report(
     force: bool = False,
     figures: bool = True,
     frames: FrameOptions | None = None,
+    mcap: Path | None = None,
 ) -> dict[str, Any]:
     """Write the report folder; returns the metrics document (also written as metrics.json). frames: the names
-    and direction of the exported transform."""
+    and direction of the exported transform; mcap: also write the Foxglove MCAP there (`report/foxglove.py`)."""
     from calibrefine_cli.report.exports import (
         EXTRINSIC_FILES,
         extrinsic_for_work,
@@ -112,12 +114,13 @@ def build_report(
     exports: dict[str, Any] = {}
     H = np.asarray(metrics["H_pixel_from_lidar_ground"], float)
     found = extrinsic_for_work(work, H, camera_info)
+    transform = None
     if found is not None:
         extrinsic, camera = found
         options = frames or FrameOptions()
-        exports["extrinsic"] = write_extrinsic(
-            out, extrinsic, camera, frames_of(work, options), options.inverse, ros1_bag(work)
-        )
+        names = frames_of(work, options)
+        exports["extrinsic"] = write_extrinsic(out, extrinsic, camera, names, options.inverse, ros1_bag(work))
+        transform = FrameTransform.between(extrinsic.T_camera_lidar, *names, inverse=options.inverse)
         metrics["extrinsic"] = {
             k: exports["extrinsic"][k]
             for k in ("T_camera_lidar", "translation_xyz_m", "quaternion_xyzw", "parent_frame", "child_frame")
@@ -130,6 +133,12 @@ def build_report(
         with atomic_open(out / "overlay.png") as stream:
             stream.write(rendered["overlay_0"])
         exports["files"].append("overlay.png")
+    if mcap is not None:
+        from calibrefine_cli.report.foxglove import write_foxglove_mcap
+
+        K = found[1].K if found is not None else None
+        T = found[0].T_camera_lidar if found is not None else None
+        metrics["mcap"] = {"path": str(mcap), "messages": write_foxglove_mcap(mcap, work, H, K, T, transform)}
     write_json(out / "metrics.json", metrics)
     with atomic_open(out / "summary.md", "w") as stream:
         stream.write(render_markdown(metrics, exports))
