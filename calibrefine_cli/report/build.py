@@ -31,7 +31,10 @@ def check_out_dir(out: Path, force: bool, figures: bool = True) -> None:
         )
 
 
-def figures_for(work: Path, metrics: dict[str, Any]) -> dict[str, bytes]:
+def figures_for(
+    work: Path, metrics: dict[str, Any], projection: tuple[np.ndarray, np.ndarray] | None = None
+) -> dict[str, bytes]:
+    """The report's figures (PNG); projection: (K, T_camera_lidar) for the whole-cloud overlay, when known."""
     from calibrefine_cli.geometry.homography import reprojection_errors
     from calibrefine_cli.report import plots
 
@@ -39,7 +42,15 @@ def figures_for(work: Path, metrics: dict[str, Any]) -> dict[str, bytes]:
     figures: dict[str, bytes] = {}
     for index, frame in enumerate(plots.overlay_frames(work)):
         figures[f"overlay_{index}"] = plots.overlay(work, frame, H)
+    if projection is not None:
+        figures["cloud_overlay"] = plots.cloud_overlay(work, plots.overlay_frames(work)[0], *projection, H)
     figures["trajectories"] = plots.trajectories(work, H)
+    for name, figure in (
+        ("error_timeline", plots.error_timeline(work)),
+        ("birds_eye", plots.birds_eye(work)),
+    ):
+        if figure is not None:
+            figures[name] = figure
     matrices = stage_matrices(work)
     _, xy, uv = stage_pairs(work)
     figures["errors_common"] = plots.error_histograms(
@@ -128,7 +139,8 @@ def build_report(
         files += EXTRINSIC_FILES
     files += ["metrics.json", "summary.md", "report.html"]
     exports["files"] = files
-    rendered = figures_for(work, metrics) if figures else {}
+    projection = (found[1].K, found[0].T_camera_lidar) if found is not None else None
+    rendered = figures_for(work, metrics, projection) if figures else {}
     if "overlay_0" in rendered:
         with atomic_open(out / "overlay.png") as stream:
             stream.write(rendered["overlay_0"])

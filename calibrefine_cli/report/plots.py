@@ -263,3 +263,95 @@ def timing_bars(timings: dict[str, dict[str, float]]) -> bytes:
     axes.set_title("timing profile", fontsize=10)
     axes.grid(alpha=0.3, axis="x")
     return _png(figure)
+
+
+def cloud_overlay(work: Path, frame: int, K: np.ndarray, T_camera_lidar: np.ndarray, H: np.ndarray) -> bytes:
+    """The whole cloud projected through K and T_camera_lidar (every point in front of the camera, colored by
+    range), beside what the ground-plane H maps: points near the ground only."""
+    from calibrefine_cli.io.artifacts import read_json
+    from calibrefine_cli.io.extract import FrameStore
+    from calibrefine_cli.report.foxglove import projected_cloud
+
+    store = FrameStore(WorkDir(work).extract)
+    image = store.image(frame)[:, :, ::-1]
+    height, width = image.shape[:2]
+    ground_doc = read_json(WorkDir(work).ground)
+    ground = (float(ground_doc["a"]), float(ground_doc["b"]), float(ground_doc["c"]))
+    cloud = store.cloud(frame)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(14.0, 7.0 * height / width + 0.6), dpi=110)
+    for side, (title, projection) in zip(
+        axes,
+        (
+            ("every point through K and T_camera_lidar", (K, T_camera_lidar)),
+            ("ground points (within 0.3 m) through H", (None, None)),
+        ),
+        strict=True,
+    ):
+        pixels, ranges = projected_cloud(cloud, (width, height), H, ground, *projection)
+        side.imshow(image)
+        side.scatter(
+            pixels[:, 0], pixels[:, 1], c=ranges, s=4.0, cmap="turbo_r", vmin=0, vmax=80, linewidths=0
+        )
+        side.set_title(f"frame {frame}: {title}", fontsize=9)
+        side.set_axis_off()
+    return _png(figure)
+
+
+def error_timeline(work: Path) -> bytes | None:
+    """Per frame: the median and 90th percentile error (px) of the refine stage's accumulated pairs under its H
+    (refine/pairs.parquet), and how many there are."""
+    path = WorkDir(work).refined_pairs
+    if not path.exists():
+        return None
+    pairs = read_table(path)
+    frames, errors = np.asarray(pairs["frame"]), np.asarray(pairs["error_px"], float)
+    if len(frames) == 0:
+        return None
+    unique = np.unique(frames)
+    median = np.array([np.median(errors[frames == f]) for f in unique])
+    high = np.array([np.percentile(errors[frames == f], 90) for f in unique])
+    count = np.array([np.sum(frames == f) for f in unique])
+    figure, axes = _figure(9.0, 3.2)
+    axes.plot(unique, median, color="#1f77b4", lw=1.2, label="median")
+    axes.plot(unique, high, color="#ff7f0e", lw=0.9, label="90th percentile")
+    axes.set_xlabel("frame")
+    axes.set_ylabel("error under the iterative H, px")
+    twin = axes.twinx()
+    twin.bar(unique, count, color="#999999", alpha=0.25, width=1.0)
+    twin.set_ylabel("pairs")
+    axes.legend(loc="upper left", fontsize=8)
+    axes.set_title("per-frame error of the iterative H on its accumulated pairs", fontsize=9)
+    return _png(figure)
+
+
+def birds_eye(work: Path) -> bytes | None:
+    """The refine stage's pairs: their LiDAR centers on the ground (x forward, y left, m), colored by their error
+    under the iterative H."""
+    from calibrefine_cli.io.detections import load_detections
+
+    path = WorkDir(work).refined_pairs
+    if not path.exists():
+        return None
+    pairs = read_table(path)
+    if len(pairs["frame"]) == 0:
+        return None
+    det = load_detections(work)
+    xy = det.lidar_xy[np.asarray(pairs["lidar_row"], np.int64)]
+    errors = np.asarray(pairs["error_px"], float)
+    figure, axes = _figure(6.5, 6.5)
+    scatter = axes.scatter(
+        -xy[:, 1], xy[:, 0], c=errors, s=6, cmap="viridis", vmin=0, vmax=float(np.percentile(errors, 95))
+    )
+    axes.scatter([0], [0], marker="^", color="black", s=40, label="LiDAR")
+    axes.set_aspect("equal")
+    axes.set_xlabel("right of the LiDAR, m (-y)")
+    axes.set_ylabel("ahead of the LiDAR, m (x)")
+    axes.legend(loc="lower right", fontsize=8)
+    figure.colorbar(scatter, ax=axes, label="error under the iterative H, px", shrink=0.8)
+    axes.set_title("bird's-eye view of the matched pairs", fontsize=9)
+    return _png(figure)

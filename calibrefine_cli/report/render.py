@@ -306,8 +306,19 @@ def _html_figures(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[st
         " camera box centers; red crosses: LiDAR object centers projected with H.</p>"
     )
     parts += [_image(png, name) for name, png in figures.items() if name.startswith("overlay")]
+    if "cloud_overlay" in figures:
+        parts.append(
+            "<h2>Whole cloud with K and the extrinsic</h2><p class='note'>Left: every LiDAR point in front of the"
+            " camera through K and T_camera_lidar (poles and vehicles land on themselves when the extrinsic holds);"
+            " right: what the ground-plane H can map, the points near the ground.</p>"
+            + _image(figures["cloud_overlay"], "cloud_overlay")
+        )
     if "trajectories" in figures:
         parts.append("<h2>Trajectory image</h2>" + _image(figures["trajectories"], "trajectories"))
+    if "error_timeline" in figures:
+        parts.append("<h2>Per-frame error</h2>" + _image(figures["error_timeline"], "error_timeline"))
+    if "birds_eye" in figures:
+        parts.append("<h2>Bird's-eye view of the pairs</h2>" + _image(figures["birds_eye"], "birds_eye"))
     parts.append("<h2>Error distributions</h2>")
     parts += [_image(figures[name], name) for name in ("errors_common", "errors_truth") if name in figures]
     parts.append("<h2>Iterative refinement evolution</h2>")
