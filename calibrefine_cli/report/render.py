@@ -215,6 +215,17 @@ def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
     return lines, warnings
 
 
+def stage_warning(metrics: dict[str, Any]) -> str | None:
+    """A sentence when the result is not the last stage that ran (a later stage explained the frames worse)."""
+    stages = [row["stage"] for row in metrics.get("stages") or []]
+    if not stages or metrics.get("stage") == stages[-1]:
+        return None
+    return (
+        f"The {stages[-1]} stage explains the frames worse than the {metrics.get('stage')} stage (stage table: "
+        f"score_px), so the result is the {metrics.get('stage')} H."
+    )
+
+
 def truth_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] | None:
     truth = metrics.get("truth")
     if not truth:
@@ -277,9 +288,9 @@ def _html_summary(metrics: dict[str, Any]) -> list[str]:
         " iterative stage's accumulated matches, so the rows compare.</p>"
     )
     parts.append(_table(*stage_rows(metrics)))
-    warning = low_confidence_warning(metrics)
-    if warning:
-        parts.append(f"<p class='warning'>{html.escape(warning)}</p>")
+    for warning in (stage_warning(metrics), low_confidence_warning(metrics)):
+        if warning:
+            parts.append(f"<p class='warning'>{html.escape(warning)}</p>")
     rows_e = evidence_rows(metrics)
     if rows_e:
         parts.append(
@@ -465,9 +476,9 @@ def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
         _markdown_table(*stage_rows(metrics)),
         "",
     ]
-    warning = low_confidence_warning(metrics)
-    if warning:
-        lines += [f"> **Warning.** {warning}", ""]
+    for warning in (stage_warning(metrics), low_confidence_warning(metrics)):
+        if warning:
+            lines += [f"> **Warning.** {warning}", ""]
     rows_e = evidence_rows(metrics)
     if rows_e:
         lines += ["Evidence (confidence = the weakest term):", "", _markdown_table(*rows_e), ""]

@@ -225,3 +225,14 @@ def test_no_figures_never_replaces_a_report_that_has_figures(
     forced = run_calib("report", "-w", str(refined_site.work), "--out", str(out), "--no-figures", "--force")
     assert forced.returncode == 0, forced.stderr
     assert "data:image/png" not in (out / "report.html").read_text()
+
+
+def test_the_report_warns_when_a_later_stage_is_not_the_result() -> None:
+    from calibrefine_cli.report.render import stage_warning
+
+    stages = [{"stage": "Coarse"}, {"stage": "Iterative"}]
+    assert stage_warning({"stage": "Iterative", "stages": stages}) is None
+    warning = stage_warning({"stage": "Coarse", "stages": stages})
+    assert (
+        warning is not None and "Iterative stage explains the frames worse than the Coarse stage" in warning
+    )
