@@ -13,8 +13,17 @@ import numpy as np
 from calibrefine_cli.errors import InputError
 from calibrefine_cli.io.artifacts import atomic_open, json_text, read_json, write_json
 from calibrefine_cli.io.workdir import WorkDir, bag_path_of
-from calibrefine_cli.report.extrinsic import Extrinsic, camera_info_from_yaml, extrinsic_from_homography
+from calibrefine_cli.report.extrinsic import (
+    Extrinsic,
+    camera_info_from_yaml,
+    extrinsic_from_homography,
+    extrinsic_from_pnp,
+)
 from calibrefine_cli.report.transforms import FrameTransform, camera_info_yaml
+
+PNP_THRESHOLD_PX = 16.0  # pixels at 1920 px width: RANSAC PnP inlier threshold
+# an extrinsic less certain than this (90th percentile over frame resamples) carries a warning in every export
+UNCERTAIN_M, UNCERTAIN_DEG = 0.2, 1.0
 
 CONVENTIONS = (
     "T_camera_lidar maps points from the LiDAR frame into the camera optical frame: p_camera = R p_lidar + t [m]. "
@@ -119,6 +128,22 @@ def frames_of(work: Path, options: FrameOptions | None = None) -> tuple[str, str
     return options.camera_frame or camera, options.lidar_frame or lidar
 
 
+def uncertainty_warning(extrinsic: Extrinsic) -> str | None:
+    """A warning sentence for an extrinsic more uncertain than UNCERTAIN_M or UNCERTAIN_DEG, or without an
+    uncertainty (the homography decomposition), else None."""
+    if extrinsic.uncertainty_m is None or extrinsic.uncertainty_deg is None:
+        return (
+            "WARNING: this extrinsic comes from the homography decomposition and has no measured uncertainty; on "
+            "simulated bags it was 0.4-1.1 m and 0.5-1.8 deg off. Check it before use."
+        )
+    if extrinsic.uncertainty_m > UNCERTAIN_M or extrinsic.uncertainty_deg > UNCERTAIN_DEG:
+        return (
+            f"WARNING: this extrinsic is uncertain by {extrinsic.uncertainty_m:.2f} m and "
+            f"{extrinsic.uncertainty_deg:.2f} deg (90th percentile over frame resamples); check it before use."
+        )
+    return None
+
+
 def ros1_bag(work: Path) -> bool:
     """Whether the work dir's bag is a ROS 1 .bag (its exports then lead with the ROS 1 forms)."""
     bag = bag_path_of(work)
@@ -151,13 +176,14 @@ def write_extrinsic(
         "rpy_rad": list(transform.rpy),
         "parent_frame": transform.parent,
         "child_frame": transform.child,
-        "conventions": f"{CONVENTIONS} {direction(inverse)}",
-        "intrinsics_from": camera.source,
-        "decomposition_residual": extrinsic.residual,
-        "method": (
-            "plane-induced homography decomposition; plane: the LiDAR ground plane fitted by the detect stage, raised to "
-            "the median height of the matched object centers (the points H was fitted to)"
+        "conventions": " ".join(
+            filter(None, [uncertainty_warning(extrinsic), CONVENTIONS, direction(inverse)])
         ),
+        "intrinsics_from": camera.source,
+        "residual": extrinsic.residual,
+        "method": extrinsic.method,
+        "uncertainty": {"translation_m": extrinsic.uncertainty_m, "rotation_deg": extrinsic.uncertainty_deg},
+        "warning": uncertainty_warning(extrinsic),
         "static_transform_publisher": transform.ros1_command() if ros1 else transform.ros2_command(),
         "static_transform_publisher_ros1": transform.ros1_command(),
         "static_transform_publisher_ros2": transform.ros2_command(),
@@ -211,13 +237,26 @@ EXTRINSIC_FILES = [
 def extrinsic_for_work(
     work: Path, H: np.ndarray, camera_info: Path | None
 ) -> tuple[Extrinsic, Intrinsics] | None:
-    """The extrinsic of the work dir's H when intrinsics are known (else None), with the camera model."""
+    """The extrinsic when intrinsics are known (else None), with the camera model: PnP on the refine stage's
+    pairs (`extrinsic_from_pnp`, with a bootstrap uncertainty), else the decomposition of H."""
+    from calibrefine_cli.io.artifacts import read_table
+    from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.report.collect import stage_pairs
 
     known = intrinsics(work, camera_info)
     if known is None:
         return None
-    ground = read_json(WorkDir(work).ground)
+    paths = WorkDir(work)
+    if paths.refined_pairs.is_file():
+        det = load_detections(work)
+        pairs = read_table(paths.refined_pairs)
+        points = det.lidar_xyz[np.asarray(pairs["lidar_row"], np.int64)]
+        pixels = det.camera_uv[np.asarray(pairs["camera_row"], np.int64)]
+        threshold = PNP_THRESHOLD_PX * det.image_size[0] / 1920.0
+        found = extrinsic_from_pnp(points, pixels, np.asarray(pairs["frame"]), known.K, known.D, threshold)
+        if found is not None:
+            return found, known
+    ground = read_json(paths.ground)
     a, b, c = float(ground["a"]), float(ground["b"]), float(ground["c"])
     _, xy, _, z = stage_pairs(work, with_height=True)
     # H maps object centers, not ground contacts: the plane it induces is the ground raised to the

@@ -17,6 +17,7 @@ frame (REP 103 body: x forward, y left, z up, as the sensor reports it).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,10 @@ from calibrefine_cli.errors import InputError
 @dataclass(frozen=True)
 class Extrinsic:
     T_camera_lidar: np.ndarray  # (4, 4)
-    residual: float  # relative misfit of R to the scaled columns (0 for an exact plane-induced H)
+    residual: float  # PnP: median reprojection error of its inliers, px; decomposition: relative misfit of R
+    method: str = "homography decomposition"
+    uncertainty_m: float | None = None  # 90th percentile translation move over frame resamples, m
+    uncertainty_deg: float | None = None  # the same for the rotation, degrees
 
     @property
     def translation(self) -> np.ndarray:
@@ -99,3 +103,69 @@ def camera_info_from_yaml(text: str) -> tuple[np.ndarray, np.ndarray, int, int]:
         raise InputError(
             f"not a ROS camera_info YAML with camera_matrix.data (9 numbers): {error}"
         ) from error
+
+
+def _pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, D: np.ndarray, threshold_px: float) -> Any:
+    """(T (4, 4), inlier rows) of RANSAC PnP (SQPnP) refined by Levenberg-Marquardt on the inliers, or None."""
+    import cv2
+
+    if len(points) < 6:
+        return None
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        points, pixels, K, D, reprojectionError=threshold_px, iterationsCount=2000, flags=cv2.SOLVEPNP_SQPNP
+    )
+    if not ok or inliers is None or len(inliers) < 6:
+        return None
+    rows = inliers.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(points[rows], pixels[rows], K, D, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = np.asarray(tvec).ravel()
+    return T, rows
+
+
+def extrinsic_from_pnp(
+    points: np.ndarray,
+    pixels: np.ndarray,
+    frames: np.ndarray,
+    K: np.ndarray,
+    D: np.ndarray,
+    threshold_px: float,
+    resamples: int = 20,
+    seed: int = 0,
+) -> Extrinsic | None:
+    """T_camera_lidar from matched LiDAR object centers (N, 3) m and camera box centers (N, 2) px, with K and the
+    distortion D: RANSAC PnP (threshold_px), then Levenberg-Marquardt on the inliers. The uncertainty is the 90th
+    percentile, over `resamples` bootstrap resamples of the frames (N,), of how far the refit moves (m, deg).
+    None when PnP finds no consistent pose."""
+    from scipy.spatial.transform import Rotation
+
+    points, pixels = np.asarray(points, np.float64), np.asarray(pixels, np.float64)
+    K, D = np.asarray(K, np.float64), np.asarray(D, np.float64)
+    found = _pnp(points, pixels, K, D, threshold_px)
+    if found is None:
+        return None
+    T, rows = found
+    import cv2
+
+    projected, _ = cv2.projectPoints(points[rows], cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, D)
+    residual = float(np.median(np.linalg.norm(projected.reshape(-1, 2) - pixels[rows], axis=1)))
+    unique = np.unique(frames)
+    rng = np.random.default_rng(seed)
+    moves_m, moves_deg = [], []
+    for _ in range(resamples if len(unique) >= 2 else 0):
+        chosen = rng.choice(unique, len(unique), replace=True)
+        sample = np.concatenate([np.flatnonzero(frames == f) for f in chosen])
+        refit = _pnp(points[sample], pixels[sample], K, D, threshold_px)
+        if refit is None:
+            continue
+        moves_m.append(float(np.linalg.norm(refit[0][:3, 3] - T[:3, 3])))
+        moves_deg.append(float(np.degrees(Rotation.from_matrix(refit[0][:3, :3] @ T[:3, :3].T).magnitude())))
+    return Extrinsic(
+        T,
+        residual,
+        "PnP (RANSAC SQPnP, then Levenberg-Marquardt) on the refine stage's pairs: LiDAR object centers (x, y, z) "
+        "and camera box centers, with K and the distortion",
+        float(np.percentile(moves_m, 90)) if moves_m else None,
+        float(np.percentile(moves_deg, 90)) if moves_deg else None,
+    )

@@ -135,3 +135,33 @@ def test_calib_report_exports_the_inverse_under_the_names_given(
     assert (parent, child) == ("base_lidar", "front_camera")
     for name in ("calibration.launch.xml", "sensor_kit_calibration.yaml", "camera_info.yaml"):
         assert (out / name).is_file(), name
+
+
+def test_pnp_recovers_a_known_extrinsic_and_reports_a_small_uncertainty() -> None:
+    import cv2
+
+    from calibrefine_cli.report.extrinsic import extrinsic_from_pnp
+
+    rng = np.random.default_rng(4)
+    # a camera looking along the LiDAR's x axis, tilted a little: lidar x -> camera z, y -> -x, z -> -y
+    T_true = np.eye(4)
+    axes = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    T_true[:3, :3] = Rotation.from_euler("xyz", [0.25, -0.05, 0.1]).as_matrix() @ axes
+    T_true[:3, 3] = [0.2, 1.5, 0.4]
+    points = np.column_stack(
+        [rng.uniform(8, 45, 400), rng.uniform(-10, 10, 400), rng.uniform(-1.5, 0.5, 400)]
+    )
+    rvec, _ = cv2.Rodrigues(T_true[:3, :3])
+    pixels, _ = cv2.projectPoints(points, rvec, T_true[:3, 3], CAMERA.K, CAMERA.D)
+    pixels = pixels.reshape(-1, 2) + rng.normal(0, 1.0, (400, 2))
+    pixels[:30] += rng.uniform(-300, 300, (30, 2))  # wrong matches
+    frames = np.repeat(np.arange(40), 10)
+    found = extrinsic_from_pnp(points, pixels, frames, CAMERA.K, CAMERA.D, threshold_px=8.0)
+    assert found is not None and found.method.startswith("PnP")
+    T = found.T_camera_lidar
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.03
+    assert np.degrees(Rotation.from_matrix(T[:3, :3] @ T_true[:3, :3].T).magnitude()) < 0.05
+    assert found.uncertainty_m is not None and 0 < found.uncertainty_m < 0.05
+    assert found.uncertainty_deg is not None and 0 < found.uncertainty_deg < 0.1
+    assert found.residual < 2.0
+    assert extrinsic_from_pnp(points[:5], pixels[:5], frames[:5], CAMERA.K, CAMERA.D, 8.0) is None
