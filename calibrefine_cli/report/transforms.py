@@ -74,31 +74,11 @@ class FrameTransform:
 
     def ros2_launch(self) -> str:
         """A ROS 2 XML launch file (`ros2 launch calibration.launch.xml`) publishing the transform."""
-        launch = ElementTree.Element("launch")
-        ElementTree.SubElement(
-            launch,
-            "node",
-            pkg="tf2_ros",
-            exec="static_transform_publisher",
-            name="calibrefine_static_tf",
-            args=" ".join(self.ros2_arguments()),
-        )
-        ElementTree.indent(launch)
-        return ElementTree.tostring(launch, encoding="unicode") + "\n"
+        return _launch("exec", self.ros2_arguments())
 
     def ros1_launch(self) -> str:
         """A ROS 1 roslaunch file (`roslaunch calibration.launch`) publishing the transform."""
-        launch = ElementTree.Element("launch")
-        ElementTree.SubElement(
-            launch,
-            "node",
-            pkg="tf2_ros",
-            type="static_transform_publisher",
-            name="calibrefine_static_tf",
-            args=" ".join(self.ros1_arguments()),
-        )
-        ElementTree.indent(launch)
-        return ElementTree.tostring(launch, encoding="unicode") + "\n"
+        return _launch("type", self.ros1_arguments())
 
     def urdf_joint(self) -> str:
         x, y, z = self.xyz
@@ -117,6 +97,16 @@ class FrameTransform:
         x, y, z = self.xyz
         roll, pitch, yaw = self.rpy
         return {self.parent: {self.child: {"x": x, "y": y, "z": z, "roll": roll, "pitch": pitch, "yaw": yaw}}}
+
+
+def _launch(executable_key: str, arguments: list[str]) -> str:
+    """A launch file with one tf2_ros static_transform_publisher node; ROS 2 names its executable `exec`, ROS 1
+    `type`."""
+    launch = ElementTree.Element("launch")
+    node = {"pkg": "tf2_ros", executable_key: "static_transform_publisher", "name": "calibrefine_static_tf"}
+    ElementTree.SubElement(launch, "node", {**node, "args": " ".join(arguments)})
+    ElementTree.indent(launch)
+    return ElementTree.tostring(launch, encoding="unicode") + "\n"
 
 
 def matrix_from_xyz_quaternion(xyz: list[float], quaternion_xyzw: list[float]) -> np.ndarray:
