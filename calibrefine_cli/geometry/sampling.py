@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 
@@ -80,3 +82,15 @@ def match_points(projected: np.ndarray, camera: np.ndarray, gate_px: float) -> l
     cost = np.linalg.norm(projected[:, None, :] - camera[None, :, :], axis=2)
     cost = np.where(np.isfinite(cost), cost, np.inf)
     return greedy_match(cost, gate_px)
+
+
+def frame_resamples(frames: np.ndarray, replicates: int, seed: int = 0) -> Iterator[np.ndarray]:
+    """Row indices of `replicates` bootstrap resamples of the frames: each draws as many frames as there are, with
+    replacement, and brings every row (N,) of each frame drawn. None with fewer than 2 frames."""
+    unique = np.unique(frames)
+    if len(unique) < 2:
+        return
+    rng = np.random.default_rng(seed)
+    for _ in range(replicates):
+        chosen = rng.choice(unique, len(unique), replace=True)
+        yield np.concatenate([np.flatnonzero(frames == f) for f in chosen])

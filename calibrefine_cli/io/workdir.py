@@ -105,10 +105,6 @@ class WorkDir:
 
     # coarse
     @property
-    def coarse(self) -> Path:
-        return self.root / "coarse"
-
-    @property
     def coarse_residuals(self) -> Path:
         return self.root / "coarse" / "residuals.parquet"
 
@@ -129,11 +125,7 @@ class WorkDir:
     def evolution(self) -> Path:
         return self.root / "refine" / "evolution.parquet"
 
-    # attention and report
-    @property
-    def attention(self) -> Path:
-        return self.root / "attention"
-
+    # report
     @property
     def report(self) -> Path:
         return self.root / "report"

@@ -146,17 +146,14 @@ def frame_bootstrap_spread(
     moves the matched LiDAR points xy (N, 2) [m]; pairs uv (N, 2) px of frames (N,). inf when more than a
     fifth of the refits fail (too few frames to stand on their own)."""
     from calibrefine_cli.geometry.homography import fit_homography, project
+    from calibrefine_cli.geometry.sampling import frame_resamples
 
-    unique = np.unique(frames)
-    if len(unique) < 2:
+    if len(np.unique(frames)) < 2:
         return float("inf")
-    rng = np.random.default_rng(seed)
     reference = project(H, xy)
     moves: list[float] = []
     failures = 0
-    for _ in range(replicates):
-        chosen = rng.choice(unique, len(unique), replace=True)
-        rows = np.concatenate([np.flatnonzero(frames == f) for f in chosen])
+    for rows in frame_resamples(frames, replicates, seed):
         try:
             refit = fit_homography(xy[rows], uv[rows], threshold_px).H
         except DegenerateError:

@@ -333,6 +333,7 @@ def final_passes(
     `interval_frames` these are its only recalibrations. Each pass is a row of result.evolution."""
     frames = list(range(first_frame, det.frames))
     score = fair_score(H, det, frames, config.gate_px, config.score_cap_px)
+    own_aed = _own_pairs_aed(H, det, frames, config.gate_px) if config.final_passes else float("nan")
     for _ in range(config.final_passes):
         pairs = segment_matches(det, H, frames, config)
         try:
@@ -340,14 +341,15 @@ def final_passes(
         except DegenerateError:
             break
         candidate_score = fair_score(candidate, det, frames, config.gate_px, config.score_cap_px)
+        candidate_aed = _own_pairs_aed(candidate, det, frames, config.gate_px)
         updated = candidate_score < score
         result.evolution.append(
             {
                 "interval_start": first_frame,
                 "interval_end": det.frames - 1,
                 "pairs": len(pairs),
-                "aed_new_px": _own_pairs_aed(candidate, det, frames, config.gate_px),
-                "aed_best_px": _own_pairs_aed(H, det, frames, config.gate_px),
+                "aed_new_px": candidate_aed,
+                "aed_best_px": own_aed,
                 "score_new_px": candidate_score,
                 "score_best_px": score,
                 "updated": bool(updated),
@@ -355,7 +357,7 @@ def final_passes(
         )
         if not updated:
             break
-        H, score, accumulated = candidate, candidate_score, pairs
+        H, score, own_aed, accumulated = candidate, candidate_score, candidate_aed, pairs
     return H, accumulated
 
 

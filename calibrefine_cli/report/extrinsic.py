@@ -150,12 +150,10 @@ def extrinsic_from_pnp(
 
     projected, _ = cv2.projectPoints(points[rows], cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, D)
     residual = float(np.median(np.linalg.norm(projected.reshape(-1, 2) - pixels[rows], axis=1)))
-    unique = np.unique(frames)
-    rng = np.random.default_rng(seed)
+    from calibrefine_cli.geometry.sampling import frame_resamples
+
     moves_m, moves_deg = [], []
-    for _ in range(resamples if len(unique) >= 2 else 0):
-        chosen = rng.choice(unique, len(unique), replace=True)
-        sample = np.concatenate([np.flatnonzero(frames == f) for f in chosen])
+    for sample in frame_resamples(np.asarray(frames), resamples, seed):
         refit = _pnp(points[sample], pixels[sample], K, D, threshold_px)
         if refit is None:
             continue
