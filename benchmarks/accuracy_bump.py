@@ -10,7 +10,8 @@ from --bump-at on) it prints the frames from the bump to the first kept flag (ta
 more) and to re-convergence (target <= 200), and the final H's truth-pair AED on the post-bump frames against
 the homography fitted to their true pairs (target <= 1.3x). For every stable bag it prints every flag, raised or
 dismissed (target: none). The poses: `default` (the README's site) and `other` (camera 9 m high, yaw 30 deg,
-pitch 24 deg).
+pitch 24 deg, barrel distortion k1 -0.05, and its bumps turn the camera by pan and tilt alike: 0.35 + 0.35 deg
+for a 0.5 deg bump, a move that is not the same in every part of the image).
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ from common import run_calib, site_bag
 
 POSES: dict[str, dict[str, float]] = {
     "default": {},
-    "other": {"camera_height": 9.0, "camera_yaw_deg": 30.0, "camera_pitch_deg": 24.0},
+    "other": {"camera_height": 9.0, "camera_yaw_deg": 30.0, "camera_pitch_deg": 24.0, "distortion_k1": -0.05},
 }
+# the share of a bump that is a pan and a tilt, per pose (their squares add to 1: the optical axis turns by the bump)
+BUMP_AXES: dict[str, tuple[float, float]] = {"default": (1.0, 0.0), "other": (0.5**0.5, 0.5**0.5)}
 
 
 def objects_for(seed: int) -> int:
@@ -64,8 +67,16 @@ def main() -> None:
         for pose in args.poses:
             for seed in args.seeds:
                 overrides = {**POSES[pose], "objects": objects_for(seed)}
+                pan, tilt = BUMP_AXES[pose]
+                if tilt:
+                    overrides["bump_tilt_deg"] = round(tilt * bump, 4)
                 bag = site_bag(
-                    args.bags, seed, args.frames, bump_frame=args.bump_at, bump_deg=bump, **overrides
+                    args.bags,
+                    seed,
+                    args.frames,
+                    bump_frame=args.bump_at,
+                    bump_deg=round(pan * bump, 4),
+                    **overrides,
                 )
                 summary = refine(bag, args.bags / f"{bag.name}.calib")
                 if "refused" in summary:

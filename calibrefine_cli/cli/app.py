@@ -127,6 +127,12 @@ def simulate(
     k2: Annotated[float, typer.Option(help="Radial distortion k2.")] = 0.0,
     bump_frame: SimulateBumpFrameOption = None,
     bump_deg: Annotated[float, typer.Option(help="Pan of the camera from --bump-frame on, degrees.")] = 0.5,
+    bump_tilt: Annotated[
+        float,
+        typer.Option(
+            help="Tilt of the camera from --bump-frame on (after the pan; positive: down), degrees."
+        ),
+    ] = 0.0,
     image_format: SimulateImageFormatOption = "jpeg",
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
     bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",
@@ -160,6 +166,7 @@ def simulate(
         distortion_k2=k2,
         bump_frame=bump_frame,
         bump_deg=bump_deg if bump_frame is not None else 0.0,
+        bump_tilt_deg=bump_tilt if bump_frame is not None else 0.0,
         image_format=image_format,
         jpeg_quality=jpeg_quality,
         bag_format=bag_format,

@@ -105,6 +105,7 @@ class SimConfig:
     lidar_roll_deg: float = -0.9
     bump_frame: int | None = None  # LiDAR sweep from which the camera is turned
     bump_deg: float = 0.0  # pan of the camera from bump_frame on, degrees
+    bump_tilt_deg: float = 0.0  # and its tilt (positive: down), degrees
     image_format: str = "jpeg"  # jpeg | png (CompressedImage) or one of RAW_IMAGE_FORMATS (Image)
     jpeg_quality: int = 90
     bag_format: str = "mcap"
@@ -155,12 +156,14 @@ def _poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     return T_world_lidar, T_world_camera
 
 
-def _pan(T_world_camera: np.ndarray, degrees: float) -> np.ndarray:
-    """The camera turned by `degrees` about its own vertical (optical y) axis."""
-    angle = np.radians(degrees)
-    pan = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+def _bumped(T_world_camera: np.ndarray, pan_deg: float, tilt_deg: float = 0.0) -> np.ndarray:
+    """The camera turned by `pan_deg` about its own vertical (optical y) axis, then tilted by `tilt_deg` about its
+    own horizontal (optical x) axis (positive: down)."""
+    from scipy.spatial.transform import Rotation
+
+    turn = Rotation.from_euler("YX", [pan_deg, -tilt_deg], degrees=True).as_matrix()
     out = T_world_camera.copy()
-    out[:3, :3] = T_world_camera[:3, :3] @ pan
+    out[:3, :3] = T_world_camera[:3, :3] @ turn
     return out
 
 
@@ -320,6 +323,7 @@ def _check_config(config: SimConfig, out: Path) -> None:
         ("--focal", config.focal_px, 10.0, 100_000.0),
         ("--jpeg-quality", config.jpeg_quality, 1, 100),
         ("--bump-deg", config.bump_deg, -90.0, 90.0),
+        ("--bump-tilt-deg", config.bump_tilt_deg, -90.0, 90.0),
         ("--clock-offset", config.clock_offset_s, -3600.0, 3600.0),
     ):
         if not low <= value <= high:  # NaN fails too
@@ -405,7 +409,7 @@ def _world(config: SimConfig, rng: np.random.Generator) -> _World:
         renderer,
         T_world_lidar,
         T_world_camera,
-        _pan(T_world_camera, config.bump_deg),
+        _bumped(T_world_camera, config.bump_deg, config.bump_tilt_deg),
         directions_lidar,
         rings,
         fractions,
@@ -533,6 +537,7 @@ def _truth_document(world: _World, image_topic: str, images: int) -> dict[str, A
         else {
             "frame": config.bump_frame,
             "deg": config.bump_deg,
+            "tilt_deg": config.bump_tilt_deg,
             "T_camera_lidar_after": T_camera_lidar_bumped.tolist(),
             "H_pixel_from_lidar_ground_after": ground_homography(K, T_camera_lidar_bumped, plane).tolist(),
         },

@@ -78,3 +78,19 @@ def test_out_ending_in_mcap_is_one_mcap_file_with_its_truth_beside_it(tmp_path: 
     assert find_truth(bag) == (tmp_path / "site.truth.json", tmp_path / "site.objects.parquet")
     with open_bag(bag) as reader:
         assert {c.topic for c in reader.connections} >= {"/camera/image/compressed", "/lidar/points"}
+
+
+def test_a_bump_pans_then_tilts_the_camera_about_its_own_axes() -> None:
+    from calibrefine_cli.sim.simulate import _bumped
+
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    panned = _bumped(T, 0.5)
+    forward = panned[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the optical axis in the old camera's frame
+    assert np.isclose(np.degrees(np.arctan2(forward[0], forward[2])), 0.5)
+    assert abs(forward[1]) < 1e-12  # a pan keeps the optical axis level
+    tilted = _bumped(T, 0.0, 0.35)
+    forward = tilted[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert np.isclose(np.degrees(np.arctan2(forward[1], forward[2])), 0.35)  # down: +y in the optical frame
+    assert abs(forward[0]) < 1e-12
+    np.testing.assert_array_equal(tilted[:3, 3], T[:3, 3])  # turned in place
