@@ -52,6 +52,21 @@ class DetectionSet:
         cut_v = (boxes[:, 1] <= margin_px) | (boxes[:, 3] >= height - 1 - margin_px)
         return np.column_stack([~cut_u, ~cut_v]).astype(float)
 
+    def center_regions(self, margin_px: float) -> np.ndarray:
+        """(Nc, 4) u_min, v_min, u_max, v_max, pixels: where each camera box's object center may lie. The box
+        center, stretched to infinity across every edge the image border cuts (the object goes on past it)."""
+        width, height = self.image_size
+        u, v = self.camera_uv[:, 0], self.camera_uv[:, 1]
+        regions = np.column_stack([u, v, u, v]).astype(float)
+        boxes = self.camera_boxes
+        if len(boxes) != len(self.camera_uv):
+            return regions
+        regions[boxes[:, 0] <= margin_px, 0] = -np.inf
+        regions[boxes[:, 1] <= margin_px, 1] = -np.inf
+        regions[boxes[:, 2] >= width - 1 - margin_px, 2] = np.inf
+        regions[boxes[:, 3] >= height - 1 - margin_px, 3] = np.inf
+        return regions
+
     def paired_frames(self) -> list[int]:
         """The frames with detections in both sensors."""
         return [f for f in range(self.frames) if len(self.camera_rows[f]) and len(self.lidar_rows[f])]

@@ -103,6 +103,11 @@ class WorkDir:
     def model(self) -> Path:
         return self.root / "match" / "model.pt"
 
+    @property
+    def site_model_fallback(self) -> Path:
+        """Why a site model (`--model`) was set aside for this bag, and for which model and detections."""
+        return self.root / "site_model_fallback.json"
+
     # coarse
     @property
     def coarse_residuals(self) -> Path:

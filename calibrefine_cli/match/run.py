@@ -29,7 +29,7 @@ from calibrefine_cli.match.bootstrap import (
 )
 from calibrefine_cli.match.evidence import Evidence, combine, refuse_unless_confident
 from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, smooth_along_tracks, track_ids
-from calibrefine_cli.match.train import TrainingData, score_frames, select_matches, tune_threshold
+from calibrefine_cli.match.train import PairFilter, TrainingData, score_frames, select_matches, tune_threshold
 
 Progress = Callable[[int, int], None]
 
@@ -233,7 +233,14 @@ def match_detections(
 
     det = data.detections
     pixels = scaled_pixels(config, det.image_size[0])
-    scores = score_frames(model, data, list(range(det.frames)), torch.device(config.device))
+    reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else None
+    scores = score_frames(
+        model,
+        data,
+        list(range(det.frames)),
+        torch.device(config.device),
+        plausible_pairs(det, config, prior_H, reference),
+    )
     if config.track_window_frames > 0:
         camera_track, lidar_track = track_ids(det, TRACK_GATE_PX * (det.image_size[0] / 1920.0), TRACK_GATE_M)
         scores = smooth_along_tracks(
@@ -249,9 +256,9 @@ def match_detections(
         # test bag, benchmarks/match_threshold.py); the coarse fit uses only confident matches (coarse.min_score)
         threshold = config.label_free_threshold
     # the selection's geometric order, against the model's reference homography (the bootstrap's if it has none)
-    reference = model.reference_homography.cpu().numpy() if float(model.has_reference) > 0 else prior_H
+    order_H = reference if reference is not None else prior_H
     residuals = {
-        f: selection_residuals(reference, det, rows_c, rows_l) for f, (_, rows_c, rows_l) in scores.items()
+        f: selection_residuals(order_H, det, rows_c, rows_l) for f, (_, rows_c, rows_l) in scores.items()
     }
     if config.threshold is None and prior_H is None and validation_frames is not None:
         # trained on --labels: the F1-best threshold on the validation frames, selected in the same order
@@ -271,6 +278,49 @@ def match_detections(
     counts["matches"] = len(pairs["frame"])
     counts["frames_with_matches"] = len(set(pairs["frame"]))
     return Matches(candidates, pairs, counts)
+
+
+BORDER_MARGIN_PX = 2.0  # a box edge this close to the image border is cut by it (the detectors clip boxes)
+
+
+def plausible_pairs(
+    det: DetectionSet, config: MatchConfig, prior_H: np.ndarray | None, reference: np.ndarray | None
+) -> PairFilter | None:
+    """The pairs worth the CFD's time (`train.score_frames`; (C, L) bool per frame of camera and LiDAR rows).
+
+    - With the label-free search's H (prior_H): the pairs inside its prior gate, the only ones a label-free run
+      may match (`candidate_table` zeroes the rest), so leaving the others out changes no match.
+    - With only a model's reference homography: the pairs it projects within the reach of the CFD's residual
+      feature (RESIDUAL_CLIP x RESIDUAL_UNIT = 0.2 of the image width) of where the camera box's object center
+      may lie (its center; for a box the image border cuts, anywhere across the cut edge: `center_regions`).
+      Farther pairs all look alike to the network, and a camera that moved that far is not the model's site.
+    - Neither: None (every pair)."""
+    from calibrefine_cli.geometry.homography import project_in_front
+    from calibrefine_cli.match.model import RESIDUAL_CLIP, RESIDUAL_UNIT
+
+    if prior_H is not None:
+        pixels = scaled_pixels(config, det.image_size[0])
+
+        def inside_prior_gate(frame: int, rows_c: np.ndarray, rows_l: np.ndarray) -> np.ndarray:
+            gates = box_gates(det, rows_c, pixels.prior_gate_px, config.prior_gate_box_fraction)
+            return prior_mask(prior_H, det.camera_uv[rows_c], det.lidar_xy[rows_l], gates) > 0
+
+        return inside_prior_gate
+    if reference is None:
+        return None
+    reach_px = RESIDUAL_CLIP * RESIDUAL_UNIT * det.image_size[0]
+    regions = det.center_regions(BORDER_MARGIN_PX)
+
+    def within_reach(frame: int, rows_c: np.ndarray, rows_l: np.ndarray) -> np.ndarray:
+        projected = project_in_front(reference, det.lidar_xy[rows_l])[
+            None
+        ]  # (1, L, 2); NaN behind the camera
+        low, high = regions[rows_c, None, :2], regions[rows_c, None, 2:]  # (C, 1, 2)
+        with np.errstate(invalid="ignore"):
+            outside = np.maximum(np.maximum(low - projected, projected - high), 0.0)
+            return np.linalg.norm(outside, axis=2) <= reach_px
+
+    return within_reach
 
 
 def candidate_table(

@@ -45,7 +45,8 @@ def smooth_along_tracks(
 ) -> Scores:
     """Scores (per frame: probabilities (C, L), camera rows, LiDAR rows) with each tracked pair's logit replaced by
     own_weight x its logit + (1 - own_weight) x the mean logit of its track pair over frames f - window .. f + window.
-    Pairs with an untracked side keep their score; window 0 returns the scores unchanged."""
+    Pairs with an untracked side keep their score, and a pair ruled out (probability 0) stays 0 and is left out of
+    its track pair's mean; window 0 returns the scores unchanged."""
     if window <= 0:
         return scores
     frames_list = list(scores)
@@ -56,7 +57,8 @@ def smooth_along_tracks(
         probabilities, rows_c, rows_l = scores[frame]
         logits[frame] = logit(probabilities)
         a, b = camera_track[rows_c], lidar_track[rows_l]
-        i, j = np.nonzero((a[:, None] >= 0) & (b[None, :] >= 0))
+        # a pair ruled out (probability 0: outside the prior gate, never scored) takes no part in the means
+        i, j = np.nonzero((a[:, None] >= 0) & (b[None, :] >= 0) & (probabilities > 0))
         entry_frame.append(np.full(len(i), frame, np.int64))
         entry_key.append(a[i] * lidar_tracks + b[j])
         entry_logit.append(logits[frame][i, j])

@@ -32,7 +32,7 @@ from calibrefine_cli.learning import (
     torch_device,
 )
 from calibrefine_cli.match.checkpoint_paths import resolve_model
-from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
+from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator, folded_for_inference
 from calibrefine_cli.match.smoothing import logit
 
 Progress = Callable[[int, int], None]
@@ -144,18 +144,31 @@ def frame_logits(
     device: torch.device,
     image_size: tuple[int, int],
     cache: dict[str, Any] | None = None,
+    plausible: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
-    """Logits (C, L) of all camera x LiDAR pairs of one frame, with the rows and branch outputs."""
+    """Logits (C, L) of all camera x LiDAR pairs of one frame, with the rows and branch outputs.
+
+    plausible: (C, L) bool, the pairs worth scoring; the head sees only the rows with a plausible pair and
+    every other pair gets the logit -inf (probability 0). None: every pair."""
     det = data.detections
     camera_rows = det.camera_rows[frame]
     lidar_rows = data.lidar_candidates[frame] if data.lidar_candidates else det.lidar_rows[frame]
+    keep_c = np.ones(len(camera_rows), bool) if plausible is None else plausible.any(axis=1)
+    keep_l = np.ones(len(lidar_rows), bool) if plausible is None else plausible.any(axis=0)
+    rows_c, rows_l = camera_rows[keep_c], lidar_rows[keep_l]
     if cache is not None:
-        z_c, c_c = cache["z_c"][camera_rows], cache["c_c"][camera_rows]
-        z_l, c_l = cache["z_l"][lidar_rows], cache["c_l"][lidar_rows]
+        z_c, c_c = cache["z_c"][rows_c], cache["c_c"][rows_c]
+        z_l, c_l = cache["z_l"][rows_l], cache["c_l"][rows_l]
     else:
-        z_c, c_c = model.encode_images(_crops_tensor(data.crops[camera_rows], device))
-        z_l, c_l = model.encode_points(torch.from_numpy(data.points[lidar_rows]).to(device))
-    logits = all_pair_logits(model, det, camera_rows, lidar_rows, (z_c, c_c, z_l, c_l), image_size, device)
+        z_c, c_c = model.encode_images(_crops_tensor(data.crops[rows_c], device))
+        z_l, c_l = model.encode_points(torch.from_numpy(data.points[rows_l]).to(device))
+    logits = all_pair_logits(model, det, rows_c, rows_l, (z_c, c_c, z_l, c_l), image_size, device)
+    if plausible is not None:
+        full = torch.full((len(camera_rows), len(lidar_rows)), -torch.inf, dtype=logits.dtype, device=device)
+        index_c = torch.from_numpy(np.flatnonzero(keep_c)).to(device)
+        index_l = torch.from_numpy(np.flatnonzero(keep_l)).to(device)
+        full[index_c[:, None], index_l[None, :]] = logits
+        logits = full.masked_fill(~torch.from_numpy(plausible).to(device), -torch.inf)
     return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
 
 
@@ -360,21 +373,32 @@ def encode_rows(
     data: TrainingData,
     frames: list[int],
     device: torch.device,
-    batch_size: int = 256,
+    batch_size: int = 64,
+    plausible: dict[int, np.ndarray] | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Branch outputs of every camera and LiDAR row of `frames`, encoded in large batches.
+    """Branch outputs of every camera and LiDAR row of `frames`, encoded in batches of `batch_size` (64: the
+    activations of a batch stay in cache; 1.5x faster on 2 cores than 256) by the eval-mode model, its image
+    encoder with BatchNorm folded into the convolutions (`folded_for_inference`).
 
     Returns z_c, c_c over all camera rows and z_l, c_l over all LiDAR rows (rows outside `frames`
-    stay zero), the `cache` that `frame_logits` indexes by row."""
+    stay zero), the `cache` that `frame_logits` indexes by row. plausible: per frame, the (C, L) bool pairs
+    worth scoring; a row with none is not encoded."""
     det = data.detections
-    camera = np.unique(np.concatenate([det.camera_rows[f] for f in frames] or [np.zeros(0, np.int64)]))
-    lidar = np.unique(np.concatenate([_lidar_rows(data, f) for f in frames] or [np.zeros(0, np.int64)]))
+    image_encoder = folded_for_inference(model.image) if not model.training else model.image
+    camera_parts, lidar_parts = [], []
+    for f in frames:
+        camera_rows, lidar_rows = det.camera_rows[f], _lidar_rows(data, f)
+        mask = plausible.get(f) if plausible is not None else None
+        camera_parts.append(camera_rows if mask is None else camera_rows[mask.any(axis=1)])
+        lidar_parts.append(lidar_rows if mask is None else lidar_rows[mask.any(axis=0)])
+    camera = np.unique(np.concatenate(camera_parts or [np.zeros(0, np.int64)]))
+    lidar = np.unique(np.concatenate(lidar_parts or [np.zeros(0, np.int64)]))
     out: dict[str, torch.Tensor] = {}
     for rows, total, encode, names in (
         (
             camera,
             len(data.crops),
-            lambda r: model.encode_images(_crops_tensor(data.crops[r], device)),
+            lambda r: image_encoder(_crops_tensor(data.crops[r], device)),
             ("z_c", "c_c"),
         ),
         (
@@ -393,20 +417,36 @@ def encode_rows(
     return out
 
 
+PairFilter = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+
+
 @fixed_threads
 @torch.no_grad()
 def score_frames(
-    model: CommonFeatureDiscriminator, data: TrainingData, frames: list[int], device: torch.device
+    model: CommonFeatureDiscriminator,
+    data: TrainingData,
+    frames: list[int],
+    device: torch.device,
+    plausible: PairFilter | None = None,
 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Same-probabilities (C, L) per frame with the camera and LiDAR rows: all crops and point sets
-    encoded in large batches first, then every pair of each frame scored at once."""
+    encoded in large batches first, then every pair of each frame scored at once.
+
+    plausible(frame, camera rows, LiDAR rows) -> (C, L) bool: the pairs that geometry allows (e.g. near the
+    prior homography); the others get probability 0 without the network, and a detection with no plausible
+    partner is not encoded at all. None: every pair is scored."""
     model.eval()
     scored = [f for f in frames if len(data.detections.camera_rows[f]) and len(_lidar_rows(data, f))]
-    cache = encode_rows(model, data, scored, device)
+    masks = (
+        {f: plausible(f, data.detections.camera_rows[f], _lidar_rows(data, f)) for f in scored}
+        if plausible is not None
+        else {}
+    )
+    cache = encode_rows(model, data, scored, device, plausible=masks if plausible is not None else None)
     out = {}
     for frame in scored:
         logits, rows_c, rows_l, _ = frame_logits(
-            model, data, frame, device, data.detections.image_size, cache
+            model, data, frame, device, data.detections.image_size, cache, masks.get(frame)
         )
         out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
     return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -41,6 +42,59 @@ def refine_targets(inputs: list[Path], work: Path | None) -> tuple[Path | None, 
     return bag, captures, work
 
 
+def _calibrate_with_site_model(
+    work: Path, config: Config, progress: ProgressFactory, record: Callable[[StageResult], None]
+) -> dict[str, Any] | None:
+    """Match, coarse and refine; with a site model (`match.model`) that does not fit this bag, label-free instead.
+
+    The model does not fit when the calibration it leads to is refused or has a confidence under
+    LOW_CONFIDENCE (a camera that moved, another site): the bag is then matched label-free, as if no model were
+    given, and the reason is kept in `site_model_fallback.json`, so a rerun with the same model and detections
+    goes label-free at once. Returns None without a model, else {"model", "used", "reason"}."""
+    from calibrefine_cli.errors import AmbiguousError, DegenerateError
+    from calibrefine_cli.io.artifacts import file_fingerprint, read_json, stage_run_id, write_json
+    from calibrefine_cli.match.checkpoint_paths import resolve_model
+    from calibrefine_cli.match.evidence import LOW_CONFIDENCE
+    from calibrefine_cli.refine.files import Calibration
+
+    def stages(settings: Config) -> None:
+        record(run_match(work, settings, False, progress))
+        record(run_coarse(work, settings, False, progress))
+        record(run_refine(work, settings, False, progress))
+
+    model = config.match.model
+    if model is None or not resolve_model(model).is_file():
+        stages(config)  # without a model; a missing model file is the match stage's error to name
+        return None
+    paths = WorkDir(work)
+    key = {
+        "model": str(model),
+        "model_fingerprint": file_fingerprint(resolve_model(model)),
+        "detect": stage_run_id(paths.detect),
+    }
+    reason = None
+    if paths.site_model_fallback.is_file():
+        earlier = read_json(paths.site_model_fallback)
+        if all(earlier.get(k) == v for k, v in key.items()):
+            reason = str(earlier.get("reason"))
+    if reason is None:
+        try:
+            stages(config)
+        except (AmbiguousError, DegenerateError) as error:
+            reason = f"the calibration it gives is refused: {str(error).splitlines()[0]}"
+        else:
+            evidence = Calibration.load(paths.calibration("refine")).metrics.get("evidence") or {}
+            confidence = evidence.get("confidence")
+            if confidence is not None and confidence < LOW_CONFIDENCE:
+                reason = f"the calibration it gives has confidence {confidence:.2f} < {LOW_CONFIDENCE}"
+        if reason is None:
+            paths.site_model_fallback.unlink(missing_ok=True)
+            return {"model": str(model), "used": True, "reason": None}
+        write_json(paths.site_model_fallback, {**key, "reason": reason})
+    stages(dataclasses.replace(config, match=dataclasses.replace(config.match, model=None)))
+    return {"model": str(model), "used": False, "reason": reason}
+
+
 @holds_work_lock
 def run_pipeline(
     bag: Path | None,
@@ -65,6 +119,7 @@ def run_pipeline(
             on_stage(result)
 
     preloads: list[threading.Thread] = []
+    fallback = None
     try:
         if captures:
             capture_works = []
@@ -82,14 +137,21 @@ def run_pipeline(
             record(run_extract(bag, work, config, force, progress))
             record(run_detect(work, config, False, progress, preloads))
         if captures or bag is not None:
-            record(run_match(work, config, False, progress))
-            record(run_coarse(work, config, False, progress))
-        record(run_refine(work, config, force if bag is None and not captures else False, progress))
+            fallback = _calibrate_with_site_model(work, config, progress, record)
+        else:
+            record(run_refine(work, config, force, progress))
     finally:
         for thread in preloads:  # never leave the interpreter with an import half done
             thread.join(timeout=10.0)
     if config.attention.enabled:
         record(run_attention(work, config, False, progress))
+    return _summary(work, config, results, fallback)
+
+
+def _summary(
+    work: Path, config: Config, results: list[StageResult], site_model: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The summary of a pipeline run (`calib refine --json`): the chosen stage's H and metrics, every stage's."""
     from calibrefine_cli.refine.files import DIRECTION, Calibration
     from calibrefine_cli.report.collect import stage_choice
 
@@ -118,6 +180,7 @@ def run_pipeline(
         "calibration_file": str(paths.calibration(chosen).resolve()),
         "calibration_yaml": str(paths.calibration(chosen).with_suffix(".yaml").resolve()),
         "work": str(work.resolve()),
+        "site_model": site_model,
         "skipped": [r.stage for r in results if r.skipped],
         "seconds": {r.stage: r.manifest.get("seconds") for r in results},
     }

@@ -199,6 +199,12 @@ def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
             f"(score {scores[last]['score_px']:.2f} against the chosen {best:.2f} px, refine/choice.py), "
             "so the result is the earlier H"
         )
+    site_model = summary.get("site_model") or {}
+    if site_model and not site_model.get("used"):
+        warnings.append(
+            f"warning: the site model {site_model['model']} does not fit this bag ({site_model['reason']}); "
+            "calibrated label-free instead (the camera may have moved, or the bag is of another site)"
+        )
     evidence = summary.get("evidence") or {}
     if evidence.get("confidence") is not None and evidence["confidence"] < LOW_CONFIDENCE:
         warnings.append(

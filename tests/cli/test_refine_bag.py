@@ -90,3 +90,39 @@ def test_refine_without_bag_or_work_is_a_usage_error() -> None:
     assert result.returncode == 2
     assert "give a bag" in result.stdout + result.stderr
     assert "Traceback" not in result.stdout + result.stderr
+
+
+def test_a_site_model_that_does_not_fit_the_bag_is_set_aside_for_label_free(
+    refined_site: RefinedSite, tmp_path: Path
+) -> None:
+    """The site's matcher on a bag whose camera turned 15 degrees (its reference homography no longer holds):
+    the run says so, calibrates the bag label-free within 1.5x of the floor, and a rerun goes straight there."""
+    from calibrefine_cli.sim.simulate import SimConfig, simulate
+
+    bag = tmp_path / "moved"
+    simulate(
+        SimConfig(
+            seed=22,
+            frames=80,
+            width=640,
+            height=360,
+            channels=16,
+            azimuth_steps=720,
+            objects=18,
+            camera_yaw_deg=60.0,
+        ),
+        bag,
+    )
+    model = str(refined_site.work / "match" / "model.pt")
+    result = run_calib("refine", str(bag), "--model", model, "--json", "-q", "--epochs", "6")
+    assert result.returncode == 0, result.stderr
+    assert f"the site model {model} does not fit this bag" in result.stderr
+    summary = strict_json(result.stdout)
+    assert summary["site_model"]["used"] is False and summary["site_model"]["reason"]
+    manifest = read_json(bag.parent / "moved.calib" / "match" / "manifest.json")
+    assert manifest["params"]["model"] is None and manifest["counts"]["source"] == "label-free bootstrap"
+    truth = summary["truth"]
+    assert truth["iterative"]["aed_px"] < 1.5 * truth["floor"]["aed_px"], truth
+    again = run_calib("refine", str(bag), "--model", model, "--json", "-q", "--epochs", "6")
+    assert again.returncode == 0 and "does not fit this bag" in again.stderr
+    assert strict_json(again.stdout)["skipped"] == ["extract", "detect", "match", "coarse", "refine"]

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from calibrefine_cli.config import MatchConfig
 from calibrefine_cli.errors import AmbiguousError, ModelError
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.io.detections import DetectionSet
@@ -107,6 +108,41 @@ def test_tiny_cfd_trains_and_its_checkpoint_round_trips(tmp_path: Path) -> None:
     b = score_frames(loaded, data, frames, torch.device("cpu"))
     for frame in a:
         np.testing.assert_allclose(a[frame][0], b[frame][0], atol=1e-6)
+
+
+def test_pairs_geometry_rules_out_score_zero_and_the_rest_score_as_without_the_filter(tmp_path: Path) -> None:
+    """The match stage scores only the pairs near the prior homography (`plausible_pairs`): the others get
+    probability 0 without the network, the kept pairs score as they do when every pair is scored, and a
+    detection with no plausible partner is never encoded."""
+    from calibrefine_cli.match.run import plausible_pairs
+    from calibrefine_cli.match.train import encode_rows
+
+    torch.set_num_threads(2)
+    data = tiny_data(0)
+    model, _ = train_cfd(data, TrainSettings(epochs=2, batch_frames=6), tmp_path / "cfd.pt")
+    det = data.detections
+    frames = list(range(det.frames))
+    config = MatchConfig(prior_gate_px=60.0, prior_gate_box_fraction=0.0)
+    inside = plausible_pairs(det, config, H_TRUE, None)
+    assert inside is not None
+    everything = score_frames(model, data, frames, torch.device("cpu"))
+    filtered = score_frames(model, data, frames, torch.device("cpu"), inside)
+    ruled_out = kept = 0
+    for frame, (probabilities, rows_c, rows_l) in everything.items():
+        mask = inside(frame, rows_c, rows_l)
+        np.testing.assert_allclose(filtered[frame][0][mask], probabilities[mask], atol=1e-5)
+        assert np.all(filtered[frame][0][~mask] == 0.0)
+        ruled_out, kept = ruled_out + int((~mask).sum()), kept + int(mask.sum())
+    assert ruled_out > kept > 0  # most pairs of a frame lie far apart under the true H
+    masks = {f: inside(f, det.camera_rows[f], det.lidar_rows[f]) for f in frames}
+    cache = encode_rows(model, data, frames, torch.device("cpu"), plausible=masks)
+    no_partner = np.concatenate([det.lidar_rows[f][~masks[f].any(axis=0)] for f in frames])
+    assert len(no_partner) > 0 and torch.all(cache["z_l"][torch.from_numpy(no_partner)] == 0)
+    # without a prior, a model's reference homography bounds the pairs; with neither, every pair is scored
+    model.set_reference(H_TRUE)
+    reach = plausible_pairs(det, MatchConfig(), None, H_TRUE)
+    assert reach is not None and reach(0, det.camera_rows[0], det.lidar_rows[0]).any()
+    assert plausible_pairs(det, MatchConfig(), None, None) is None
 
 
 def test_long_bags_train_whole_epochs_within_the_step_cap_and_short_ones_every_epoch() -> None:

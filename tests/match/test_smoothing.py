@@ -47,3 +47,15 @@ def test_untracked_detections_and_ruled_out_pairs_keep_their_scores() -> None:
     smoothed = smooth_along_tracks(scores, camera_track, lidar_track, window=2, own_weight=0.3)
     assert np.allclose(smoothed[2][0][1], [0.4, 0.2])  # untracked row unchanged
     assert all(smoothed[f][0][0, 1] == 0.0 for f in range(4))  # a zero (ruled out) stays zero
+
+
+def test_a_pair_ruled_out_in_some_frames_is_averaged_over_the_frames_it_was_scored_in() -> None:
+    """Outside the prior gate a pair is not scored (probability 0): those frames do not drag its track mean."""
+    det = two_objects(5)
+    camera_track, lidar_track = track_ids(det, 90.0, 2.5)
+    scores = {f: (np.array([[0.9, 0.2], [0.2, 0.9]]), det.camera_rows[f], det.lidar_rows[f]) for f in range(5)}
+    for f in (0, 1):
+        scores[f] = (np.array([[0.0, 0.2], [0.2, 0.9]]), det.camera_rows[f], det.lidar_rows[f])
+    smoothed = smooth_along_tracks(scores, camera_track, lidar_track, window=4, own_weight=0.3)
+    assert np.isclose(smoothed[4][0][0, 0], 0.9)  # the mean of the three scored frames, all 0.9
+    assert smoothed[0][0][0, 0] == 0.0 and smoothed[1][0][0, 0] == 0.0
