@@ -345,6 +345,8 @@ def ground_texture(resolution_m: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
 def texture_brightness(texture: np.ndarray, to_world: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Texture grey level (0-1) at world (x, y): lane markings are brighter (LiDAR intensity)."""
     inverse = np.linalg.inv(to_world)
-    col = np.clip((inverse[0, 0] * x + inverse[0, 2]).astype(np.int64), 0, texture.shape[1] - 1)
-    row = np.clip((inverse[1, 1] * y + inverse[1, 2]).astype(np.int64), 0, texture.shape[0] - 1)
+    # to_world maps a texel's center: the texel holding (x, y) is the nearest center, not the one truncation gives
+    # (that shifted the LiDAR's texture by half a texel against the camera's)
+    col = np.clip(np.floor(inverse[0, 0] * x + inverse[0, 2] + 0.5).astype(np.int64), 0, texture.shape[1] - 1)
+    row = np.clip(np.floor(inverse[1, 1] * y + inverse[1, 2] + 0.5).astype(np.int64), 0, texture.shape[0] - 1)
     return texture[row, col, 1].astype(np.float32) / 255.0
