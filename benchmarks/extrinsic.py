@@ -1,17 +1,19 @@
-"""The 6-DoF extrinsic against the simulator's truth: PnP (the report's method when K is known) and the homography
-decomposition (its fallback), with the uncertainty PnP reports.
+"""The 6-DoF extrinsic against the simulator's truth: PnP on the matched pairs, the same refined on the ground
+texture (the report's method when K is known and the clouds carry intensity), and the homography decomposition
+(the fallback without pairs), with the uncertainty the report states.
 
 Usage: python benchmarks/extrinsic.py --work A.calib B.calib ...   (finished work dirs of simulated bags)
        python benchmarks/extrinsic.py --out DIR [--seeds 901 902 903]   (simulates 300-sweep bags and runs them)
 
 For each bag: translation error (m) and rotation error (deg) of each method against truth.json's T_camera_lidar,
-and PnP's uncertainty (90th percentile over 20 frame resamples); "covered" when the uncertainty is at least the
-error.
+the reported uncertainty of the report's extrinsic, "covered" when it is at least the error, and the seconds the
+texture refinement took.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +22,15 @@ from scipy.spatial.transform import Rotation
 
 from calibrefine_cli.config import Config
 from calibrefine_cli.io.artifacts import read_json
+from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.pipeline import run_pipeline
 from calibrefine_cli.refine.files import Calibration
-from calibrefine_cli.report.exports import extrinsic_for_work
-from calibrefine_cli.report.extrinsic import Extrinsic
+from calibrefine_cli.report.exports import (
+    decomposition_for_work,
+    intrinsics,
+    pnp_for_work,
+    refined_on_texture,
+)
 from calibrefine_cli.truth.evaluate import locate_truth
 
 
@@ -33,39 +40,30 @@ def errors(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return translation, rotation
 
 
-def decomposition(work: Path) -> Extrinsic | None:
-    """The fallback method alone: the report's extrinsic without the refine pairs PnP uses."""
-    from calibrefine_cli.report import exports
-
-    refined = exports.WorkDir(work).refined_pairs
-    hidden = refined.with_name("pairs.parquet.hidden")
-    refined.rename(hidden)
-    try:
-        found = extrinsic_for_work(
-            work, Calibration.load(exports.WorkDir(work).calibration("refine")).H, None
-        )
-    finally:
-        hidden.rename(refined)
-    return found[0] if found else None
-
-
 def report(work: Path) -> None:
     truth_path, _ = locate_truth(work)
     truth = np.asarray(read_json(truth_path)["T_camera_lidar"], float)
-    H = Calibration.load(work / "refine" / "calibration.json").H
-    found = extrinsic_for_work(work, H, None)
-    if found is None:
-        print(f"{work.name:24s} no intrinsics")
+    H = Calibration.load(WorkDir(work).calibration("refine")).H
+    known = intrinsics(work, None)
+    if known is None:
+        print(f"{work.name:32s} no intrinsics")
         return
-    pnp = found[0]
-    t_pnp, r_pnp = errors(pnp.T_camera_lidar, truth)
-    fallback = decomposition(work)
-    t_dec, r_dec = errors(fallback.T_camera_lidar, truth) if fallback else (float("nan"), float("nan"))
-    u_m, u_deg = pnp.uncertainty_m or float("nan"), pnp.uncertainty_deg or float("nan")
-    covered = "yes" if u_m >= t_pnp and u_deg >= r_pnp else "no"
+    decomposition = decomposition_for_work(work, H, known)
+    pnp = pnp_for_work(work, known)
+    started = time.perf_counter()
+    refined = refined_on_texture(work, pnp or decomposition, known)
+    seconds = time.perf_counter() - started
+    final = refined or pnp or decomposition
+    t_final, r_final = errors(final.T_camera_lidar, truth)
+    t_pnp, r_pnp = errors(pnp.T_camera_lidar, truth) if pnp else (float("nan"), float("nan"))
+    t_dec, r_dec = errors(decomposition.T_camera_lidar, truth)
+    u_m, u_deg = final.uncertainty_m or float("nan"), final.uncertainty_deg or float("nan")
+    covered = "yes" if u_m >= t_final and u_deg >= r_final else "no"
     print(
-        f"{work.name:24s} PnP {t_pnp:6.3f} m {r_pnp:5.2f} deg | uncertainty {u_m:6.3f} m {u_deg:5.2f} deg "
-        f"covered {covered:3s} | decomposition {t_dec:6.3f} m {r_dec:5.2f} deg"
+        f"{work.name:32s} texture {'used' if refined else 'not used'} {t_final:6.3f} m {r_final:5.2f} deg | "
+        f"uncertainty {u_m:6.3f} m {u_deg:5.2f} deg covered {covered:3s} | PnP {t_pnp:6.3f} m {r_pnp:5.2f} deg | "
+        f"decomposition {t_dec:6.3f} m {r_dec:5.2f} deg | texture {seconds:4.1f} s",
+        flush=True,
     )
 
 

@@ -24,6 +24,11 @@ from calibrefine_cli.report.transforms import FrameTransform, camera_info_yaml
 PNP_THRESHOLD_PX = 16.0  # pixels at 1920 px width: RANSAC PnP inlier threshold
 # an extrinsic less certain than this (90th percentile over frame resamples) carries a warning in every export
 UNCERTAIN_M, UNCERTAIN_DEG = 0.2, 1.0
+# the ground-texture refinement: frames of the last segment it pools; the misalignment (image pixels, RMS) it
+# cannot rule out, whose pose ambiguity is the floor of its uncertainty (on 640 x 360 / 16-channel bags the optimum
+# sat 0.6-1.0 px from truth); how far from its start (PnP) a refinement may move and still be used
+TEXTURE_FRAMES, TEXTURE_SHIFT_PX = 24, 1.0
+MAX_TEXTURE_MOVE_M, MAX_TEXTURE_MOVE_DEG = 1.5, 5.0
 
 CONVENTIONS = (
     "T_camera_lidar maps points from the LiDAR frame into the camera optical frame: p_camera = R p_lidar + t [m]. "
@@ -139,7 +144,8 @@ def uncertainty_warning(extrinsic: Extrinsic) -> str | None:
     if extrinsic.uncertainty_m > UNCERTAIN_M or extrinsic.uncertainty_deg > UNCERTAIN_DEG:
         return (
             f"WARNING: this extrinsic is uncertain by {extrinsic.uncertainty_m:.2f} m and "
-            f"{extrinsic.uncertainty_deg:.2f} deg (90th percentile over frame resamples); check it before use."
+            f"{extrinsic.uncertainty_deg:.2f} deg (the 90th percentile over frame resamples, and at least what "
+            "a pixel of misalignment cannot tell apart); check it before use."
         )
     return None
 
@@ -183,6 +189,7 @@ def write_extrinsic(
         "residual": extrinsic.residual,
         "method": extrinsic.method,
         "uncertainty": {"translation_m": extrinsic.uncertainty_m, "rotation_deg": extrinsic.uncertainty_deg},
+        "texture_correlation": extrinsic.texture_correlation,
         "warning": uncertainty_warning(extrinsic),
         "static_transform_publisher": transform.ros1_command() if ros1 else transform.ros2_command(),
         "static_transform_publisher_ros1": transform.ros1_command(),
@@ -238,28 +245,98 @@ def extrinsic_for_work(
     work: Path, H: np.ndarray, camera_info: Path | None
 ) -> tuple[Extrinsic, Intrinsics] | None:
     """The extrinsic when intrinsics are known (else None), with the camera model: PnP on the refine stage's
-    pairs (`extrinsic_from_pnp`, with a bootstrap uncertainty), else the decomposition of H."""
-    from calibrefine_cli.io.artifacts import read_table
-    from calibrefine_cli.io.detections import load_detections
-    from calibrefine_cli.report.collect import stage_pairs
-
+    pairs (`extrinsic_from_pnp`, with a bootstrap uncertainty), else the decomposition of H; then refined on the
+    ground texture (`report/photometric.py`) when the clouds carry intensity and the texture settles it."""
     known = intrinsics(work, camera_info)
     if known is None:
         return None
+    start = pnp_for_work(work, known) or decomposition_for_work(work, H, known)
+    return refined_on_texture(work, start, known) or start, known
+
+
+def pnp_for_work(work: Path, known: Intrinsics) -> Extrinsic | None:
+    """PnP on the refine stage's pairs, or None without pairs or a consistent pose."""
+    from calibrefine_cli.io.artifacts import read_table
+    from calibrefine_cli.io.detections import load_detections
+
     paths = WorkDir(work)
-    if paths.refined_pairs.is_file():
-        det = load_detections(work)
-        pairs = read_table(paths.refined_pairs)
-        points = det.lidar_xyz[np.asarray(pairs["lidar_row"], np.int64)]
-        pixels = det.camera_uv[np.asarray(pairs["camera_row"], np.int64)]
-        threshold = PNP_THRESHOLD_PX * det.image_size[0] / 1920.0
-        found = extrinsic_from_pnp(points, pixels, np.asarray(pairs["frame"]), known.K, known.D, threshold)
-        if found is not None:
-            return found, known
-    ground = read_json(paths.ground)
+    if not paths.refined_pairs.is_file():
+        return None
+    det = load_detections(work)
+    pairs = read_table(paths.refined_pairs)
+    points = det.lidar_xyz[np.asarray(pairs["lidar_row"], np.int64)]
+    pixels = det.camera_uv[np.asarray(pairs["camera_row"], np.int64)]
+    threshold = PNP_THRESHOLD_PX * det.image_size[0] / 1920.0
+    return extrinsic_from_pnp(points, pixels, np.asarray(pairs["frame"]), known.K, known.D, threshold)
+
+
+def decomposition_for_work(work: Path, H: np.ndarray, known: Intrinsics) -> Extrinsic:
+    """The decomposition of H on the plane it was fitted on (the ground raised to the matched centers)."""
+    from calibrefine_cli.report.collect import stage_pairs
+
+    ground = read_json(WorkDir(work).ground)
     a, b, c = float(ground["a"]), float(ground["b"]), float(ground["c"])
     _, xy, _, z = stage_pairs(work, with_height=True)
     # H maps object centers, not ground contacts: the plane it induces is the ground raised to the
     # median height of the matched LiDAR object centers above it
     height = float(np.median(z - (a * xy[:, 0] + b * xy[:, 1] + c))) if len(z) else 0.0
-    return extrinsic_from_homography(H, known.K, (a, b, c + height), xy), known
+    return extrinsic_from_homography(H, known.K, (a, b, c + height), xy)
+
+
+def _segment_frames(work: Path, count: int) -> list[int]:
+    """Up to `count` frames spread over the last segment of the refine stage (the camera as it ends the bag)."""
+    from calibrefine_cli.detect.sweeps import sample_indices
+    from calibrefine_cli.io.extract import FrameStore
+    from calibrefine_cli.refine.files import Calibration
+
+    total = len(FrameStore(WorkDir(work).extract))
+    first, last = 0, total - 1
+    calibration = WorkDir(work).calibration("refine")
+    if calibration.is_file():
+        segments = Calibration.load(calibration).metrics.get("segments") or []
+        if segments:
+            first, last = int(segments[-1]["first_frame"]), min(int(segments[-1]["last_frame"]), total - 1)
+    return [first + index for index in sample_indices(last - first + 1, count)]
+
+
+def refined_on_texture(work: Path, start: Extrinsic, known: Intrinsics) -> Extrinsic | None:
+    """`start` refined on the ground texture of TEXTURE_FRAMES frames of the last segment, or None when the
+    clouds carry no intensity, the texture does not settle it or the refinement moves implausibly far."""
+    from scipy.spatial.transform import Rotation
+
+    from calibrefine_cli.io.extract import FrameStore
+    from calibrefine_cli.report.photometric import ground_texture, refine_on_texture, shift_moves
+
+    store = FrameStore(WorkDir(work).extract)
+    frames = _segment_frames(work, TEXTURE_FRAMES)
+    ground = read_json(WorkDir(work).ground)
+    plane = (float(ground["a"]), float(ground["b"]), float(ground["c"]))
+    texture = ground_texture(
+        [store.cloud(f) for f in frames],
+        [store.image(f) for f in frames],
+        plane,
+        known.K,
+        known.D,
+        start.T_camera_lidar,
+    )
+    if texture is None:
+        return None
+    fit = refine_on_texture(start.T_camera_lidar, texture, known.K)
+    moved_m = float(np.linalg.norm(fit.T_camera_lidar[:3, 3] - start.translation))
+    moved_deg = float(
+        np.degrees(
+            Rotation.from_matrix(fit.T_camera_lidar[:3, :3] @ start.T_camera_lidar[:3, :3].T).magnitude()
+        )
+    )
+    if not fit.improved or moved_m > MAX_TEXTURE_MOVE_M or moved_deg > MAX_TEXTURE_MOVE_DEG:
+        return None
+    floor_m, floor_deg = shift_moves(fit.T_camera_lidar, texture.points, known.K, TEXTURE_SHIFT_PX)
+    return Extrinsic(
+        fit.T_camera_lidar,
+        start.residual,
+        f"{start.method}; then refined on the ground texture: LiDAR intensity against the camera's background "
+        f"(Pearson correlation {fit.correlation_start:.2f} -> {fit.correlation:.2f})",
+        max(fit.uncertainty_m or 0.0, floor_m),
+        max(fit.uncertainty_deg or 0.0, floor_deg),
+        fit.correlation,
+    )

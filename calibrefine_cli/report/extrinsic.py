@@ -31,6 +31,7 @@ class Extrinsic:
     method: str = "homography decomposition"
     uncertainty_m: float | None = None  # 90th percentile translation move over frame resamples, m
     uncertainty_deg: float | None = None  # the same for the rotation, degrees
+    texture_correlation: float | None = None  # refined on the ground texture: its final correlation
 
     @property
     def translation(self) -> np.ndarray:

@@ -414,6 +414,14 @@ def _html_matcher(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[st
     return parts
 
 
+def _stated_uncertainty(extrinsic: dict[str, Any]) -> str:
+    """The extrinsic's stated uncertainty in words: "0.050 m, 0.12 deg" or "not measured"."""
+    uncertainty = extrinsic.get("uncertainty") or {}
+    if uncertainty.get("translation_m") is None or uncertainty.get("rotation_deg") is None:
+        return "not measured"
+    return f"{uncertainty['translation_m']:.3f} m, {uncertainty['rotation_deg']:.2f} deg"
+
+
 def _html_exports(metrics: dict[str, Any], exports: dict[str, Any]) -> list[str]:
     """H, the 6-DoF extrinsic and its ROS forms, the files and the configuration."""
     parts: list[str] = []
@@ -426,7 +434,9 @@ def _html_exports(metrics: dict[str, Any], exports: dict[str, Any]) -> list[str]
     extrinsic = exports.get("extrinsic")
     if extrinsic:
         parts.append(
-            f"<p>6-DoF extrinsic from H and K ({html.escape(extrinsic['intrinsics_from'])}). {html.escape(extrinsic['conventions'])}</p>"
+            f"<p>6-DoF extrinsic with K from {html.escape(extrinsic['intrinsics_from'])}: "
+            f"{html.escape(extrinsic['method'])}. Uncertainty: {_stated_uncertainty(extrinsic)}. "
+            f"{html.escape(extrinsic['conventions'])}</p>"
         )
         parts.append(
             "<pre>T_camera_lidar =\n"
@@ -507,6 +517,9 @@ def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
         )
     extrinsic = exports.get("extrinsic")
     if extrinsic:
+        lines += ["", f"Extrinsic: {extrinsic['method']}; uncertainty {_stated_uncertainty(extrinsic)}."]
+        if extrinsic.get("warning"):
+            lines.append(f"**{extrinsic['warning']}**")
         lines += ["", "```", extrinsic["static_transform_publisher"], "```"]
     lines += ["", "Files: " + ", ".join(exports.get("files", [])), ""]
     return "\n".join(lines)

@@ -53,7 +53,9 @@ def test_a_pair_ruled_out_in_some_frames_is_averaged_over_the_frames_it_was_scor
     """Outside the prior gate a pair is not scored (probability 0): those frames do not drag its track mean."""
     det = two_objects(5)
     camera_track, lidar_track = track_ids(det, 90.0, 2.5)
-    scores = {f: (np.array([[0.9, 0.2], [0.2, 0.9]]), det.camera_rows[f], det.lidar_rows[f]) for f in range(5)}
+    scores = {
+        f: (np.array([[0.9, 0.2], [0.2, 0.9]]), det.camera_rows[f], det.lidar_rows[f]) for f in range(5)
+    }
     for f in (0, 1):
         scores[f] = (np.array([[0.0, 0.2], [0.2, 0.9]]), det.camera_rows[f], det.lidar_rows[f])
     smoothed = smooth_along_tracks(scores, camera_track, lidar_track, window=4, own_weight=0.3)

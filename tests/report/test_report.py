@@ -236,3 +236,23 @@ def test_the_report_warns_when_a_later_stage_is_not_the_result() -> None:
     assert (
         warning is not None and "Iterative stage explains the frames worse than the Coarse stage" in warning
     )
+
+
+def test_the_extrinsic_is_refined_on_the_ground_texture_and_its_uncertainty_covers_its_error(
+    finished_run: Path, tmp_path: Path
+) -> None:
+    from scipy.spatial.transform import Rotation
+
+    from calibrefine_cli.truth.evaluate import locate_truth
+
+    result = calib("report", "--work", str(finished_run), "--out", str(tmp_path / "r"), "--no-figures")
+    assert result.returncode == 0, result.stderr
+    extrinsic = json.loads((tmp_path / "r" / "extrinsic.json").read_text())
+    assert "ground texture" in extrinsic["method"] and extrinsic["texture_correlation"] > 0.5
+    T = np.asarray(extrinsic["T_camera_lidar"])
+    truth = np.asarray(json.loads(locate_truth(finished_run)[0].read_text())["T_camera_lidar"])
+    translation = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
+    rotation = float(np.degrees(Rotation.from_matrix(T[:3, :3] @ truth[:3, :3].T).magnitude()))
+    assert translation < 0.15 and rotation < 0.3, (translation, rotation)
+    uncertainty = extrinsic["uncertainty"]
+    assert uncertainty["translation_m"] >= translation and uncertainty["rotation_deg"] >= rotation
