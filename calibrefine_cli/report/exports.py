@@ -19,6 +19,7 @@ from calibrefine_cli.report.extrinsic import (
     extrinsic_from_homography,
     extrinsic_from_pnp,
 )
+from calibrefine_cli.report.photometric import FISHEYE_MODELS
 from calibrefine_cli.report.transforms import FrameTransform, camera_info_yaml
 
 PNP_THRESHOLD_PX = 16.0  # pixels at 1920 px width: RANSAC PnP inlier threshold
@@ -267,7 +268,16 @@ def pnp_for_work(work: Path, known: Intrinsics) -> Extrinsic | None:
     points = det.lidar_xyz[np.asarray(pairs["lidar_row"], np.int64)]
     pixels = det.camera_uv[np.asarray(pairs["camera_row"], np.int64)]
     threshold = PNP_THRESHOLD_PX * det.image_size[0] / 1920.0
-    return extrinsic_from_pnp(points, pixels, np.asarray(pairs["frame"]), known.K, known.D, threshold)
+    distortion = known.D
+    if known.distortion_model in FISHEYE_MODELS:
+        # OpenCV's PnP knows only the plumb_bob / rational models: undo a fisheye lens on the pixels first
+        import cv2
+
+        pixels = cv2.fisheye.undistortPoints(
+            pixels.reshape(-1, 1, 2).astype(np.float64), known.K, known.D[:4], P=known.K
+        ).reshape(-1, 2)
+        distortion = np.zeros(5)
+    return extrinsic_from_pnp(points, pixels, np.asarray(pairs["frame"]), known.K, distortion, threshold)
 
 
 def decomposition_for_work(work: Path, H: np.ndarray, known: Intrinsics) -> Extrinsic:
@@ -318,6 +328,7 @@ def refined_on_texture(work: Path, start: Extrinsic, known: Intrinsics) -> Extri
         known.K,
         known.D,
         start.T_camera_lidar,
+        known.distortion_model,
     )
     if texture is None:
         return None

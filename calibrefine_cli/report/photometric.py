@@ -25,6 +25,8 @@ BLUR_LEVELS_PX = (6.0, 3.0, 1.5)
 ROTATION_UNIT_RAD, TRANSLATION_UNIT_M = 0.002, 0.05
 # a refinement that gains less correlation than this over its start, or ends below MIN_CORRELATION, is not used
 MIN_GAIN, MIN_CORRELATION = 0.02, 0.15
+# ROS camera_info distortion models that OpenCV's fisheye module undistorts
+FISHEYE_MODELS = ("equidistant", "fisheye")
 
 
 @dataclass(frozen=True)
@@ -161,7 +163,7 @@ def shift_moves(T: np.ndarray, points: np.ndarray, K: np.ndarray, shift_px: floa
 
 
 def refine_on_texture(
-    T_start: np.ndarray, texture: GroundTexture, K: np.ndarray, resamples: int = 8, seed: int = 0
+    T_start: np.ndarray, texture: GroundTexture, K: np.ndarray, resamples: int = 4, seed: int = 0
 ) -> TextureFit:
     """The extrinsic (4, 4) whose projection of the ground points best matches intensity to grey, from T_start
     (e.g. PnP), with K (3, 3) of the undistorted background; the uncertainty from `resamples` bootstrap resamples
@@ -197,6 +199,7 @@ def ground_texture(
     K: np.ndarray,
     D: np.ndarray,
     T_start: np.ndarray,
+    distortion_model: str = "plumb_bob",
     max_points: int = 40000,
     band_m: float = 0.15,
     seed: int = 0,
@@ -204,7 +207,8 @@ def ground_texture(
     """The search's input from sweeps (each (N, >= 4) x, y, z [m], intensity) and camera frames (each (H, W, 3)
     uint8 BGR) of a static camera: the points within band_m of the ground z = a x + b y + c that T_start (4, 4)
     projects into the image (at most max_points, drawn with `seed`), and the median of the frames undistorted by
-    (K, D). None when the clouds carry no intensity variation or too few ground points are in view."""
+    (K, D) of `distortion_model` (ROS names; "equidistant" is OpenCV's fisheye). None when the clouds carry no
+    intensity variation or too few ground points are in view."""
     import cv2
 
     K, D = np.asarray(K, np.float64), np.asarray(D, np.float64)
@@ -243,6 +247,14 @@ def ground_texture(
     if len(points) > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(len(points), max_points, replace=False))
         points, intensity, sweeps = points[keep], intensity[keep], sweeps[keep]
-    greys = [cv2.undistort(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), K, D) for image in images]
+    if distortion_model in FISHEYE_MODELS:
+        map_x, map_y = cv2.fisheye.initUndistortRectifyMap(
+            K, D[:4], np.eye(3), K, (width, height), cv2.CV_32FC1
+        )
+    else:
+        map_x, map_y = cv2.initUndistortRectifyMap(K, D, None, K, (width, height), cv2.CV_32FC1)
+    greys = [
+        cv2.remap(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), map_x, map_y, cv2.INTER_LINEAR) for image in images
+    ]
     background = np.median(np.stack(greys), axis=0).astype(np.float32)
     return GroundTexture(points, intensity, sweeps, background)

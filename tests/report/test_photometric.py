@@ -72,3 +72,26 @@ def test_clouds_without_intensity_or_ground_in_view_give_no_texture() -> None:
     assert ground_texture(flat, images, (0.0, 0.0, -2.0), K, np.zeros(5), truth) is None
     # the plane 5 m below the points: nothing is within the ground band
     assert ground_texture(clouds, images, (0.0, 0.0, -7.0), K, np.zeros(5), truth) is None
+
+
+def test_a_fisheye_frame_is_undistorted_with_the_fisheye_model() -> None:
+    clouds, images, truth = textured_scene(5)
+    texture = images[0][:, :, 0].astype(np.float32)
+    coefficients = np.array([0.05, -0.01, 0.002, 0.0])
+    # the fisheye image: each of its pixels shows the undistorted texture where the lens maps it from
+    grid = (
+        np.stack(np.meshgrid(np.arange(WIDTH), np.arange(HEIGHT)), axis=-1)
+        .reshape(-1, 1, 2)
+        .astype(np.float64)
+    )
+    source = (
+        cv2.fisheye.undistortPoints(grid, K, coefficients, P=K).reshape(HEIGHT, WIDTH, 2).astype(np.float32)
+    )
+    fisheye = cv2.remap(texture, source[..., 0], source[..., 1], cv2.INTER_LINEAR)
+    frames = [cv2.cvtColor(fisheye.astype(np.uint8), cv2.COLOR_GRAY2BGR)] * 3
+    found = ground_texture(clouds, frames, (0.0, 0.0, -2.0), K, coefficients, truth, "equidistant")
+    plain = ground_texture(clouds, frames, (0.0, 0.0, -2.0), K, coefficients, truth, "plumb_bob")
+    assert found is not None and plain is not None
+    centre = (slice(200, 520), slice(300, 980))
+    error = np.abs(found.background[centre] - texture[centre]).mean()
+    assert error < 3.0 and error < 0.5 * np.abs(plain.background[centre] - texture[centre]).mean()
