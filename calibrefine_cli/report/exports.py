@@ -26,9 +26,9 @@ PNP_THRESHOLD_PX = 16.0  # pixels at 1920 px width: RANSAC PnP inlier threshold
 # an extrinsic less certain than this (90th percentile over frame resamples) carries a warning in every export
 UNCERTAIN_M, UNCERTAIN_DEG = 0.2, 1.0
 # the ground-texture refinement: frames of the last segment it pools; the misalignment (image pixels, RMS) it
-# cannot rule out, whose pose ambiguity is the floor of its uncertainty (on 640 x 360 / 16-channel bags the optimum
-# sat 0.6-1.0 px from truth); how far from its start (PnP) a refinement may move and still be used
-TEXTURE_FRAMES, TEXTURE_SHIFT_PX = 24, 1.0
+# cannot rule out, whose pose ambiguity is the floor of its uncertainty (on the bags it was chosen on, the errors
+# were 0.3-1.3 times the pose ambiguity of 1 px); how far from its start (PnP) a refinement may move and still be used
+TEXTURE_FRAMES, TEXTURE_SHIFT_PX = 24, 1.5
 MAX_TEXTURE_MOVE_M, MAX_TEXTURE_MOVE_DEG = 1.5, 5.0
 
 CONVENTIONS = (

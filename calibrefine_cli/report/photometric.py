@@ -23,6 +23,8 @@ import numpy as np
 BLUR_LEVELS_PX = (6.0, 3.0, 1.5)
 # scale of the search variables: one unit is this much rotation (rad) / translation (m)
 ROTATION_UNIT_RAD, TRANSLATION_UNIT_M = 0.002, 0.05
+# Powell starts per blur level at most
+RESTARTS = 3
 # a refinement that gains less correlation than this over its start, or ends below MIN_CORRELATION, is not used
 MIN_GAIN, MIN_CORRELATION = 0.02, 0.15
 # ROS camera_info distortion models that OpenCV's fisheye module undistorts
@@ -124,19 +126,26 @@ def _search(
     images: list[np.ndarray],
     weights: np.ndarray | None,
 ) -> np.ndarray:
-    """T after Powell's method on each blurred image in turn (coarse to fine)."""
+    """T after Powell's method on each blurred image in turn (coarse to fine); on each, Powell starts again from
+    its result (fresh directions: the optimum lies on a long, flat ridge) until a start gains less than 1e-4, at
+    most RESTARTS times."""
     from scipy.optimize import minimize
 
     for image in images:
-        found = minimize(
-            lambda step, image=image, start=T: (
-                -correlation(_compose(start, step), texture.points, texture.intensity, image, K, weights)
-            ),
-            np.zeros(6),
-            method="Powell",
-            options={"xtol": 0.05, "ftol": 1e-5, "maxfev": 1500},
-        )
-        T = _compose(T, np.asarray(found.x, float))
+        best = -correlation(T, texture.points, texture.intensity, image, K, weights)
+        for _ in range(RESTARTS):
+            found = minimize(
+                lambda step, image=image, start=T: (
+                    -correlation(_compose(start, step), texture.points, texture.intensity, image, K, weights)
+                ),
+                np.zeros(6),
+                method="Powell",
+                options={"xtol": 0.05, "ftol": 1e-5, "maxfev": 1500},
+            )
+            T = _compose(T, np.asarray(found.x, float))
+            gained, best = best - float(found.fun), float(found.fun)
+            if gained < 1e-4:
+                break
     return T
 
 
