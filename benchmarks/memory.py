@@ -1,13 +1,14 @@
 """Peak memory of `calib refine BAG` by bag length: flat in the number of sweeps?
 
-Usage: python benchmarks/memory.py [--frames 300 3000] [--objects 20] [--bags DIR] [--label-free]
+Usage: python benchmarks/memory.py [--frames 300 3000] [--objects 20] [--bags DIR] [--label-free] [--small]
 
 A site matcher is trained label-free on a 300-sweep bag A of the site (seed 101); then bag B (seed 102) of each
 length is calibrated with it (`calib refine B --model A.calib/match/model.pt`; with --label-free, from scratch
 instead). For each run it prints the peak resident memory of the largest process (ru_maxrss, file pages of the
 memory-mapped frames included) and the peak anonymous memory (heap: RssAnon) of the whole process tree, summed over
 its processes and sampled every 50 ms, with their ratios to the shortest bag's. Target (issue 25): the longest within
-1.2x of the shortest. 1080p / 32 channels, like benchmarks/refine.py. Run it alone on the machine.
+1.2x of the shortest. 1080p / 32 channels, like benchmarks/refine.py; --small: 640 x 360 / 16 channels (the
+simulator makes 3,000 such sweeps in minutes). Run it alone on the machine.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import threading
 import time
 from pathlib import Path
 
-from common import calib, site_bag
+from common import SMALL, calib, site_bag
 
 
 def _children(pid: int) -> list[int]:
@@ -96,21 +97,23 @@ def main() -> None:
     parser.add_argument(
         "--label-free", action="store_true", help="calibrate each B from scratch, no site matcher"
     )
+    parser.add_argument("--small", action="store_true", help="640 x 360 / 16-channel bags instead of 1080p")
     args = parser.parse_args()
+    scene = {**(SMALL if args.small else {}), "objects": args.objects}
     with tempfile.TemporaryDirectory() as temporary:
         bags = args.bags or Path(temporary)
         bags.mkdir(parents=True, exist_ok=True)
         model: list[str] = []
         if not args.label_free:
             work_a = bags / f"memory_a{args.objects}.calib"
-            calib("refine", str(site_bag(bags, 101, 300, objects=args.objects)), "--work", str(work_a), "-q")
+            calib("refine", str(site_bag(bags, 101, 300, **scene)), "--work", str(work_a), "-q")
             model = ["--model", str(work_a / "match" / "model.pt")]
         print(
             f"{args.objects} objects, {'label-free' if args.label_free else 'with the site matcher of bag A'}"
         )
         first: tuple[float, float] | None = None
         for frames in sorted(args.frames):
-            bag = site_bag(bags, 102, frames, objects=args.objects)
+            bag = site_bag(bags, 102, frames, **scene)
             work = Path(temporary) / f"b{frames}.calib"
             seconds, largest, anonymous = measured_refine(str(bag), "--work", str(work), *model)
             first = first or (largest, anonymous)
