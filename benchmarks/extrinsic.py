@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 from common import site_bag
-from scipy.spatial.transform import Rotation
 
 from calibrefine_cli.config import Config
 from calibrefine_cli.io.artifacts import read_json
@@ -31,13 +30,8 @@ from calibrefine_cli.report.exports import (
     pnp_for_work,
     refined_on_texture,
 )
+from calibrefine_cli.report.extrinsic import pose_difference
 from calibrefine_cli.truth.evaluate import locate_truth
-
-
-def errors(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    translation = float(np.linalg.norm(T[:3, 3] - truth[:3, 3]))
-    rotation = float(np.degrees(Rotation.from_matrix(T[:3, :3] @ truth[:3, :3].T).magnitude()))
-    return translation, rotation
 
 
 def report(work: Path) -> None:
@@ -54,9 +48,9 @@ def report(work: Path) -> None:
     refined = refined_on_texture(work, pnp or decomposition, known)
     seconds = time.perf_counter() - started
     final = refined or pnp or decomposition
-    t_final, r_final = errors(final.T_camera_lidar, truth)
-    t_pnp, r_pnp = errors(pnp.T_camera_lidar, truth) if pnp else (float("nan"), float("nan"))
-    t_dec, r_dec = errors(decomposition.T_camera_lidar, truth)
+    t_final, r_final = pose_difference(final.T_camera_lidar, truth)
+    t_pnp, r_pnp = pose_difference(pnp.T_camera_lidar, truth) if pnp else (float("nan"), float("nan"))
+    t_dec, r_dec = pose_difference(decomposition.T_camera_lidar, truth)
     u_m, u_deg = final.uncertainty_m or float("nan"), final.uncertainty_deg or float("nan")
     covered = "yes" if u_m >= t_final and u_deg >= r_final else "no"
     print(

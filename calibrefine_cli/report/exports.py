@@ -18,6 +18,7 @@ from calibrefine_cli.report.extrinsic import (
     camera_info_from_yaml,
     extrinsic_from_homography,
     extrinsic_from_pnp,
+    pose_difference,
 )
 from calibrefine_cli.report.photometric import FISHEYE_MODELS
 from calibrefine_cli.report.transforms import FrameTransform, camera_info_yaml
@@ -293,13 +294,12 @@ def decomposition_for_work(work: Path, H: np.ndarray, known: Intrinsics) -> Extr
     return extrinsic_from_homography(H, known.K, (a, b, c + height), xy)
 
 
-def _segment_frames(work: Path, count: int) -> list[int]:
-    """Up to `count` frames spread over the last segment of the refine stage (the camera as it ends the bag)."""
+def _segment_frames(work: Path, total: int, count: int) -> list[int]:
+    """Up to `count` of the `total` frames, spread over the last segment of the refine stage (the camera as it
+    ends the bag)."""
     from calibrefine_cli.detect.sweeps import sample_indices
-    from calibrefine_cli.io.extract import FrameStore
     from calibrefine_cli.refine.files import Calibration
 
-    total = len(FrameStore(WorkDir(work).extract))
     first, last = 0, total - 1
     calibration = WorkDir(work).calibration("refine")
     if calibration.is_file():
@@ -312,13 +312,11 @@ def _segment_frames(work: Path, count: int) -> list[int]:
 def refined_on_texture(work: Path, start: Extrinsic, known: Intrinsics) -> Extrinsic | None:
     """`start` refined on the ground texture of TEXTURE_FRAMES frames of the last segment, or None when the
     clouds carry no intensity, the texture does not settle it or the refinement moves implausibly far."""
-    from scipy.spatial.transform import Rotation
-
     from calibrefine_cli.io.extract import FrameStore
     from calibrefine_cli.report.photometric import ground_texture, refine_on_texture, shift_moves
 
     store = FrameStore(WorkDir(work).extract)
-    frames = _segment_frames(work, TEXTURE_FRAMES)
+    frames = _segment_frames(work, len(store), TEXTURE_FRAMES)
     ground = read_json(WorkDir(work).ground)
     plane = (float(ground["a"]), float(ground["b"]), float(ground["c"]))
     texture = ground_texture(
@@ -333,12 +331,7 @@ def refined_on_texture(work: Path, start: Extrinsic, known: Intrinsics) -> Extri
     if texture is None:
         return None
     fit = refine_on_texture(start.T_camera_lidar, texture, known.K)
-    moved_m = float(np.linalg.norm(fit.T_camera_lidar[:3, 3] - start.translation))
-    moved_deg = float(
-        np.degrees(
-            Rotation.from_matrix(fit.T_camera_lidar[:3, :3] @ start.T_camera_lidar[:3, :3].T).magnitude()
-        )
-    )
+    moved_m, moved_deg = pose_difference(fit.T_camera_lidar, start.T_camera_lidar)
     if not fit.improved or moved_m > MAX_TEXTURE_MOVE_M or moved_deg > MAX_TEXTURE_MOVE_DEG:
         return None
     floor_m, floor_deg = shift_moves(fit.T_camera_lidar, texture.points, known.K, TEXTURE_SHIFT_PX)

@@ -53,6 +53,15 @@ class Extrinsic:
         return Rotation.from_matrix(self.T_camera_lidar[:3, :3]).as_euler("xyz")
 
 
+def pose_difference(T: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """How far the pose T (4, 4) is from `reference` (4, 4): translation (m) and rotation angle (deg)."""
+    from scipy.spatial.transform import Rotation
+
+    translation = float(np.linalg.norm(T[:3, 3] - reference[:3, 3]))
+    rotation = float(np.degrees(Rotation.from_matrix(T[:3, :3] @ reference[:3, :3].T).magnitude()))
+    return translation, rotation
+
+
 def extrinsic_from_homography(
     H: np.ndarray, K: np.ndarray, plane: tuple[float, float, float], in_view_xy: np.ndarray
 ) -> Extrinsic:
@@ -139,7 +148,6 @@ def extrinsic_from_pnp(
     distortion D: RANSAC PnP (threshold_px), then Levenberg-Marquardt on the inliers. The uncertainty is the 90th
     percentile, over `resamples` bootstrap resamples of the frames (N,), of how far the refit moves (m, deg).
     None when PnP finds no consistent pose."""
-    from scipy.spatial.transform import Rotation
 
     points, pixels = np.asarray(points, np.float64), np.asarray(pixels, np.float64)
     K, D = np.asarray(K, np.float64), np.asarray(D, np.float64)
@@ -158,8 +166,9 @@ def extrinsic_from_pnp(
         refit = _pnp(points[sample], pixels[sample], K, D, threshold_px)
         if refit is None:
             continue
-        moves_m.append(float(np.linalg.norm(refit[0][:3, 3] - T[:3, 3])))
-        moves_deg.append(float(np.degrees(Rotation.from_matrix(refit[0][:3, :3] @ T[:3, :3].T).magnitude())))
+        move_m, move_deg = pose_difference(refit[0], T)
+        moves_m.append(move_m)
+        moves_deg.append(move_deg)
     return Extrinsic(
         T,
         residual,

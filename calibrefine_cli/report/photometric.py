@@ -177,9 +177,8 @@ def refine_on_texture(
     """The extrinsic (4, 4) whose projection of the ground points best matches intensity to grey, from T_start
     (e.g. PnP), with K (3, 3) of the undistorted background; the uncertainty from `resamples` bootstrap resamples
     of the sweeps, each searched again at the finest blur from the result."""
-    from scipy.spatial.transform import Rotation
-
     from calibrefine_cli.geometry.sampling import frame_resamples
+    from calibrefine_cli.report.extrinsic import pose_difference
 
     width = texture.background.shape[1]
     images = [_blurred(texture.background, sigma * width / 1920.0) for sigma in BLUR_LEVELS_PX]
@@ -190,8 +189,9 @@ def refine_on_texture(
     for sample in frame_resamples(texture.sweeps, resamples, seed):
         weights = np.bincount(sample, minlength=len(texture.sweeps)).astype(np.float64)
         refit = _search(T, texture, K, images[-1:], weights)
-        moves_m.append(float(np.linalg.norm(refit[:3, 3] - T[:3, 3])))
-        moves_deg.append(float(np.degrees(Rotation.from_matrix(refit[:3, :3] @ T[:3, :3].T).magnitude())))
+        move_m, move_deg = pose_difference(refit, T)
+        moves_m.append(move_m)
+        moves_deg.append(move_deg)
     return TextureFit(
         T,
         start,
@@ -231,10 +231,9 @@ def ground_texture(
         finite = np.isfinite(cloud[:, :4]).all(axis=1)
         ground = finite & (np.abs(cloud[:, 2] - (a * cloud[:, 0] + b * cloud[:, 1] + c)) < band_m)
         points = cloud[ground, :3]
-        camera = points @ T_start[:3, :3].T + T_start[:3, 3]
-        front = camera[:, 2] > 1.0
+        front = points @ T_start[2, :3] + T_start[2, 3] > 1.0
         pixels = np.zeros((len(points), 2))
-        pixels[front] = (camera[front, :2] / camera[front, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
+        pixels[front] = _pixels(T_start, points[front], K)
         margin_u, margin_v = 0.03 * width, 0.03 * height
         inside = (
             front
