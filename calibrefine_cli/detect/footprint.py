@@ -9,6 +9,8 @@ track's motion), and each frame's visible extent is then extended away from the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from calibrefine_cli.geometry.tracks import build_tracks
@@ -16,7 +18,7 @@ from calibrefine_cli.geometry.tracks import build_tracks
 
 def complete_footprints(
     rect_xy: np.ndarray,
-    points_xy: np.ndarray,
+    points_xy: np.ndarray | Callable[[np.ndarray], np.ndarray],
     frame_rows: list[np.ndarray],
     track_gate_m: float = 2.5,
     min_track: int = 3,
@@ -27,7 +29,8 @@ def complete_footprints(
     """(N, 2) float64 completed footprint centers, m, LiDAR frame (the sensor at the origin).
 
     rect_xy: (N, 2) centers of the clusters' minimum-area rectangles, m.
-    points_xy: (N, K, 2) a sample of each cluster's points (x, y), m.
+    points_xy: (N, K, 2) a sample of each cluster's points (x, y), m; or a function of row indices (M,)
+    returning their (M, K, 2) samples (so a long bag's samples need not be in memory at once).
     frame_rows: per frame, the rows of rect_xy detected in that frame.
     The heading at a track position is the direction of the track's displacement over +-heading_span
     frames; where that is shorter than min_motion_m (a waiting car) the cluster keeps its rectangle center,
@@ -48,7 +51,7 @@ def complete_footprints(
             continue
         along = motion[moving] / length[moving, None]  # (M, 2) unit heading
         across = np.column_stack([-along[:, 1], along[:, 0]])
-        points = points_xy[rows[moving]]  # (M, K, 2)
+        points = points_xy(rows[moving]) if callable(points_xy) else points_xy[rows[moving]]  # (M, K, 2)
         on_along = np.einsum("mkd,md->mk", points, along)
         on_across = np.einsum("mkd,md->mk", points, across)
         low = np.column_stack([on_along.min(1), on_across.min(1)])  # (M, 2) visible extent, near/far edges

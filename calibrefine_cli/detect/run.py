@@ -18,6 +18,7 @@ from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign
 from calibrefine_cli.detect.lidar import Clusters
 from calibrefine_cli.detect.sweeps import ImportedBoxes, LidarPipeline, sample_indices
 from calibrefine_cli.errors import AmbiguousError, InputError
+from calibrefine_cli.io.arrays import MemoryRows, Rows, RowSink
 from calibrefine_cli.io.artifacts import rows_by_frame
 from calibrefine_cli.io.extract import FrameStore
 
@@ -104,14 +105,14 @@ LIDAR_ROW_COLUMNS = (
 
 @dataclass
 class Detections:
-    """The detect stage's output (detect/*.parquet, crops.npz, points.npz, ground.json)."""
+    """The detect stage's output (detect/*.parquet, crops.npy, points.npy, ground.json)."""
 
     camera: dict[
         str, np.ndarray
     ]  # camera.parquet: frame, det, box u0 v0 u1 v1, center u v (px), label, score
     lidar: dict[str, np.ndarray]  # lidar.parquet: LIDAR_ROW_COLUMNS and rect_x, rect_y
-    crops: np.ndarray  # (Nc, S, S, 3) uint8 BGR box crops
-    points: np.ndarray  # (Nl, P, 4) float32 point samples of the clusters
+    crops: RowSink  # (Nc, S, S, 3) uint8 BGR box crops (in memory, or streamed to a file)
+    points: RowSink  # (Nl, P, 4) float32 point samples of the clusters (likewise)
     ground: tuple[float, float, float]  # z = a x + b y + c, LiDAR frame, m
     counts: dict[str, Any]
 
@@ -158,22 +159,16 @@ def _camera_model(store: FrameStore, camera: CameraDetectConfig, reduction: int)
 
 @dataclass
 class _FrameRows:
-    """What the frame loop gathers, frame by frame."""
+    """What the frame loop gathers, frame by frame (crops and point samples go straight to their sinks)."""
 
+    crops: RowSink
+    samples: RowSink
     camera: dict[str, list[Any]] = field(
         default_factory=lambda: {
             k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
         }
     )
     lidar: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in LIDAR_ROW_COLUMNS})
-    crops: list[np.ndarray] = field(default_factory=list)
-    samples: list[np.ndarray] = field(default_factory=list)
-
-    def stacked(self, crop_px: int, sample_points: int) -> tuple[np.ndarray, np.ndarray]:
-        """(crops (Nc, S, S, 3) uint8, point samples (Nl, P, 4) float32) of all frames."""
-        crops = np.concatenate(self.crops) if self.crops else np.zeros((0, crop_px, crop_px, 3), np.uint8)
-        points = np.concatenate(self.samples) if self.samples else np.zeros((0, sample_points, 4), np.float32)
-        return crops, points
 
 
 def _detect_loop(
@@ -186,13 +181,13 @@ def _detect_loop(
     reduction: int,
     timings: dict[str, float],
     progress: Progress | None,
-) -> _FrameRows:
+    rows: _FrameRows,
+) -> None:
     """Camera detection of every frame here (the next image decoded on a thread), LiDAR clusters from the
     runner, whose requests are topped up as replies are consumed (requests: all, and the next to send)."""
     import time
 
     count = len(store)
-    rows = _FrameRows()
     ready: deque[Clusters] = deque()
     pending, next_request = requests
 
@@ -231,7 +226,6 @@ def _detect_loop(
             _append_clusters(rows.lidar, frame, clusters)
             if progress:
                 progress(frame + 1, count)
-    return rows
 
 
 def detect_frames(
@@ -239,8 +233,13 @@ def detect_frames(
     camera: CameraDetectConfig,
     lidar: LidarDetectConfig,
     progress: Progress | None = None,
+    crops: RowSink | None = None,
+    samples: RowSink | None = None,
 ) -> Detections:
     """Detect objects in every frame: camera and LiDAR tables, crops, point samples, the ground plane.
+
+    crops, samples: where the (S, S, 3) uint8 crops and (P, 4) float32 point samples go as they are made
+    (an `io.arrays.NpyRowWriter` keeps a long bag's out of memory); in memory when not given.
 
     Bags of at least `lidar.parallel_min_frames` frames detect LiDAR objects in a second (spawned)
     process while this one detects camera objects, with the next image decoded on a thread; on 2 cores
@@ -271,7 +270,11 @@ def detect_frames(
         ground, lidar_background_s = runner.result()
         background_s = time.perf_counter() - started
         loop_started = time.perf_counter()
-        rows = _detect_loop(
+        rows = _FrameRows(
+            crops if crops is not None else MemoryRows((camera.crop_px, camera.crop_px, 3), np.uint8),
+            samples if samples is not None else MemoryRows((lidar.sample_points, 4), np.float32),
+        )
+        _detect_loop(
             store,
             camera,
             camera_model,
@@ -281,6 +284,7 @@ def detect_frames(
             reduction,
             timings,
             progress,
+            rows,
         )
         frames_wall_s = time.perf_counter() - loop_started
     finally:
@@ -289,7 +293,7 @@ def detect_frames(
     lidar_table["rect_x"], lidar_table["rect_y"] = lidar_table["fx"].copy(), lidar_table["fy"].copy()
     if lidar.detector == "background" and lidar.footprint_completion and len(lidar_table["frame"]):
         lidar_table["fx"], lidar_table["fy"] = _completed_footprints(
-            lidar_table, np.concatenate(rows.samples), count, lidar.footprint_size_percentile
+            lidar_table, rows.samples, count, lidar.footprint_size_percentile
         ).T
     counts = {
         "frames": count,
@@ -306,20 +310,23 @@ def detect_frames(
             "frames_s": round(frames_wall_s, 3),
         },
     }
-    crops, points = rows.stacked(camera.crop_px, lidar.sample_points)
     plane = (float(ground[0]), float(ground[1]), float(ground[2]))
     return Detections(
-        {k: np.array(v) for k, v in rows.camera.items()}, lidar_table, crops, points, plane, counts
+        {k: np.array(v) for k, v in rows.camera.items()}, lidar_table, rows.crops, rows.samples, plane, counts
     )
 
 
 def _completed_footprints(
-    table: dict[str, np.ndarray], samples: np.ndarray, frames: int, size_percentile: float
+    table: dict[str, np.ndarray], samples: Rows, frames: int, size_percentile: float
 ) -> np.ndarray:
     """(N, 2) completed footprint centers of the N clusters of `table` (see detect/footprint.py), m.
 
-    samples: (N, K, 4) point samples relative to each cluster's mean point (x, y, z, intensity)."""
-    points_xy = samples[:, :, :2].astype(np.float64) + np.column_stack([table["x"], table["y"]])[:, None, :]
+    samples: (N, K, 4) point samples relative to each cluster's mean point (x, y, z, intensity), read by rows."""
+    means = np.column_stack([table["x"], table["y"]])
+
+    def points_xy(rows: np.ndarray) -> np.ndarray:
+        return samples[rows][:, :, :2].astype(np.float64) + means[rows][:, None, :]
+
     rect = np.column_stack([table["fx"], table["fy"]]).astype(np.float64)
     return complete_footprints(
         rect, points_xy, rows_by_frame(table["frame"], frames), size_percentile=size_percentile

@@ -9,7 +9,6 @@ Layout of `<work>/extract/` (documented in docs/artifacts.md):
 
 from __future__ import annotations
 
-import mmap
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from calibrefine_cli.config import ExtractConfig
 from calibrefine_cli.errors import ArtifactError, BagError, InputError
+from calibrefine_cli.io.arrays import PositionalFile
 from calibrefine_cli.io.artifacts import atomic_open, read_json, read_table, write_json, write_table
 from calibrefine_cli.io.bag import find_topics, iter_messages, open_bag, stamp_ns
 from calibrefine_cli.io.images import (
@@ -304,15 +304,16 @@ def extract_bag(
 
 
 class FrameStore:
-    """Random access to the extracted frames (memory-mapped blobs; nothing is loaded up front)."""
+    """Random access to the extracted frames: each image or cloud is read from its blob when asked for
+    (positional reads, not memory maps, so a long bag's frames stay in the page cache, not in the process)."""
 
     def __init__(self, extract_dir: Path) -> None:
         self.directory = extract_dir
         self.table = read_table(extract_dir / "frames.parquet")
         # a pooled work dir (several captures of one site) keeps each capture's blobs where they are
         sources = capture_sources(extract_dir)
-        self._images = [_map(source / "images.bin") for source in sources]
-        self._clouds = [_map(source / "clouds.bin") for source in sources]
+        self._images = [_open_blob(source / "images.bin") for source in sources]
+        self._clouds = [_open_blob(source / "clouds.bin") for source in sources]
         self._capture = np.asarray(self.table.get("capture", np.zeros(len(self.table["frame"]), np.int64)))
         self._check_blobs(sources)
         info_path = sources[0] / "camera_info.json"
@@ -330,9 +331,9 @@ class FrameStore:
                 ("images.bin", self._images[index], image_end),
                 ("clouds.bin", self._clouds[index], cloud_end),
             ):
-                if len(blob) < end:
+                if blob.size() < end:
                     raise ArtifactError(
-                        f"{source / name}: {len(blob)} bytes, but its frame table needs {end}; the file was "
+                        f"{source / name}: {blob.size()} bytes, but its frame table needs {end}; the file was "
                         "truncated after extract: rerun `calib extract --force`"
                     )
 
@@ -347,7 +348,7 @@ class FrameStore:
     def image_bytes(self, frame: int) -> bytes:
         start = int(self.table["image_offset"][frame])
         images = self._images[int(self._capture[frame])]
-        return bytes(images[start : start + int(self.table["image_size"][frame])])
+        return images.read(start, int(self.table["image_size"][frame]))
 
     def image(self, frame: int, reduction: int = 1) -> np.ndarray:
         """(H, W, 3) uint8 BGR; with `reduction` 2, 4 or 8, about that many times smaller per side."""
@@ -374,7 +375,7 @@ class FrameStore:
         if count == 0:
             return np.zeros((0, 5), np.float32)
         clouds = self._clouds[int(self._capture[frame])]
-        return np.frombuffer(clouds, np.float32, count * 5, start).reshape(count, 5)
+        return np.frombuffer(clouds.read(start, count * 20), np.float32).reshape(count, 5)
 
 
 CAPTURES_FILE = "captures.json"  # in a pooled extract dir: {"extract_dirs": [...]}, one per capture
@@ -389,10 +390,7 @@ def capture_sources(extract_dir: Path) -> list[Path]:
     return [Path(entry) for entry in read_json(listing)["extract_dirs"]]
 
 
-def _map(path: Path) -> Any:
+def _open_blob(path: Path) -> PositionalFile:
     if not path.exists():
         raise InputError(f"{path}: missing; run `calib extract` first")
-    if path.stat().st_size == 0:
-        return b""
-    with open(path, "rb") as stream:
-        return mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)
+    return PositionalFile(path)

@@ -76,11 +76,11 @@ class WorkDir:
 
     @property
     def crops(self) -> Path:
-        return self.root / "detect" / "crops.npz"
+        return self.root / "detect" / "crops.npy"
 
     @property
     def points(self) -> Path:
-        return self.root / "detect" / "points.npz"
+        return self.root / "detect" / "points.npy"
 
     @property
     def ground(self) -> Path:

@@ -23,6 +23,7 @@ from torch import nn
 from calibrefine_cli.config import MatchConfig, narrowed
 from calibrefine_cli.errors import ModelError
 from calibrefine_cli.geometry.sampling import greedy_match
+from calibrefine_cli.io.arrays import Rows
 from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.learning import (
     ema_update,
@@ -41,8 +42,8 @@ Progress = Callable[[int, int], None]
 @dataclass
 class TrainingData:
     detections: DetectionSet
-    crops: np.ndarray  # (Nc, S, S, 3) uint8 BGR
-    points: np.ndarray  # (Nl, P, 4) float32
+    crops: Rows  # (Nc, S, S, 3) uint8 BGR (an array, or rows read from a file)
+    points: Rows  # (Nl, P, 4) float32
     positives: set[tuple[int, int]]  # (camera row, lidar row)
     camera_class: np.ndarray  # (Nc,) class index or -1
     lidar_class: np.ndarray  # (Nl,) class index or -1

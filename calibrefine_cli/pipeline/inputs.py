@@ -6,19 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrefine_cli.io.artifacts import read_json, read_npz, read_table
+from calibrefine_cli.io.arrays import NpyRows
+from calibrefine_cli.io.artifacts import read_json, read_table
 from calibrefine_cli.io.detections import DetectionSet, load_detections
 from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.match.train import TrainingData
 
 
 def training_data(work: Path, det: DetectionSet | None = None) -> TrainingData:
-    """The CFD's inputs of a detected work dir: detections, crops (Nc, S, S, 3) and point samples (Nl, P, 4),
-    with no labels yet."""
+    """The CFD's inputs of a detected work dir: detections, crops (Nc, S, S, 3) and point samples (Nl, P, 4)
+    (read by rows from their files when asked for), with no labels yet."""
     det = det or load_detections(work)
     paths = WorkDir(work)
-    crops = read_npz(paths.crops)["crops"]
-    points = read_npz(paths.points)["points"]
+    crops, points = NpyRows(paths.crops), NpyRows(paths.points)
     return TrainingData(
         det, crops, points, set(), np.full(len(crops), -1, np.int64), np.full(len(points), -1, np.int64)
     )

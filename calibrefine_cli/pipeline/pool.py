@@ -18,14 +18,8 @@ def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[Stag
     coarse and refine stages then fit one H to all of them."""
     import numpy as np
 
-    from calibrefine_cli.io.artifacts import (
-        read_json,
-        read_npz,
-        read_table,
-        write_json,
-        write_npz,
-        write_table,
-    )
+    from calibrefine_cli.io.arrays import NpyRows, NpyRowWriter
+    from calibrefine_cli.io.artifacts import read_json, read_table, write_json, write_table
     from calibrefine_cli.io.extract import CAPTURES_FILE
 
     sources = [capture.resolve() for capture in captures]
@@ -70,15 +64,18 @@ def run_pool(work: Path, captures: list[Path], force: bool = False) -> list[Stag
             [t["frame"] + offset for t, offset in zip(tables, offsets, strict=False)]
         )
         write_table(detect_dir / name, table)
-    for name, key in (("crops.npz", "crops"), ("points.npz", "points")):
-        write_npz(
-            detect_dir / name, {key: np.concatenate([read_npz(s / "detect" / name)[key] for s in sources])}
-        )
+    for name in ("crops.npy", "points.npy"):
+        parts = [NpyRows(source / "detect" / name) for source in sources]
+        with NpyRowWriter(detect_dir / name, parts[0].shape[1:], parts[0].dtype) as pooled_rows:
+            for part in parts:
+                for start in range(0, len(part), 4096):  # a few rows at a time: long captures stay on disk
+                    pooled_rows.append(part[start : start + 4096])
+            pooled_rows.commit()
     grounds = [read_json(WorkDir(source).ground) for source in sources]
     ground = {k: float(np.mean([g[k] for g in grounds])) for k in ("a", "b", "c")}
     write_json(detect_dir / "ground.json", {"equation": grounds[0]["equation"], **ground})
     detect_run.finish(
-        ["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"],
+        ["camera.parquet", "lidar.parquet", "crops.npy", "points.npy", "ground.json"],
         {"frames": int(offsets[-1]), "captures": len(sources)},
     )
     return [finished(extract_dir, "extract", False), finished(detect_dir, "detect", False)]

@@ -62,25 +62,38 @@ def run_detect(
     stage = CachedStage(work, "detect", params, inputs, force)
     if stage.is_current():
         return stage.skipped()
+    import numpy as np
+
     from calibrefine_cli.detect.run import detect_frames
-    from calibrefine_cli.io.artifacts import write_json, write_npz, write_table
+    from calibrefine_cli.io.arrays import NpyRowWriter
+    from calibrefine_cli.io.artifacts import write_json, write_table
     from calibrefine_cli.io.extract import FrameStore
     from calibrefine_cli.pipeline.preload import preload_in_background
 
     if preload is not None:
         preload.extend(filter(None, [preload_in_background()]))
     stage.begin()
-    found = detect_frames(FrameStore(WorkDir(work).extract), config.camera, config.lidar, progress("detect"))
-    write_table(WorkDir(work).camera_table, found.camera)
-    write_table(WorkDir(work).lidar_table, found.lidar)
-    write_npz(WorkDir(work).crops, {"crops": found.crops})
-    write_npz(WorkDir(work).points, {"points": found.points})
+    paths = WorkDir(work)
+    for legacy in ("crops.npz", "points.npz"):  # the layout of calibrefine 0.1
+        (paths.detect / legacy).unlink(missing_ok=True)
+    crop_shape = (config.camera.crop_px, config.camera.crop_px, 3)
+    with (
+        NpyRowWriter(paths.crops, crop_shape, np.uint8) as crops,
+        NpyRowWriter(paths.points, (config.lidar.sample_points, 4), np.float32) as samples,
+    ):
+        found = detect_frames(
+            FrameStore(paths.extract), config.camera, config.lidar, progress("detect"), crops, samples
+        )
+        write_table(paths.camera_table, found.camera)
+        write_table(paths.lidar_table, found.lidar)
+        crops.commit()
+        samples.commit()
     a, b, c = found.ground
     write_json(
         WorkDir(work).ground, {"equation": "z = a*x + b*y + c (LiDAR frame, m)", "a": a, "b": b, "c": c}
     )
     return stage.finish(
-        ["camera.parquet", "lidar.parquet", "crops.npz", "points.npz", "ground.json"], found.counts
+        ["camera.parquet", "lidar.parquet", "crops.npy", "points.npy", "ground.json"], found.counts
     )
 
 

@@ -99,7 +99,7 @@ def test_lidar_worker_process_gives_the_same_tables_as_one_process(small_bag: Pa
         result = run_detect(tmp_path, config, force=True)
         assert result.manifest["counts"]["lidar_worker_process"] == (parallel_min_frames == 0)
         lidar = read_table(tmp_path / "detect" / "lidar.parquet")
-        points = np.load(tmp_path / "detect" / "points.npz")["points"]
+        points = np.load(tmp_path / "detect" / "points.npy")
         tables.append((lidar, points))
     (one, one_points), (two, two_points) = tables
     assert len(one["frame"]) > 0
