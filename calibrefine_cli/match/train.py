@@ -144,7 +144,7 @@ def frame_logits(
     frame: int,
     device: torch.device,
     image_size: tuple[int, int],
-    cache: dict[str, Any] | None = None,
+    cache: EncodingCache | None = None,
     plausible: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
     """Logits (C, L) of all camera x LiDAR pairs of one frame, with the rows and branch outputs.
@@ -158,8 +158,8 @@ def frame_logits(
     keep_l = np.ones(len(lidar_rows), bool) if plausible is None else plausible.any(axis=0)
     rows_c, rows_l = camera_rows[keep_c], lidar_rows[keep_l]
     if cache is not None:
-        z_c, c_c = cache["z_c"][rows_c], cache["c_c"][rows_c]
-        z_l, c_l = cache["z_l"][rows_l], cache["c_l"][rows_l]
+        z_c, c_c = cache.camera.take(rows_c)
+        z_l, c_l = cache.lidar.take(rows_l)
     else:
         z_c, c_c = model.encode_images(_crops_tensor(data.crops[rows_c], device))
         z_l, c_l = model.encode_points(torch.from_numpy(data.points[rows_l]).to(device))
@@ -368,22 +368,71 @@ def _batch_loss(
     return loss
 
 
+class _EncodedRows:
+    """Branch outputs of sorted unique `rows`, encoded in fixed batches of `batch_size` consecutive rows
+    when a frame first asks for one of them, and dropped once no later frame needs them: the same batches
+    (so the same values) as encoding every row up front, in memory that does not grow with the bag."""
+
+    def __init__(
+        self,
+        rows: np.ndarray,
+        encode: Callable[[np.ndarray], tuple[torch.Tensor, ...]],
+        batch_size: int,
+    ) -> None:
+        self.rows, self.encode, self.batch_size = rows, encode, batch_size
+        self.batches: dict[int, tuple[torch.Tensor, ...]] = {}
+        self.empty: tuple[torch.Tensor, ...] | None = None  # (0, D) outputs, for a frame that needs no row
+
+    def take(self, wanted: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """The outputs (one tensor per branch output, (len(wanted), D)) of rows `wanted` (all in `rows`)."""
+        positions = np.searchsorted(self.rows, wanted)
+        needed = np.unique(positions // self.batch_size)
+        for batch in needed:
+            if batch not in self.batches:
+                first = int(batch) * self.batch_size
+                self.batches[int(batch)] = self.encode(self.rows[first : first + self.batch_size])
+                self.empty = tuple(output[:0] for output in self.batches[int(batch)])
+        if not len(needed):
+            if self.empty is None:
+                self.empty = tuple(output[:0] for output in self.encode(self.rows[: self.batch_size]))
+            return self.empty
+        # every batch but the last of all is full, and the last sorts last: local index = rank * size + offset
+        local = torch.from_numpy(
+            np.searchsorted(needed, positions // self.batch_size) * self.batch_size
+            + positions % self.batch_size
+        )
+        outputs = zip(*(self.batches[int(batch)] for batch in needed), strict=True)
+        return tuple(torch.cat(parts)[local.to(parts[0].device)] for parts in outputs)
+
+    def release_below(self, row: int) -> None:
+        """Drop the batches whose rows all lie below `row`."""
+        end = int(np.searchsorted(self.rows, row))
+        for batch in [b for b in self.batches if (b + 1) * self.batch_size <= end]:
+            del self.batches[batch]
+
+
+@dataclass
+class EncodingCache:
+    """The camera and LiDAR branch outputs of the rows a scoring pass needs (see `encoding_cache`)."""
+
+    camera: _EncodedRows
+    lidar: _EncodedRows
+
+
 @torch.no_grad()
-def encode_rows(
+def encoding_cache(
     model: CommonFeatureDiscriminator,
     data: TrainingData,
     frames: list[int],
     device: torch.device,
     batch_size: int = 64,
     plausible: dict[int, np.ndarray] | None = None,
-) -> dict[str, torch.Tensor]:
-    """Branch outputs of every camera and LiDAR row of `frames`, encoded in batches of `batch_size` (64: the
-    activations of a batch stay in cache; 1.5x faster on 2 cores than 256) by the eval-mode model, its image
-    encoder with BatchNorm folded into the convolutions (`folded_for_inference`).
+) -> EncodingCache:
+    """Branch outputs of every camera and LiDAR row of `frames`, encoded on demand in batches of `batch_size`
+    (64: the activations of a batch stay in cache; 1.5x faster on 2 cores than 256) by the eval-mode model,
+    its image encoder with BatchNorm folded into the convolutions (`folded_for_inference`).
 
-    Returns z_c, c_c over all camera rows and z_l, c_l over all LiDAR rows (rows outside `frames`
-    stay zero), the `cache` that `frame_logits` indexes by row. plausible: per frame, the (C, L) bool pairs
-    worth scoring; a row with none is not encoded."""
+    plausible: per frame, the (C, L) bool pairs worth scoring; a row with none is not encoded."""
     det = data.detections
     image_encoder = folded_for_inference(model.image) if not model.training else model.image
     camera_parts, lidar_parts = [], []
@@ -394,28 +443,12 @@ def encode_rows(
         lidar_parts.append(lidar_rows if mask is None else lidar_rows[mask.any(axis=0)])
     camera = np.unique(np.concatenate(camera_parts or [np.zeros(0, np.int64)]))
     lidar = np.unique(np.concatenate(lidar_parts or [np.zeros(0, np.int64)]))
-    out: dict[str, torch.Tensor] = {}
-    for rows, total, encode, names in (
-        (
-            camera,
-            len(data.crops),
-            lambda r: image_encoder(_crops_tensor(data.crops[r], device)),
-            ("z_c", "c_c"),
+    return EncodingCache(
+        _EncodedRows(camera, lambda r: image_encoder(_crops_tensor(data.crops[r], device)), batch_size),
+        _EncodedRows(
+            lidar, lambda r: model.encode_points(torch.from_numpy(data.points[r]).to(device)), batch_size
         ),
-        (
-            lidar,
-            len(data.points),
-            lambda r: model.encode_points(torch.from_numpy(data.points[r]).to(device)),
-            ("z_l", "c_l"),
-        ),
-    ):
-        for start in range(0, len(rows), batch_size):
-            chunk = rows[start : start + batch_size]
-            for name, value in zip(names, encode(chunk), strict=True):
-                if name not in out:
-                    out[name] = torch.zeros((total, value.shape[1]), dtype=value.dtype, device=device)
-                out[name][torch.from_numpy(chunk).to(device)] = value
-    return out
+    )
 
 
 PairFilter = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -443,14 +476,29 @@ def score_frames(
         if plausible is not None
         else {}
     )
-    cache = encode_rows(model, data, scored, device, plausible=masks if plausible is not None else None)
+    cache = encoding_cache(model, data, scored, device, plausible=masks if plausible is not None else None)
+    # the lowest camera and LiDAR row any frame from here on needs: encodings below it are dropped
+    lowest_camera = _suffix_minimum([data.detections.camera_rows[f] for f in scored])
+    lowest_lidar = _suffix_minimum([_lidar_rows(data, f) for f in scored])
     out = {}
-    for frame in scored:
+    for index, frame in enumerate(scored):
         logits, rows_c, rows_l, _ = frame_logits(
             model, data, frame, device, data.detections.image_size, cache, masks.get(frame)
         )
         out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
+        cache.camera.release_below(lowest_camera[index + 1])
+        cache.lidar.release_below(lowest_lidar[index + 1])
     return out
+
+
+def _suffix_minimum(rows_per_frame: list[np.ndarray]) -> np.ndarray:
+    """(F + 1,) the smallest row of frames i.. for each i (a huge value past the last frame)."""
+    lowest = np.array(
+        [rows.min() if len(rows) else np.iinfo(np.int64).max for rows in rows_per_frame]
+        + [np.iinfo(np.int64).max],
+        np.int64,
+    )
+    return np.minimum.accumulate(lowest[::-1])[::-1]
 
 
 def select_matches(

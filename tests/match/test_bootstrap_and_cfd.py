@@ -115,7 +115,7 @@ def test_pairs_geometry_rules_out_score_zero_and_the_rest_score_as_without_the_f
     probability 0 without the network, the kept pairs score as they do when every pair is scored, and a
     detection with no plausible partner is never encoded."""
     from calibrefine_cli.match.run import plausible_pairs
-    from calibrefine_cli.match.train import encode_rows
+    from calibrefine_cli.match.train import encoding_cache
 
     torch.set_num_threads(2)
     data = tiny_data(0)
@@ -135,9 +135,9 @@ def test_pairs_geometry_rules_out_score_zero_and_the_rest_score_as_without_the_f
         ruled_out, kept = ruled_out + int((~mask).sum()), kept + int(mask.sum())
     assert ruled_out > kept > 0  # most pairs of a frame lie far apart under the true H
     masks = {f: inside(f, det.camera_rows[f], det.lidar_rows[f]) for f in frames}
-    cache = encode_rows(model, data, frames, torch.device("cpu"), plausible=masks)
+    cache = encoding_cache(model, data, frames, torch.device("cpu"), plausible=masks)
     no_partner = np.concatenate([det.lidar_rows[f][~masks[f].any(axis=0)] for f in frames])
-    assert len(no_partner) > 0 and torch.all(cache["z_l"][torch.from_numpy(no_partner)] == 0)
+    assert len(no_partner) > 0 and not np.isin(no_partner, cache.lidar.rows).any()
     # without a prior, a model's reference homography bounds the pairs; with neither, every pair is scored
     model.set_reference(H_TRUE)
     reach = plausible_pairs(det, MatchConfig(), None, H_TRUE)
@@ -295,3 +295,34 @@ def test_tuned_threshold_is_scored_in_the_selection_order_it_is_used_in() -> Non
     assert f1_by_score == 0.0  # by score camera 10 takes the cluster at every threshold up to 0.9
     threshold, f1 = tune_threshold(scores, positives, penalties={0: np.array([[3.0], [0.0]])})
     assert f1 == 1.0 and threshold <= 0.8
+
+
+def test_rows_encode_once_per_fixed_batch_on_demand_and_are_dropped_when_no_later_frame_needs_them() -> None:
+    """The scoring pass's encodings: the values of encoding every row up front in batches of 64, each batch
+    encoded once, and no more than a few batches held at a time (memory flat in the bag's length)."""
+    from calibrefine_cli.match.train import _EncodedRows
+
+    rows = np.arange(0, 2000, 2)  # 1,000 sorted rows, as a bag's plausible rows are
+    weights = torch.randn(3, 5, dtype=torch.float64)
+    calls: list[int] = []
+
+    def encode(batch: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        calls.append(len(batch))
+        features = torch.from_numpy(batch.astype(np.float64))[:, None] * torch.ones(1, 3, dtype=torch.float64)
+        return features @ weights, features.sum(1, keepdim=True)
+
+    upfront = [encode(rows[start : start + 64]) for start in range(0, len(rows), 64)]
+    expected = [torch.cat(parts) for parts in zip(*upfront, strict=True)]
+    calls.clear()
+    encoded, held = _EncodedRows(rows, encode, 64), 0
+    for first in range(0, len(rows), 10):  # frames of 10 rows each, in order, with one row shared back
+        wanted = rows[max(0, first - 1) : first + 10][::-1]
+        z, c = encoded.take(wanted)
+        positions = np.searchsorted(rows, wanted)
+        torch.testing.assert_close(z, expected[0][positions], rtol=0, atol=0)
+        torch.testing.assert_close(c, expected[1][positions], rtol=0, atol=0)
+        encoded.release_below(int(rows[min(first + 9, len(rows) - 1)]))
+        held = max(held, len(encoded.batches))
+    assert calls == [64] * 15 + [40]  # every batch once, the same batches as up front
+    assert held <= 2
+    assert [t.shape for t in encoded.take(np.zeros(0, np.int64))] == [(0, 5), (0, 1)]
