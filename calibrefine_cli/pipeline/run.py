@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -95,6 +97,20 @@ def _calibrate_with_site_model(
     return {"model": str(model), "used": False, "reason": reason}
 
 
+def release_unused_memory() -> None:
+    """Return memory freed by a finished stage to the operating system: Python's cycles collected, Arrow's
+    pool and the C allocator's free lists trimmed (glibc `malloc_trim`; elsewhere nothing). Without it one
+    process running every stage keeps each stage's high-water mark, and a long bag's peak grows with it."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    if "pyarrow" in sys.modules:
+        sys.modules["pyarrow"].default_memory_pool().release_unused()
+    with contextlib.suppress(OSError, AttributeError):  # not glibc: nothing to trim
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+
+
 @holds_work_lock
 def run_pipeline(
     bag: Path | None,
@@ -115,6 +131,7 @@ def run_pipeline(
 
     def record(result: StageResult) -> None:
         results.append(result)
+        release_unused_memory()  # a stage's freed buffers go back to the system before the next one starts
         if on_stage:
             on_stage(result)
 
