@@ -163,12 +163,12 @@ class _FrameRows:
 
     crops: RowSink
     samples: RowSink
-    camera: dict[str, list[Any]] = field(
+    camera: dict[str, list[np.ndarray]] = field(
         default_factory=lambda: {
             k: [] for k in ("frame", "det", "u0", "v0", "u1", "v1", "u", "v", "label", "score")
         }
     )
-    lidar: dict[str, list[Any]] = field(default_factory=lambda: {k: [] for k in LIDAR_ROW_COLUMNS})
+    lidar: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in LIDAR_ROW_COLUMNS})
 
 
 def _detect_loop(
@@ -289,7 +289,7 @@ def detect_frames(
         frames_wall_s = time.perf_counter() - loop_started
     finally:
         runner.close()
-    lidar_table = {k: np.array(v) for k, v in rows.lidar.items()}
+    camera_table, lidar_table = _table(rows.camera), _table(rows.lidar)
     lidar_table["rect_x"], lidar_table["rect_y"] = lidar_table["fx"].copy(), lidar_table["fy"].copy()
     if lidar.detector == "background" and lidar.footprint_completion and len(lidar_table["frame"]):
         lidar_table["fx"], lidar_table["fy"] = _completed_footprints(
@@ -297,8 +297,8 @@ def detect_frames(
         ).T
     counts = {
         "frames": count,
-        "camera_detections": len(rows.camera["frame"]),
-        "lidar_detections": len(rows.lidar["frame"]),
+        "camera_detections": len(camera_table["frame"]),
+        "lidar_detections": len(lidar_table["frame"]),
         "imported_rows_without_frame": unmatched,
         "lidar_worker_process": in_worker,
         # busy seconds of each part (they overlap: LiDAR in the worker, decoding on a thread) ...
@@ -311,9 +311,7 @@ def detect_frames(
         },
     }
     plane = (float(ground[0]), float(ground[1]), float(ground[2]))
-    return Detections(
-        {k: np.array(v) for k, v in rows.camera.items()}, lidar_table, rows.crops, rows.samples, plane, counts
-    )
+    return Detections(camera_table, lidar_table, rows.crops, rows.samples, plane, counts)
 
 
 def _completed_footprints(
@@ -333,35 +331,48 @@ def _completed_footprints(
     )
 
 
-def _append_boxes(rows: dict[str, list[Any]], frame: int, detections: CameraDetections) -> None:
-    for index, (box, score, label) in enumerate(
-        zip(detections.boxes, detections.scores, detections.labels, strict=True)
-    ):
-        for key, value in zip(("u0", "v0", "u1", "v1"), box, strict=True):
-            rows[key].append(float(value))
-        rows["frame"].append(frame)
-        rows["det"].append(index)
-        rows["u"].append(float((box[0] + box[2]) / 2))
-        rows["v"].append(float((box[1] + box[3]) / 2))
-        rows["label"].append(str(label))
-        rows["score"].append(float(score))
+def _append_boxes(rows: dict[str, list[np.ndarray]], frame: int, detections: CameraDetections) -> None:
+    """One frame's boxes as column arrays (float64 pixels; centers computed in the boxes' own dtype)."""
+    boxes = np.asarray(detections.boxes).reshape(-1, 4)
+    count = len(boxes)
+    rows["frame"].append(np.full(count, frame, np.int64))
+    rows["det"].append(np.arange(count, dtype=np.int64))
+    for index, key in enumerate(("u0", "v0", "u1", "v1")):
+        rows[key].append(boxes[:, index].astype(np.float64))
+    rows["u"].append(((boxes[:, 0] + boxes[:, 2]) / 2).astype(np.float64))
+    rows["v"].append(((boxes[:, 1] + boxes[:, 3]) / 2).astype(np.float64))
+    rows["label"].append(np.asarray(detections.labels).astype(str).reshape(-1))
+    rows["score"].append(np.asarray(detections.scores, np.float64).reshape(-1))
 
 
-def _append_clusters(rows: dict[str, list[Any]], frame: int, clusters: Clusters) -> None:
-    for index in range(len(clusters.counts)):
-        rows["frame"].append(frame)
-        rows["det"].append(index)
-        for key, value in zip(("x", "y", "z"), clusters.centers[index], strict=True):
-            rows[key].append(float(value))
-        rows["fx"].append(float(clusters.footprints[index, 0]))
-        rows["fy"].append(float(clusters.footprints[index, 1]))
-        for key, value in zip(("sx", "sy", "sz"), clusters.extents[index], strict=True):
-            rows[key].append(float(value))
-        rows["points"].append(int(clusters.counts[index]))
-        rows["intensity_mean"].append(float(clusters.intensity[index, 0]))
-        rows["intensity_std"].append(float(clusters.intensity[index, 1]))
-        rows["label"].append(str(clusters.labels[index]))
-        rows["score"].append(float(clusters.scores[index]))
+def _append_clusters(rows: dict[str, list[np.ndarray]], frame: int, clusters: Clusters) -> None:
+    """One frame's clusters as column arrays (float64 metres; point counts int64)."""
+    count = len(clusters.counts)
+    rows["frame"].append(np.full(count, frame, np.int64))
+    rows["det"].append(np.arange(count, dtype=np.int64))
+    centers = np.asarray(clusters.centers).reshape(-1, 3)
+    extents = np.asarray(clusters.extents).reshape(-1, 3)
+    footprints = np.asarray(clusters.footprints).reshape(-1, 2)
+    intensity = np.asarray(clusters.intensity).reshape(-1, 2)
+    for index, key in enumerate(("x", "y", "z")):
+        rows[key].append(centers[:, index].astype(np.float64))
+    for index, key in enumerate(("sx", "sy", "sz")):
+        rows[key].append(extents[:, index].astype(np.float64))
+    rows["fx"].append(footprints[:, 0].astype(np.float64))
+    rows["fy"].append(footprints[:, 1].astype(np.float64))
+    rows["points"].append(np.asarray(clusters.counts).astype(np.int64).reshape(-1))
+    rows["intensity_mean"].append(intensity[:, 0].astype(np.float64))
+    rows["intensity_std"].append(intensity[:, 1].astype(np.float64))
+    rows["label"].append(np.asarray(clusters.labels).astype(str).reshape(-1))
+    rows["score"].append(np.asarray(clusters.scores, np.float64).reshape(-1))
+
+
+def _table(columns: dict[str, list[np.ndarray]]) -> dict[str, np.ndarray]:
+    """The frames' column arrays joined into one table (labels as plain strings, one column per key)."""
+    table = {key: np.concatenate(parts) if parts else np.zeros(0) for key, parts in columns.items()}
+    if "label" in table:
+        table["label"] = table["label"].astype(str)
+    return table
 
 
 def require_rows_on_frames(
