@@ -4,8 +4,8 @@ Usage: python benchmarks/memory.py [--frames 300 3000] [--objects 20] [--bags DI
 
 A site matcher is trained label-free on a 300-sweep bag A of the site (seed 101); then bag B (seed 102) of each
 length is calibrated with it (`calib refine B --model A.calib/match/model.pt`; with --label-free, from scratch
-instead). For each run it prints the peak resident memory of the largest process (ru_maxrss, file pages of the
-memory-mapped frames included) and the peak anonymous memory (heap: RssAnon) of the whole process tree, summed over
+instead). For each run it prints the peak resident memory of the largest process (ru_maxrss, with the pages of
+the shared libraries it maps) and the peak anonymous memory (heap: RssAnon) of the whole process tree, summed over
 its processes and sampled every 50 ms, with their ratios to the shortest bag's. Target (issue 25): the longest within
 1.2x of the shortest. 1080p / 32 channels, like benchmarks/refine.py; --small: 640 x 360 / 16 channels (the
 simulator makes 3,000 such sweeps in minutes). Run it alone on the machine.

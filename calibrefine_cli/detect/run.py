@@ -274,17 +274,9 @@ def detect_frames(
             crops if crops is not None else MemoryRows((camera.crop_px, camera.crop_px, 3), np.uint8),
             samples if samples is not None else MemoryRows((lidar.sample_points, 4), np.float32),
         )
+        pending = (requests, min(ahead, len(requests)))
         _detect_loop(
-            store,
-            camera,
-            camera_model,
-            imported_camera,
-            runner,
-            (requests, min(ahead, len(requests))),
-            reduction,
-            timings,
-            progress,
-            rows,
+            store, camera, camera_model, imported_camera, runner, pending, reduction, timings, progress, rows
         )
         frames_wall_s = time.perf_counter() - loop_started
     finally:

@@ -253,7 +253,11 @@ class NpyRowWriter:
         self._file = PositionalFile(descriptor=descriptor)
         self._count = 0
         self._reader = _RowReader(self._file, path, _HEADER_BYTES, self._dtype, (0, *self._row_shape))
-        os.pwrite(self._file.descriptor, _header(self._dtype, (0, *self._row_shape)), 0)
+        try:
+            self._write(_header(self._dtype, (0, *self._row_shape)), 0)
+        except OSError:
+            self.discard()
+            raise
 
     def append(self, rows: np.ndarray) -> None:
         """Add (n, *row_shape) rows at the end of the file."""
@@ -263,10 +267,17 @@ class NpyRowWriter:
         end = _HEADER_BYTES + self._count * self._reader._row_bytes
         view = block.data.cast("B")
         while len(view):
-            written = os.pwrite(self._file.descriptor, view, end)
+            written = self._write(view, end)
             view, end = view[written:], end + written
         self._count += len(block)
         self._reader._shape = (self._count, *self._row_shape)
+
+    def _write(self, data: Any, offset: int) -> int:
+        """os.pwrite, with an error that names the file the user knows (a full disk, a lost mount)."""
+        try:
+            return os.pwrite(self._file.descriptor, data, offset)
+        except OSError as error:
+            raise OSError(error.errno, error.strerror, str(self.path)) from error
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -284,7 +295,7 @@ class NpyRowWriter:
 
     def commit(self) -> None:
         """Finish the file: the header gets the row count, the file its final name and the umask's mode."""
-        os.pwrite(self._file.descriptor, _header(self._dtype, (self._count, *self._row_shape)), 0)
+        self._write(_header(self._dtype, (self._count, *self._row_shape)), 0)
         self._file.close()
         os.chmod(self._temporary, self._mode)
         os.replace(self._temporary, self.path)

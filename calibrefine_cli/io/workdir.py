@@ -104,6 +104,11 @@ class WorkDir:
         return self.root / "match" / "model.pt"
 
     @property
+    def extrinsic_cache(self) -> Path:
+        """The 6-DoF extrinsic the last report found, with the key of what it depends on (`report/exports.py`)."""
+        return self.root / "extrinsic_cache.json"
+
+    @property
     def site_model_fallback(self) -> Path:
         """Why a site model (`--model`) was set aside for this bag, and for which model and detections."""
         return self.root / "site_model_fallback.json"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 from dataclasses import dataclass
@@ -10,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrefine_cli.errors import InputError
+from calibrefine_cli.errors import ArtifactError, InputError
 from calibrefine_cli.io.artifacts import atomic_open, json_text, read_json, write_json
 from calibrefine_cli.io.workdir import WorkDir, bag_path_of
 from calibrefine_cli.report.extrinsic import (
@@ -252,8 +253,47 @@ def extrinsic_for_work(
     known = intrinsics(work, camera_info)
     if known is None:
         return None
+    key = _extrinsic_key(work, H, known)
+    cached = _cached_extrinsic(work, key)
+    if cached is not None:
+        return cached, known
     start = pnp_for_work(work, known) or decomposition_for_work(work, H, known)
-    return refined_on_texture(work, start, known) or start, known
+    found = refined_on_texture(work, start, known) or start
+    with contextlib.suppress(OSError):  # a work dir the user may not write to: no cache, same result
+        write_json(WorkDir(work).extrinsic_cache, {"key": key, "extrinsic": vars(found)})
+    return found, known
+
+
+def _extrinsic_key(work: Path, H: np.ndarray, known: Intrinsics) -> str:
+    """What the extrinsic depends on: the H, the camera model, the tool version and every stage's run id."""
+    from calibrefine_cli import __version__
+    from calibrefine_cli.io.artifacts import load_manifest, params_digest
+    from calibrefine_cli.io.workdir import STAGES
+
+    runs = {stage: (load_manifest(WorkDir(work).stage(stage)) or {}).get("run_id") for stage in STAGES}
+    camera = {
+        "K": known.K,
+        "D": known.D,
+        "model": known.distortion_model,
+        "size": [known.width, known.height],
+    }
+    return params_digest({"H": np.asarray(H, float), "camera": camera, "runs": runs, "version": __version__})
+
+
+def _cached_extrinsic(work: Path, key: str) -> Extrinsic | None:
+    """The extrinsic an earlier report of this work dir found for the same inputs (`_extrinsic_key`), or None:
+    the PnP bootstrap and the texture refinement take seconds, and a report is often rerun (other gates, frames)."""
+    path = WorkDir(work).extrinsic_cache
+    try:
+        stored = read_json(path) if path.is_file() else {}
+        if stored.get("key") != key:
+            return None
+        fields = dict(stored["extrinsic"])
+        fields["T_camera_lidar"] = np.asarray(fields["T_camera_lidar"], float).reshape(4, 4)
+        fields["residual"] = float("nan") if fields.get("residual") is None else float(fields["residual"])
+        return Extrinsic(**fields)
+    except (KeyError, TypeError, ValueError, ArtifactError):
+        return None  # an unreadable or foreign cache is recomputed
 
 
 def pnp_for_work(work: Path, known: Intrinsics) -> Extrinsic | None:

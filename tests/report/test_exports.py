@@ -165,3 +165,42 @@ def test_pnp_recovers_a_known_extrinsic_and_reports_a_small_uncertainty() -> Non
     assert found.uncertainty_deg is not None and 0 < found.uncertainty_deg < 0.1
     assert found.residual < 2.0
     assert extrinsic_from_pnp(points[:5], pixels[:5], frames[:5], CAMERA.K, CAMERA.D, 8.0) is None
+
+
+def test_a_second_report_of_the_same_stages_reuses_the_extrinsic_and_another_camera_model_recomputes_it(
+    refined_site: RefinedSite, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The PnP bootstrap and the texture refinement take seconds: `calib report` keeps the extrinsic it found
+    (work/extrinsic_cache.json) and reuses it while the H, the camera model and every stage's run are the same."""
+    from calibrefine_cli.report import exports
+    from calibrefine_cli.report.transforms import camera_info_yaml
+
+    work = refined_site.work
+    H = np.asarray(
+        json.loads((work / "refine" / "calibration.json").read_text())["H_pixel_from_lidar_ground"]
+    )
+    found = exports.extrinsic_for_work(work, H, None)
+    assert found is not None and (work / "extrinsic_cache.json").is_file()
+    refinements: list[object] = []
+
+    def counted(*args: object) -> None:
+        refinements.append(args)
+
+    monkeypatch.setattr(exports, "refined_on_texture", counted)
+    again = exports.extrinsic_for_work(work, H, None)
+    assert again is not None and refinements == []
+    np.testing.assert_array_equal(again[0].T_camera_lidar, found[0].T_camera_lidar)
+    fields = ("method", "residual", "uncertainty_m", "uncertainty_deg", "texture_correlation")
+    assert [getattr(again[0], k) for k in fields] == [getattr(found[0], k) for k in fields]
+    other = tmp_path / "camera_info.yaml"  # another focal length: another camera, another extrinsic
+    K = found[1].K.copy()
+    K[0, 0] *= 1.1
+    K[1, 1] *= 1.1
+    camera = found[1]
+    other.write_text(
+        yaml.safe_dump(
+            camera_info_yaml(K, camera.D, camera.distortion_model, camera.width, camera.height, "cam")
+        )
+    )
+    exports.extrinsic_for_work(work, H, other)
+    assert len(refinements) == 1
