@@ -379,12 +379,7 @@ def _track_hypotheses(
     uv_samples = np.stack([_spread_sample(c[4]) for c in candidates])
     lidar_ids = np.array([c[0] for c in candidates])
     camera_ids = np.array([c[1] for c in candidates])
-    first, second = np.triu_indices(len(candidates), k=1)
-    distinct = (lidar_ids[first] != lidar_ids[second]) & (camera_ids[first] != camera_ids[second])
-    first, second = first[distinct], second[distinct]
-    if len(first) > hypotheses:
-        chosen = np.sort(rng.choice(len(first), hypotheses, replace=False))
-        first, second = first[chosen], second[chosen]
+    first, second = distinct_track_pairs(lidar_ids, camera_ids, hypotheses, rng)
     kept: list[np.ndarray] = []
     for begin in range(0, len(first), _CHUNK):
         a, b = first[begin : begin + _CHUNK], second[begin : begin + _CHUNK]
@@ -397,6 +392,41 @@ def _track_hypotheses(
             keep = _batched_plausible(H, xy, uv, fit_px=gate_px / 2)
         kept.append(H[keep])
     return (np.concatenate(kept) if kept else np.zeros((0, 3, 3))), len(candidates), len(first)
+
+
+def distinct_track_pairs(
+    lidar_ids: np.ndarray, camera_ids: np.ndarray, most: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(first, second) candidate indices i < j of the pairs of (LiDAR track, camera track) candidates that share
+    neither track, in row-major order: all of them, or `most` drawn without replacement when there are more.
+
+    The same pairs as filtering np.triu_indices(N, 1) and drawing from it with rng.choice, without holding
+    its N^2 / 2 pairs: a long bag has tens of thousands of candidates (3,000 sweeps: ~7 GB that way)."""
+    count = len(lidar_ids)
+    # per row i, the pairs (i, j > i) sharing no track: the later candidates less those sharing either track
+    # (none shares both: each (LiDAR track, camera track) is one candidate)
+    per_row = np.zeros(count, np.int64)
+    later_lidar: dict[int, int] = {}
+    later_camera: dict[int, int] = {}
+    for i in range(count - 1, -1, -1):
+        lidar, camera = int(lidar_ids[i]), int(camera_ids[i])
+        per_row[i] = count - 1 - i - later_lidar.get(lidar, 0) - later_camera.get(camera, 0)
+        later_lidar[lidar] = later_lidar.get(lidar, 0) + 1
+        later_camera[camera] = later_camera.get(camera, 0) + 1
+    total = int(per_row.sum())
+    chosen = (
+        np.sort(rng.choice(total, most, replace=False)) if total > most else np.arange(total, dtype=np.int64)
+    )
+    row_end = np.cumsum(per_row)
+    rows = np.searchsorted(row_end, chosen, side="right")
+    first, second = rows.astype(np.int64), np.empty(len(chosen), np.int64)
+    for row in np.unique(rows):
+        at = np.flatnonzero(rows == row)
+        partners = np.flatnonzero(
+            (lidar_ids[row + 1 :] != lidar_ids[row]) & (camera_ids[row + 1 :] != camera_ids[row])
+        )
+        second[at] = partners[chosen[at] - (row_end[row] - per_row[row])] + row + 1
+    return first, second
 
 
 def _refine(

@@ -326,3 +326,27 @@ def test_rows_encode_once_per_fixed_batch_on_demand_and_are_dropped_when_no_late
     assert calls == [64] * 15 + [40]  # every batch once, the same batches as up front
     assert held <= 2
     assert [t.shape for t in encoded.take(np.zeros(0, np.int64))] == [(0, 5), (0, 1)]
+
+
+def test_track_pair_hypotheses_are_the_pairs_of_the_full_triangle_without_building_it() -> None:
+    """The bootstrap's track-pair hypotheses: the same pairs (and the same random draw) as filtering
+    np.triu_indices(N, 1) for pairs that share no track, for candidates from a handful to hundreds."""
+    from calibrefine_cli.match.bootstrap import distinct_track_pairs
+
+    for seed in range(20):
+        generator = np.random.default_rng(seed)
+        count = int(generator.integers(2, 300))
+        ids = np.column_stack(
+            [generator.integers(0, count // 3 + 1, count), generator.integers(0, count // 4 + 1, count)]
+        )
+        lidar_ids, camera_ids = np.unique(ids, axis=0).T  # each (LiDAR track, camera track) once
+        most = int(generator.integers(1, 4000))
+        first, second = np.triu_indices(len(lidar_ids), k=1)
+        distinct = (lidar_ids[first] != lidar_ids[second]) & (camera_ids[first] != camera_ids[second])
+        first, second = first[distinct], second[distinct]
+        if len(first) > most:
+            chosen = np.sort(np.random.default_rng(seed).choice(len(first), most, replace=False))
+            first, second = first[chosen], second[chosen]
+        found = distinct_track_pairs(lidar_ids, camera_ids, most, np.random.default_rng(seed))
+        np.testing.assert_array_equal(found[0], first)
+        np.testing.assert_array_equal(found[1], second)
