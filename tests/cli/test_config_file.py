@@ -44,6 +44,9 @@ def test_ctrl_c_exits_130_with_one_line_and_leaves_no_partial_bag(tmp_path: Path
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # a test runner started in the background of a non-interactive shell (`cmd &`) ignores SIGINT, and a
+        # child inherits that: Ctrl-C must reach calib as it does in a terminal
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 120
     while not out.exists() and time.time() < deadline:  # the bag is being written: the loop has started
