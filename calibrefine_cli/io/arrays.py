@@ -166,10 +166,6 @@ class _RowReader:
             return values
         return values[inverse.reshape(-1)]
 
-    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
-        whole = self[:]
-        return whole if dtype is None else whole.astype(dtype)
-
 
 class NpyRows(_RowReader):
     """The rows of a `.npy` file, read on demand (`rows[index]`)."""
