@@ -301,10 +301,11 @@ def merge_fragments(
         return index
 
     gap_limit = config.fragment_gap_m
+    # bounding boxes more than the gap apart on an axis, for every pair at once: (G, G), [i, j] = low[i] - high[j]
+    apart = (low[:, None, :] - high[None, :, :] > gap_limit).any(axis=2)
+    close = ~(apart | apart.T)
     for i in range(len(groups)):
-        for j in range(i + 1, len(groups)):
-            if np.any(low[i] - high[j] > gap_limit) or np.any(low[j] - high[i] > gap_limit):
-                continue
+        for j in (np.flatnonzero(close[i, i + 1 :]) + i + 1).tolist():
             near, far = (i, j) if distance[i] <= distance[j] else (j, i)
             least_rise = config.fragment_line_min_rise_m if one_ring[far] else config.fragment_min_rise_m
             if height[far] - height[near] < least_rise:
