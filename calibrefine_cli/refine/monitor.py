@@ -119,19 +119,17 @@ class ChangeMonitor:
         reference_points = np.vstack([e.points for e in baseline])
         reference_residuals = np.vstack([e.residuals for e in baseline])
         regions = [-1, *range(self.settings.regions**2)]
-        differences, places = [], []
-        for entry in current:
-            squared = (
-                (entry.points**2).sum(1)[:, None]
-                + (reference_points**2).sum(1)[None, :]
-                - 2.0 * entry.points @ reference_points.T
-            )
-            neighbours = min(NEIGHBOURS, len(reference_points))
-            nearest = np.argpartition(squared, neighbours - 1, axis=1)[:, :neighbours]
-            differences.append(entry.residuals - np.median(reference_residuals[nearest], axis=1))
-            places.append(entry.points)
-        difference = np.vstack(differences)
-        region = self.region_of(np.vstack(places))
+        places = np.vstack([e.points for e in current])
+        # the window's matches against the baseline at once (a k-d tree: the same nearest matches, up to ties in
+        # distance, as the full distance matrix, without its (K, M) cost at every frame)
+        from scipy.spatial import cKDTree
+
+        neighbours = min(NEIGHBOURS, len(reference_points))
+        _, nearest = cKDTree(reference_points).query(places, k=neighbours)
+        nearest = np.asarray(nearest).reshape(len(places), neighbours)
+        expected = np.median(reference_residuals[nearest], axis=1)  # (K, 2) the baseline's residual there
+        difference = np.vstack([e.residuals for e in current]) - expected
+        region = self.region_of(places)
         out = {}
         for r in regions:
             chosen = difference if r < 0 else difference[region == r]
