@@ -70,3 +70,17 @@ def test_centers_of_boxes_cut_by_the_image_border_have_no_weight_across_it() -> 
 
     trusted, weighted = grid_error(None), grid_error(weights)
     assert weighted < 2.5 and weighted < 0.6 * trusted
+
+
+def test_confident_matches_on_one_line_fall_back_to_all_pairs() -> None:
+    """40 confident pairs of one object driving along a lane (collinear, a min_score fit of them is degenerate)
+    beside 120 pairs spread over the view scored lower: the fit uses all pairs instead of failing, within 3 px."""
+    rng = np.random.default_rng(3)
+    xy, uv = pairs(rng, 120, H_TRUE)
+    lane = np.column_stack([np.linspace(10, 40, 40), np.full(40, 2.0)])
+    xy, uv = np.vstack([lane, xy]), np.vstack([project(H_TRUE, lane), uv])
+    scores = np.r_[np.full(40, 0.99), np.full(120, 0.6)]
+    result = coarse_calibration(xy, uv, (1920, 1080), CoarseConfig(block_px=40), scores)
+    assert np.isin(result.sampled, np.arange(40, 160)).any()
+    grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
+    assert reprojection_errors(result.H, grid, project(H_TRUE, grid)).mean() < 3.0
