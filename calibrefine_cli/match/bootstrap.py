@@ -18,6 +18,7 @@ The final gated matches are pseudo-labels (same); the other pairs of those frame
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,9 +120,10 @@ def _batched_plausible(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, fit_px: fl
 class _QuickScorer:
     """Batched quick score over a fixed frame subset: camera (F, C, 2), lidar (F, L, 2), NaN-padded.
 
-    Only real (camera, LiDAR) pairs of the same frame are evaluated: a flat pair list sorted by camera
-    point, reduced per camera point with `np.minimum.reduceat`, in float32. (A padded S x F x C x L x 2
-    broadcast with a norm over its last axis was ~50x slower on 36-slot frames.)"""
+    Only real (camera, LiDAR) pairs of the same frame are evaluated: frame by frame, the (S, C_f, L_f) squared
+    distances of its camera points to its projected LiDAR points, reduced to the nearest per camera point, in
+    float32. (A padded S x F x C x L x 2 broadcast with a norm over its last axis was ~50x slower on 36-slot frames;
+    a flat pair list gathered and reduced with `np.minimum.reduceat` gives the same values 1.3x slower.)"""
 
     def __init__(
         self, camera: np.ndarray, lidar: np.ndarray, gate: float, block_px: float, cap: float = 3.0
@@ -131,28 +133,21 @@ class _QuickScorer:
         self.gate, self.cap = gate, cap
         flat_camera = camera.reshape(-1, 2)
         flat_lidar = lidar.reshape(-1, 2)
-        camera_valid = np.isfinite(flat_camera[:, 0])
-        lidar_valid = np.isfinite(flat_lidar[:, 0])
-        self.camera_points = np.flatnonzero(camera_valid)  # flat camera slots that hold a point
-        self.lidar_points = np.flatnonzero(lidar_valid)
-        self.lidar_xy = flat_lidar[self.lidar_points]
-        lidar_index = np.full(len(flat_lidar), -1)
-        lidar_index[self.lidar_points] = np.arange(len(self.lidar_points))
-        pair_camera, pair_lidar = [], []
-        for position, slot in enumerate(self.camera_points):
-            frame = slot // camera_slots
-            others = lidar_index[frame * lidar_slots : (frame + 1) * lidar_slots]
-            others = others[others >= 0]
-            pair_camera.append(np.full(len(others), position))
-            pair_lidar.append(others)
-        camera_of_pair = np.concatenate(pair_camera) if pair_camera else np.zeros(0, np.int64)
-        self.pair_lidar = np.concatenate(pair_lidar) if pair_lidar else np.zeros(0, np.int64)
-        counts = np.bincount(camera_of_pair, minlength=len(self.camera_points))
-        self.has_pairs = counts > 0  # camera points of frames with no LiDAR point score nothing
-        self.starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[self.has_pairs]
-        points = flat_camera[self.camera_points]
-        self.pair_u = points[camera_of_pair, 0].astype(np.float32)
-        self.pair_v = points[camera_of_pair, 1].astype(np.float32)
+        camera_points = np.flatnonzero(np.isfinite(flat_camera[:, 0]))  # flat camera slots that hold a point
+        lidar_points = np.flatnonzero(np.isfinite(flat_lidar[:, 0]))
+        self.lidar_xy = flat_lidar[lidar_points]  # frame-major: each frame's LiDAR points are one slice
+        lidar_frame = lidar_points // lidar_slots
+        camera_frame = camera_points // camera_slots
+        # camera points of frames with no LiDAR point score nothing
+        self.has_pairs = np.isin(camera_frame, lidar_frame)
+        points = flat_camera[camera_points]
+        self.frames: list[tuple[int, int, np.ndarray, np.ndarray]] = []  # LiDAR slice, camera u, v (float32)
+        for frame in np.unique(camera_frame[self.has_pairs]):
+            first, last = np.searchsorted(lidar_frame, [frame, frame + 1])
+            mine = points[camera_frame == frame]
+            self.frames.append(
+                (int(first), int(last), mine[:, 0].astype(np.float32), mine[:, 1].astype(np.float32))
+            )
         blocks = np.floor(points / block_px).astype(np.int64)
         keys = blocks[:, 0] * 1_000_003 + blocks[:, 1]
         _, block_of = np.unique(keys, return_inverse=True)
@@ -163,20 +158,23 @@ class _QuickScorer:
     def __call__(self, H: np.ndarray) -> np.ndarray:
         """(S,) block-coverage scores of S homographies (S, 3, 3)."""
         count = len(H)
-        if len(self.pair_lidar) == 0:
+        if not self.frames:
             return np.zeros(count)
         pixels, depth = batched_project(H, np.broadcast_to(self.lidar_xy, (count, *self.lidar_xy.shape)))
         usable = (depth > 0) & np.isfinite(pixels).all(axis=2)
         far = np.float32(1e9)  # a LiDAR point behind the camera or at infinity matches nothing
-        u = np.where(usable, pixels[:, :, 0], far).astype(np.float32)[:, self.pair_lidar]
-        v = np.where(usable, pixels[:, :, 1], far).astype(np.float32)[:, self.pair_lidar]
-        u -= self.pair_u
-        v -= self.pair_v
-        u *= u
-        v *= v
-        u += v  # squared pixel distance of every same-frame pair, (S, pairs)
-        nearest = np.sqrt(np.minimum.reduceat(u, self.starts, axis=1))  # per camera point
-        weights = np.clip(1.0 - nearest / np.float32(self.gate), 0.0, 1.0)
+        u = np.where(usable, pixels[:, :, 0], far).astype(np.float32)
+        v = np.where(usable, pixels[:, :, 1], far).astype(np.float32)
+        nearest = []
+        for first, last, camera_u, camera_v in self.frames:
+            du = u[:, None, first:last] - camera_u[None, :, None]
+            dv = v[:, None, first:last] - camera_v[None, :, None]
+            du *= du
+            dv *= dv
+            du += dv  # squared pixel distance of the frame's pairs, (S, C_f, L_f)
+            nearest.append(du.min(axis=2))
+        distance = np.sqrt(np.concatenate(nearest, axis=1))  # (S, camera points), frame-major
+        weights = np.clip(1.0 - distance / np.float32(self.gate), 0.0, 1.0)
         per_block = weights @ self.one_hot
         return np.minimum(per_block, self.cap).sum(axis=1).astype(float)
 
@@ -268,7 +266,10 @@ def _shortlist(
     the best 60 of each source (the first track_count are track-pair hypotheses)."""
     camera, lidar, _, _ = _padded(det)
     scorer = _QuickScorer(camera[score_frames], lidar[score_frames], gate_px, block)
-    quick = np.concatenate([scorer(pool[i : i + _SCORE_CHUNK]) for i in range(0, len(pool), _SCORE_CHUNK)])
+    # chunks on two threads (numpy releases the GIL in the array work): the same chunks, so the same scores
+    with ThreadPoolExecutor(2) as workers:
+        chunks = workers.map(lambda i: scorer(pool[i : i + _SCORE_CHUNK]), range(0, len(pool), _SCORE_CHUNK))
+        quick = np.concatenate(list(chunks) or [np.zeros(0)])
     source_track = np.arange(len(pool)) < track_count
     shortlist: list[int] = []
     for mask, count in ((np.ones(len(pool), bool), 200), (source_track, 60), (~source_track, 60)):
@@ -380,8 +381,8 @@ def _track_hypotheses(
     lidar_ids = np.array([c[0] for c in candidates])
     camera_ids = np.array([c[1] for c in candidates])
     first, second = distinct_track_pairs(lidar_ids, camera_ids, hypotheses, rng)
-    kept: list[np.ndarray] = []
-    for begin in range(0, len(first), _CHUNK):
+
+    def plausible(begin: int) -> np.ndarray:
         a, b = first[begin : begin + _CHUNK], second[begin : begin + _CHUNK]
         xy = np.concatenate([xy_samples[a], xy_samples[b]], axis=1)
         uv = np.concatenate([uv_samples[a], uv_samples[b]], axis=1)
@@ -390,7 +391,10 @@ def _track_hypotheses(
             _, depth = batched_project(H, xy)
             H *= np.where(np.median(depth, axis=1) < 0, -1.0, 1.0)[:, None, None]  # in-view points in front
             keep = _batched_plausible(H, xy, uv, fit_px=gate_px / 2)
-        kept.append(H[keep])
+        return H[keep]
+
+    with ThreadPoolExecutor(2) as workers:  # independent chunks, in order: the same hypotheses as one by one
+        kept = list(workers.map(plausible, range(0, len(first), _CHUNK)))
     return (np.concatenate(kept) if kept else np.zeros((0, 3, 3))), len(candidates), len(first)
 
 
