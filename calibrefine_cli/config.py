@@ -120,7 +120,8 @@ class MatchConfig:
     epochs: int = 12  # CFD training epochs, at most (see max_steps)
     # a long bag trains fewer epochs: as many whole epochs as keep the optimizer steps (batches) within
     # max_steps, at least one. 100 steps = 3 epochs of a 300-sweep bag, 8 of the 120-frame sample, 12 below
-    # about 80 frames (200 -> 100 changed the truth-pair AED by -3.4 % to +0.4 % on 11 bags, docs/models.md)
+    # about 80 frames, and one epoch longer than max_steps stops there (200 -> 100 changed the truth-pair AED by
+    # -3.4 % to +0.4 % on 11 bags, docs/models.md)
     max_steps: int = 100
     batch_frames: int = 8  # frames per training batch
     learning_rate: float = 1e-3  # Adam learning rate of the CFD

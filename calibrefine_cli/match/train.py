@@ -74,10 +74,21 @@ class TrainSettings:
 
 
 def epochs_to_run(settings: TrainSettings, training_frames: int) -> int:
-    """Whole epochs to train on `training_frames` frames: `settings.epochs`, fewer when they would take more
-    than `settings.max_steps` batches, never below one (a long bag learns from one pass over it)."""
+    """Epochs to train on `training_frames` frames: `settings.epochs`, fewer when they would take more than
+    `settings.max_steps` batches, never below one (see `steps_to_run` for a bag whose one epoch is longer)."""
     batches_per_epoch = max(1, math.ceil(training_frames / settings.batch_frames))
     return max(1, min(settings.epochs, math.ceil(settings.max_steps / batches_per_epoch)))
+
+
+def steps_to_run(settings: TrainSettings, training_frames: int) -> int:
+    """Optimizer steps of a training on `training_frames` frames: whole epochs (`epochs_to_run`), except that
+    one epoch longer than `settings.max_steps` batches stops there (a long bag: `max_steps` batches of its
+    frames in random order, so training time and memory do not grow with the bag)."""
+    batches_per_epoch = max(1, math.ceil(training_frames / settings.batch_frames))
+    epochs = epochs_to_run(settings, training_frames)
+    if epochs == 1 and batches_per_epoch > settings.max_steps:
+        return settings.max_steps
+    return batches_per_epoch * epochs
 
 
 def settings_of(config: MatchConfig) -> TrainSettings:
@@ -240,7 +251,7 @@ def train_cfd(
         raise ModelError("no frame has both camera and LiDAR detections to train on")
     batches_per_epoch = math.ceil(len(training) / settings.batch_frames)
     epochs = epochs_to_run(settings, len(training))
-    total_steps = max(1, batches_per_epoch * epochs)
+    total_steps = max(1, steps_to_run(settings, len(training)))
     warmup = max(1, int(settings.warmup_ratio * total_steps))
     start_epoch, history = _resume(checkpoint, epochs, model, ema, optimizer)
     pos_weight = torch.tensor(_positive_weight(data, training), device=device)
@@ -251,8 +262,10 @@ def train_cfd(
     for epoch in range(start_epoch, epochs):
         model.train()
         order = rng.permutation(training)
-        epoch_loss = 0.0
+        epoch_loss, seen = 0.0, 0
         for batch_start in range(0, len(order), settings.batch_frames):
+            if step >= total_steps:  # one long epoch, cut at max_steps
+                break
             frames = order[batch_start : batch_start + settings.batch_frames]
             for group in optimizer.param_groups:
                 group["lr"] = settings.learning_rate * learning_rate_scale(step, warmup, total_steps)
@@ -262,9 +275,10 @@ def train_cfd(
             optimizer.step()
             ema_update(ema, model, settings.ema_decay, step)
             epoch_loss += float(loss.detach()) * len(frames)
+            seen += len(frames)
             step += 1
         metrics = evaluate_cfd(ema, data, validation, device)
-        history.append({"epoch": epoch + 1, "loss": epoch_loss / len(training), **metrics})
+        history.append({"epoch": epoch + 1, "loss": epoch_loss / max(seen, 1), **metrics})
         if checkpoint is not None:
             save_checkpoint(checkpoint, ema, config, det.image_size, history, model, optimizer, epoch + 1)
         if progress:
@@ -275,6 +289,7 @@ def train_cfd(
         )
     return ema, {
         "history": history,
+        "steps": step,
         "validation": metrics,
         "train_frames": len(training),
         "validation_frames": len(validation),

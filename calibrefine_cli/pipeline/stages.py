@@ -176,6 +176,7 @@ def run_match(
             "validation": training["validation"],
             "seconds": training["seconds"],
             "epochs": len(training["history"]),
+            "steps": training["steps"],
         }
         if prior_H is None:
             validation_frames = training["validation_frame_list"]

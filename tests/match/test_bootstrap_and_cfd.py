@@ -16,6 +16,7 @@ from calibrefine_cli.match.train import (
     epochs_to_run,
     load_model,
     score_frames,
+    steps_to_run,
     train_cfd,
     tune_threshold,
 )
@@ -151,6 +152,21 @@ def test_long_bags_train_whole_epochs_within_the_step_cap_and_short_ones_every_e
     assert epochs_to_run(settings, 270) == 6  # a 300-sweep bag: 34 batches an epoch, 204 steps
     assert epochs_to_run(settings, 2700) == 1  # 3,000 sweeps: one pass, never none
     assert epochs_to_run(TrainSettings(epochs=3, max_steps=200), 18) == 3  # epochs stays the most
+
+
+def test_one_epoch_longer_than_the_step_cap_stops_at_it() -> None:
+    settings = TrainSettings(epochs=12, max_steps=100, batch_frames=8)
+    assert steps_to_run(settings, 270) == 102  # a 300-sweep bag: 3 whole epochs of 34 batches
+    assert steps_to_run(settings, 2700) == 100  # 3,000 sweeps: 100 of one epoch's 338 batches
+    assert steps_to_run(settings, 18) == 36  # a 20-frame capture: 12 epochs of 3 batches
+
+
+def test_a_long_epoch_trains_max_steps_batches(tmp_path: Path) -> None:
+    data = tiny_data(0)
+    settings = TrainSettings(epochs=1, max_steps=2, batch_frames=2)
+    _, report = train_cfd(data, settings, tmp_path / "cfd.pt")
+    assert report["steps"] == 2 and len(report["history"]) == 1
+    assert np.isfinite(report["history"][0]["loss"])
 
 
 def test_training_history_has_the_capped_epoch_count(tmp_path: Path) -> None:
