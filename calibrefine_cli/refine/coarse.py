@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from calibrefine_cli.config import CoarseConfig
 from calibrefine_cli.errors import DegenerateError
-from calibrefine_cli.geometry.homography import aed, check_spread, fit_homography, reprojection_errors, rmse
+from calibrefine_cli.geometry.homography import (
+    HomographyFit,
+    aed,
+    fit_homography,
+    reprojection_errors,
+    rmse,
+)
 from calibrefine_cli.geometry.sampling import block_sample
 
 
@@ -41,24 +48,28 @@ def coarse_calibration(
     """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit.
 
     Only pairs whose match score (N,) reaches `min_score` enter the fit (all pairs when fewer than
-    `min_sampled` do, or when those lie on a line or in a clump: one object's repeated pairs); errors and inliers cover every pair. weights (N, 2) scale each pair's u and v in the
+    `min_sampled` do, or when those alone cannot fix H); errors and inliers cover every pair. weights (N, 2) scale each pair's u and v in the
     robust refinement (`fit_homography`; 0 for a center coordinate the image border biases). Block sampling keeps one inlier per block on
     every (stride + 1)-th block; when that leaves fewer than `min_sampled` pairs it keeps every block,
     and when even that is too few it uses all inliers.
     """
-    fit_index = np.arange(len(xy))
+    weight = np.ones((len(xy), 2)) if weights is None else np.asarray(weights, float)
+
+    def ransac(index: np.ndarray) -> HomographyFit:
+        return fit_homography(
+            xy[index], uv[index], config.ransac_threshold_px, config.ransac_iterations, weights=weight[index]
+        )
+
+    fit_index, first = np.arange(len(xy)), None
     if scores is not None and config.min_score > 0:
         confident = np.flatnonzero(np.asarray(scores) >= config.min_score)
-        if len(confident) >= config.min_sampled and _spread_enough(xy[confident], uv[confident]):
-            fit_index = confident
-    weight = np.ones((len(xy), 2)) if weights is None else np.asarray(weights, float)
-    first = fit_homography(
-        xy[fit_index],
-        uv[fit_index],
-        config.ransac_threshold_px,
-        config.ransac_iterations,
-        weights=weight[fit_index],
-    )
+        if len(confident) >= config.min_sampled:
+            # the confident matches alone may not fix H (one object's repeated pairs on a line, or wrong matches
+            # that put the horizon through the data): then all pairs, as when too few are confident
+            with contextlib.suppress(DegenerateError):
+                fit_index, first = confident, ransac(confident)
+    if first is None:
+        fit_index, first = np.arange(len(xy)), ransac(np.arange(len(xy)))
     inlier_index = fit_index[first.inliers]
     sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, config.block_stride)]
     if len(sampled) < config.min_sampled and config.block_stride > 0:
@@ -82,12 +93,3 @@ def coarse_calibration(
         sampled, H = inlier_index, first.H
     errors = reprojection_errors(H, xy, uv)
     return CoarseResult(H, errors <= config.ransac_threshold_px, sampled, errors)
-
-
-def _spread_enough(xy: np.ndarray, uv: np.ndarray) -> bool:
-    """Whether pairs LiDAR (N, 2) m -> pixels (N, 2) spread enough to fix a homography (`check_spread`)."""
-    try:
-        check_spread(xy, uv)
-    except DegenerateError:
-        return False
-    return True
