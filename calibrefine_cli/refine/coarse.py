@@ -60,7 +60,7 @@ def coarse_calibration(
             xy[index], uv[index], config.ransac_threshold_px, config.ransac_iterations, weights=weight[index]
         )
 
-    fit_index, first = np.arange(len(xy)), None
+    first: HomographyFit | None = None
     if scores is not None and config.min_score > 0:
         confident = np.flatnonzero(np.asarray(scores) >= config.min_score)
         if len(confident) >= config.min_sampled:
@@ -69,7 +69,8 @@ def coarse_calibration(
             with contextlib.suppress(DegenerateError):
                 fit_index, first = confident, ransac(confident)
     if first is None:
-        fit_index, first = np.arange(len(xy)), ransac(np.arange(len(xy)))
+        fit_index = np.arange(len(xy))
+        first = ransac(fit_index)
     inlier_index = fit_index[first.inliers]
     sampled = inlier_index[block_sample(uv[inlier_index], image_size, config.block_px, config.block_stride)]
     if len(sampled) < config.min_sampled and config.block_stride > 0:
