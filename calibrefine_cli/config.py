@@ -201,6 +201,10 @@ class RefineConfig:
     monitor_min_shift_px: float = 7.5  # pixels: a smaller window shift never flags; re-convergence threshold
     monitor_persist: int = 15  # frames with matches in a row over the threshold before it flags
     monitor_refit_pairs: int = 40  # pairs gathered after a flag before it is verified (or 3 windows)
+    # seconds: the image-stamp offset measured on the moving matches (refine/clock.py) is a warning, with the
+    # --time-offset to rerun with, from this size on and when 4 standard errors from 0 (0: never). On 13 simulated bags
+    # without an offset the estimates lay within 0.033 s; an 80 ms offset read 0.066 s
+    clock_warning_s: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -445,6 +449,7 @@ LIMITS: dict[str, Limit] = {
     "refine.monitor_min_shift_px": NON_NEGATIVE,
     "refine.monitor_persist": COUNT,
     "refine.monitor_refit_pairs": _at_least(4),
+    "refine.clock_warning_s": NON_NEGATIVE,
     "attention.image_size": Limit(16, 2048),
     "attention.patch": COUNT,
     "attention.width": COUNT,

@@ -190,6 +190,7 @@ def _summary(
         "coverage": scores[chosen].coverage,
         "stage_scores": {name: score.to_dict() for name, score in scores.items()},
         "evidence": refine.metrics.get("evidence"),
+        "clock_offset": refine.metrics.get("clock_offset"),
         "stages": stages,
         "truth": last.extra.get(
             "truth"

@@ -8,13 +8,18 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from calibrefine_cli.config import Config, scaled_pixels, to_dict
 from calibrefine_cli.errors import ArtifactError, InputError, ModelError
 from calibrefine_cli.io.artifacts import file_fingerprint, holds_work_lock, load_manifest
 from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.pipeline.stage import CachedStage, ProgressFactory, StageResult, no_progress, upstream
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from calibrefine_cli.io.detections import DetectionSet
 
 
 @holds_work_lock
@@ -270,6 +275,7 @@ def run_refine(
     rivals = list(read_npz(hypotheses)["H"]) if hypotheses.is_file() else []
     metrics, evidence = refine_metrics(det, result, config, lidar_up(work), rivals)
     refuse_unless_confident(evidence, config.match.min_confidence, automatic_detectors(work))
+    metrics["clock_offset"] = _clock_offset(work, det, result.H, result.pairs, config)
     _write_refine_tables(stage_dir, result)
     truth = _truth_errors(work, {"coarse": coarse.H, "iterative": result.H})
     extra = {"coarse_metrics": coarse.metrics, "truth": truth}
@@ -282,6 +288,41 @@ def run_refine(
             if k not in ("decalibration_flags", "dismissed_flags", "evidence", "segments")
         },
     )
+
+
+def _clock_offset(
+    work: Path, det: DetectionSet, H: np.ndarray, pairs: list[tuple[int, int, int]], config: Config
+) -> dict[str, Any] | None:
+    """The image-stamp offset measured on the final matches (refine/clock.py), with the total --time-offset it
+    implies and whether it is large and certain enough to warn of; None without enough moving matches, and for a
+    joint work dir (each capture has its own clock and --time-offset: calibrate one alone to measure it)."""
+    import numpy as np
+
+    from calibrefine_cli.io.artifacts import read_table
+    from calibrefine_cli.refine.clock import clock_offset_of
+
+    frames = read_table(WorkDir(work).frames)
+    stamps = np.asarray(frames["cloud_stamp_ns"], np.int64)
+    capture = np.asarray(frames.get("capture", np.zeros(len(stamps), np.int64)))
+    if len(np.unique(capture)) > 1:
+        return None
+    scale = scaled_pixels(config.refine, det.image_size[0]).gate_px / 4  # the soft-L1 scale, as the refits'
+    gap = np.asarray(frames["dt_s"], float)
+    estimate = clock_offset_of(det, H, pairs, (stamps - stamps.min()) / 1e9, capture, gap, scale)
+    if estimate is None:
+        return None
+    applied = config.extract.time_offset_s
+    warning = config.refine.clock_warning_s
+    return {
+        **estimate.to_dict(),
+        "time_offset_applied_s": applied,
+        "suggested_time_offset_s": round(applied + estimate.offset_s, 3),
+        "significant": bool(
+            warning > 0
+            and abs(estimate.offset_s) >= warning
+            and abs(estimate.offset_s) >= 4 * estimate.standard_error_s
+        ),
+    }
 
 
 @holds_work_lock

@@ -192,6 +192,7 @@ def collect(work: Path) -> dict[str, Any]:
         "matcher": matcher,
         # the evidence that H is the calibration (match/evidence.py); confidence None when the run predates it
         "evidence": refine_metrics.get("evidence"),
+        "clock_offset": refine_metrics.get("clock_offset"),
         "confidence": (refine_metrics.get("evidence") or {}).get("confidence"),
         "decalibration_flags": refine_metrics.get("decalibration_flags", []),
         "dismissed_flags": refine_metrics.get("dismissed_flags", []),

@@ -212,6 +212,9 @@ def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
             "the detections support this H only weakly; check its overlay (calib report) or record more frames "
             "with more moving objects"
         )
+    clock = clock_warning(summary.get("clock_offset"))
+    if clock:
+        warnings.append(f"warning: {clock[0].lower()}{clock[1:]}")
     truth = summary.get("truth")
     if truth:
         parts = [
@@ -219,6 +222,19 @@ def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
         ]
         lines.append("truth-pair AED px: " + ", ".join(parts))
     return lines, warnings
+
+
+def clock_warning(clock: dict[str, Any] | None) -> str | None:
+    """A sentence when the moving matches say the image stamps are off (refine/clock.py), with the fix."""
+    if not clock or not clock.get("significant"):
+        return None
+    offset_ms = 1000 * clock["offset_s"]
+    return (
+        f"The image stamps look {abs(offset_ms):.0f} ms {'late' if offset_ms < 0 else 'early'} against the LiDAR "
+        f"clock (+- {1000 * clock['standard_error_s']:.0f} ms, from {clock['moving_pairs']} matches of moving "
+        f"objects, median {clock['median_speed_mps']:.1f} m/s), which misplaces moving objects and hides in the "
+        f"AED; rerun with --time-offset {clock['suggested_time_offset_s']:g}."
+    )
 
 
 def stage_warning(metrics: dict[str, Any]) -> str | None:
@@ -294,7 +310,11 @@ def _html_summary(metrics: dict[str, Any]) -> list[str]:
         " iterative stage's accumulated matches, so the rows compare.</p>"
     )
     parts.append(_table(*stage_rows(metrics)))
-    for warning in (stage_warning(metrics), low_confidence_warning(metrics)):
+    for warning in (
+        stage_warning(metrics),
+        low_confidence_warning(metrics),
+        clock_warning(metrics.get("clock_offset")),
+    ):
         if warning:
             parts.append(f"<p class='warning'>{html.escape(warning)}</p>")
     rows_e = evidence_rows(metrics)
@@ -492,7 +512,11 @@ def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
         _markdown_table(*stage_rows(metrics)),
         "",
     ]
-    for warning in (stage_warning(metrics), low_confidence_warning(metrics)):
+    for warning in (
+        stage_warning(metrics),
+        low_confidence_warning(metrics),
+        clock_warning(metrics.get("clock_offset")),
+    ):
         if warning:
             lines += [f"> **Warning.** {warning}", ""]
     rows_e = evidence_rows(metrics)

@@ -188,11 +188,14 @@ def score_matches(work: Path, objects_path: Path) -> dict[str, Any]:
 
 
 def truth_pairs(
-    work: Path, objects_path: Path, from_frame: int = 0
+    work: Path, objects_path: Path, from_frame: int = 0, min_travel_m: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """True object-center pairs: LiDAR (cx, cy) of the true box <-> center of its visible image box.
 
-    Objects at least half visible with at least 20 LiDAR hits. Returns frames (N,), xy (N, 2), uv (N, 2).
+    Objects at least half visible with at least 20 LiDAR hits; with `min_travel_m` > 0, only objects whose center
+    moves at least that far (m, the diagonal of its track's bounding box) over the capture: a car standing in a queue
+    the whole time is part of the background that the automatic detectors learn, and no detector sees it move.
+    Returns frames (N,), xy (N, 2), uv (N, 2).
     """
     from calibrefine_cli.truth.detections import CAMERA_MIN_VISIBILITY, LIDAR_MIN_HITS
 
@@ -216,6 +219,18 @@ def truth_pairs(
             & (table["visible_v1"] < height - 3)
         )
     keep &= inside  # a box cut by the image border has no meaningful center
+    if min_travel_m > 0:
+        ids = np.asarray(table["object_id"])
+        _, index = np.unique(ids, return_inverse=True)
+        travel = np.zeros(index.max() + 1 if len(index) else 0)
+        for axis in ("cx", "cy"):
+            values = np.asarray(table[axis], float)
+            low = np.full(len(travel), np.inf)
+            high = np.full(len(travel), -np.inf)
+            np.minimum.at(low, index, values)
+            np.maximum.at(high, index, values)
+            travel = np.hypot(travel, high - low)
+        keep &= travel[index] >= min_travel_m
     xy = np.column_stack([table["cx"][keep], table["cy"][keep]]).astype(float)
     uv = np.column_stack(
         [

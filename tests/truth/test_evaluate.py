@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrefine_cli.io.artifacts import write_table
-from calibrefine_cli.truth.evaluate import ambiguous_pairs, score_matches, true_detection_pairs
+from calibrefine_cli.io.artifacts import write_json, write_table
+from calibrefine_cli.truth.evaluate import ambiguous_pairs, score_matches, true_detection_pairs, truth_pairs
 
 
 def _car_box(u: float) -> list[float]:
@@ -98,3 +98,31 @@ def test_a_cluster_within_1_m_of_two_seen_objects_is_ambiguous(tmp_path: Path) -
     true_pairs = true_detection_pairs(work, objects)
     assert true_pairs == {(0, 0), (2, 1), (3, 2)}  # A, C and D have their cluster; B has none
     assert ambiguous_pairs(work, objects, true_pairs) == {(0, 0)}
+
+
+def test_truth_pairs_can_leave_out_objects_that_stand_still(tmp_path: Path) -> None:
+    # three frames: car 1 drives 12 m along x, car 2 stands in a queue (0.1 m of jitter), both seen in every frame
+    work = tmp_path / "site.calib"
+    stamps = [1000, 2000, 3000]
+    write_table(work / "extract" / "frames.parquet", {"frame": [0, 1, 2], "cloud_stamp_ns": stamps})
+    write_json(tmp_path / "site.truth.json", {"image_width": 1920, "image_height": 1080})
+    moving_x, standing_x = [10.0, 16.0, 22.0], [30.0, 30.1, 30.0]
+    write_table(
+        tmp_path / "site.objects.parquet",
+        {
+            "object_id": [1, 2] * 3,
+            "cloud_stamp_ns": [s for s in stamps for _ in range(2)],
+            "in_image": [True] * 6,
+            "visibility": [1.0] * 6,
+            "hits": [300] * 6,
+            "cx": [x for pair in zip(moving_x, standing_x, strict=True) for x in pair],
+            "cy": [0.0, 5.0] * 3,
+            **{f"visible_{k}": [100.0 + 50.0 * i] * 6 for i, k in enumerate(("u0", "v0", "u1", "v1"))},
+        },
+    )
+    objects = tmp_path / "site.objects.parquet"
+    frames, xy, _ = truth_pairs(work, objects)
+    assert len(xy) == 6
+    frames, xy, _ = truth_pairs(work, objects, min_travel_m=2.0)
+    assert frames.tolist() == [0, 1, 2]
+    assert xy[:, 0].tolist() == moving_x

@@ -1,0 +1,188 @@
+"""The camera's clock against the LiDAR's, measured on moving objects: are the image stamps off?
+
+A sweep and the image paired with it are taken `gap` seconds apart by their stamps (frames.parquet dt_s, with the
+extract stage's --time-offset applied). When the camera's stamps are off by a further `offset` seconds (a driver
+that stamps on receipt, a camera on its own clock), every moving object is seen by the camera where the LiDAR
+sees it `gap + offset` seconds later: its camera box sits at H (xy + velocity (gap + offset)). A homography alone
+absorbs part of that displacement and explains the rest as noise, so the reported AED hides it; the offset is
+fitted jointly with H instead:
+
+    uv = H (xy + velocity * (gap + offset)),
+
+over the final matches whose LiDAR object is seen in the sweeps before and after (velocity by central
+difference, m/s), by robust least squares (soft-L1, as `fit_homography`). Its standard error is clustered by LiDAR
+track: one object's matches over consecutive frames are not independent. Stationary objects carry no
+information; a bag without moving matches gets no estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from calibrefine_cli.geometry.homography import project, projection_jacobian
+from calibrefine_cli.io.detections import DetectionSet
+
+MAX_SPEED_MPS = (
+    30.0  # m/s: a LiDAR object's neighbour in the next sweep lies within this speed x the time between
+)
+TRACK_GATE_M, TRACK_GATE_PX = (
+    2.5,
+    90.0,
+)  # frame-to-frame gates of the tracks the error is clustered by (px at 1920)
+MIN_SPEED_MPS = (
+    1.0  # m/s: a pair counts as moving (stationary pairs enter the fit but say nothing of the clock)
+)
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    offset_s: float  # seconds to add to the image stamps (beyond the --time-offset already applied)
+    standard_error_s: float  # its standard error, clustered by LiDAR track, s
+    moving_pairs: int  # matches whose object moves at MIN_SPEED_MPS or more
+    median_speed_mps: float  # of those matches' objects, m/s
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "offset_s": round(self.offset_s, 4),
+            "standard_error_s": round(self.standard_error_s, 4),
+            "moving_pairs": self.moving_pairs,
+            "median_speed_mps": round(self.median_speed_mps, 2),
+        }
+
+
+def pair_velocities(
+    lidar_xy: np.ndarray,
+    lidar_rows: list[np.ndarray],
+    cloud_time_s: np.ndarray,
+    capture: np.ndarray,
+    frames: np.ndarray,
+    rows: np.ndarray,
+) -> np.ndarray:
+    """(N, 2) ground velocity, m/s, of the LiDAR object of each pair (frames (N,), LiDAR rows (N,)): the central
+    difference between its nearest detections in the sweeps before and after (NaN where either is missing, is of
+    another capture, or lies farther than MAX_SPEED_MPS allows).
+
+    lidar_xy: (Nl, 2) ground centers, m; lidar_rows: the rows of each frame; cloud_time_s: (F,) sweep stamps, s;
+    capture: (F,) the capture of each frame (one bag: all 0)."""
+    velocity = np.full((len(frames), 2), np.nan)
+    count = len(lidar_rows)
+    for index, (frame, row) in enumerate(zip(frames, rows, strict=True)):
+        if frame < 1 or frame + 1 >= count or not capture[frame - 1] == capture[frame] == capture[frame + 1]:
+            continue
+        ends = []
+        for other in (frame - 1, frame + 1):
+            candidates = lidar_rows[other]
+            if not len(candidates):
+                break
+            distance = np.linalg.norm(lidar_xy[candidates] - lidar_xy[row], axis=1)
+            nearest = int(np.argmin(distance))
+            if distance[nearest] > MAX_SPEED_MPS * abs(cloud_time_s[other] - cloud_time_s[frame]):
+                break
+            ends.append(lidar_xy[candidates[nearest]])
+        if len(ends) == 2:
+            velocity[index] = (ends[1] - ends[0]) / (cloud_time_s[frame + 1] - cloud_time_s[frame - 1])
+    return velocity
+
+
+def _ground_jacobian(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) derivative of the projected pixels (u, v) by the ground point (x, y) under H (3, 3)."""
+    homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    w = homogeneous[:, 2]
+    image = homogeneous[:, :2] / w[:, None]
+    out = np.empty((len(xy), 2, 2))
+    out[:, 0, 0] = (H[0, 0] - image[:, 0] * H[2, 0]) / w
+    out[:, 0, 1] = (H[0, 1] - image[:, 0] * H[2, 1]) / w
+    out[:, 1, 0] = (H[1, 0] - image[:, 1] * H[2, 0]) / w
+    out[:, 1, 1] = (H[1, 1] - image[:, 1] * H[2, 1]) / w
+    return out
+
+
+def estimate_clock_offset(
+    H: np.ndarray,
+    xy: np.ndarray,
+    uv: np.ndarray,
+    velocity: np.ndarray,
+    gap_s: np.ndarray,
+    tracks: np.ndarray,
+    scale_px: float,
+    min_pairs: int = 30,
+) -> ClockOffset | None:
+    """The image-stamp offset fitted jointly with H over matched pairs with a measured velocity (module doc); None
+    with fewer than `min_pairs` moving pairs or fewer than 3 tracks among them.
+
+    H: (3, 3) start (the calibration); xy (N, 2) m, uv (N, 2) px; velocity (N, 2) m/s (NaN: unknown);
+    gap_s (N,) image minus sweep stamp, s; tracks (N,) the LiDAR track of each pair; scale_px: the soft-L1 scale."""
+    from scipy.optimize import least_squares
+
+    speed = np.linalg.norm(velocity, axis=1)
+    usable = np.isfinite(speed)
+    moving = usable & (speed >= MIN_SPEED_MPS)
+    if moving.sum() < min_pairs or len(np.unique(tracks[moving])) < 3:
+        return None
+    xy, uv, velocity, gap_s, tracks = xy[usable], uv[usable], velocity[usable], gap_s[usable], tracks[usable]
+    start = np.append((H / H[2, 2]).ravel()[:8], 0.0)
+
+    def matrix(parameters: np.ndarray) -> np.ndarray:
+        return np.append(parameters[:8], 1.0).reshape(3, 3)
+
+    def moved(parameters: np.ndarray) -> np.ndarray:
+        return xy + velocity * (gap_s + parameters[8])[:, None]
+
+    def residuals(parameters: np.ndarray) -> np.ndarray:
+        return (project(matrix(parameters), moved(parameters)) - uv).ravel()
+
+    def jacobian(parameters: np.ndarray) -> np.ndarray:
+        points = moved(parameters)
+        by_offset = np.einsum("nij,nj->ni", _ground_jacobian(matrix(parameters), points), velocity)
+        return np.column_stack([projection_jacobian(parameters[:8], points), by_offset.ravel()])
+
+    solution = least_squares(
+        residuals, start, jac=jacobian, loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
+    )
+    # clustered sandwich covariance with the soft-L1 weights (iteratively reweighted least squares at the solution)
+    residual = solution.fun
+    weight = 1.0 / np.sqrt(1.0 + (residual / scale_px) ** 2)
+    design = jacobian(solution.x)
+    bread = np.linalg.pinv(design.T @ (design * weight[:, None]))
+    score = design * (weight * residual)[:, None]  # (2M, 9)
+    _, cluster = np.unique(np.repeat(tracks, 2), return_inverse=True)
+    summed = np.zeros((cluster.max() + 1, design.shape[1]))
+    np.add.at(summed, cluster, score)
+    groups = len(summed)
+    meat = summed.T @ summed * groups / max(groups - 1, 1)
+    variance = float((bread @ meat @ bread)[8, 8])
+    return ClockOffset(
+        offset_s=float(solution.x[8]),
+        standard_error_s=float(np.sqrt(max(variance, 0.0))),
+        moving_pairs=int(moving.sum()),
+        median_speed_mps=float(np.median(speed[moving])),
+    )
+
+
+def clock_offset_of(
+    det: DetectionSet,
+    H: np.ndarray,
+    pairs: list[tuple[int, int, int]],
+    cloud_time_s: np.ndarray,
+    capture: np.ndarray,
+    gap_s: np.ndarray,
+    scale_px: float,
+) -> ClockOffset | None:
+    """`estimate_clock_offset` over the distinct (frame, camera row, LiDAR row) pairs of a calibration.
+
+    cloud_time_s: (F,) sweep stamps, s; capture: (F,) capture index of each frame; gap_s: (F,) image minus sweep
+    stamp of each frame (dt_s), s."""
+    from calibrefine_cli.match.smoothing import track_ids
+
+    distinct = np.array(sorted(set(pairs)), np.int64).reshape(-1, 3)
+    frames, camera_rows, lidar_rows = distinct.T
+    velocity = pair_velocities(det.lidar_xy, det.lidar_rows, cloud_time_s, capture, frames, lidar_rows)
+    _, lidar_track = track_ids(det, TRACK_GATE_PX * det.image_size[0] / 1920.0, TRACK_GATE_M, 1)
+    # rows on no track (none with min_length 1) keep their own cluster
+    tracks = np.where(lidar_track[lidar_rows] >= 0, lidar_track[lidar_rows], -1 - lidar_rows)
+    return estimate_clock_offset(
+        H, det.lidar_xy[lidar_rows], det.camera_uv[camera_rows], velocity, gap_s[frames], tracks, scale_px
+    )

@@ -1,0 +1,113 @@
+"""The image-stamp offset measured on moving matches: recovered on a synthetic intersection whose camera stamps
+are off, near zero where they are not, and no estimate without moving objects."""
+
+import numpy as np
+import pytest
+
+from calibrefine_cli.geometry.homography import fit_homography, project
+from calibrefine_cli.io.detections import DetectionSet
+from calibrefine_cli.refine.clock import clock_offset_of, pair_velocities
+from calibrefine_cli.report.render import clock_warning
+from tests.detections import detection_set
+
+H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
+SWEEP_S = 0.1  # a 10 Hz LiDAR
+IMAGE_S = 1 / 15  # and a 15 Hz camera
+
+
+def intersection(
+    offset_s: float, rng: np.random.Generator, frames: int = 150, speed: float = 10.0, jitter_m: float = 0.05
+) -> tuple[DetectionSet, list[tuple[int, int, int]], np.ndarray, np.ndarray]:
+    """Objects 13 m apart on straight lanes both ways (speed m/s), seen by the LiDAR at each sweep (centers off by
+    jitter_m) and by the camera at its own times, paired by stamps that are `offset_s` off the camera's capture
+    time: (detections, the true pairs, sweep times (F,) s, stamp gaps (F,) s)."""
+    lanes = [(np.array([5.0, -22.0]), np.array([0.3, 1.0])), (np.array([40.0, 22.0]), np.array([-0.3, -1.0]))]
+    lanes += [
+        (np.array([6.0, 4.0]), np.array([1.0, 0.05])),
+        (np.array([48.0, -3.0]), np.array([-1.0, -0.05])),
+    ]
+    starts = [(lane, float(t0)) for lane in lanes for t0 in np.arange(-4.0, 15.0, 1.3)]
+    sweep_times = np.arange(frames) * SWEEP_S
+    image_stamps = np.arange(0.013, frames * SWEEP_S + 1, IMAGE_S)
+    uv_all, xy_all, pairs = [], [], []
+    gaps = np.zeros(frames)
+    lidar_count = camera_count = 0
+    for frame, sweep in enumerate(sweep_times):
+        stamp = image_stamps[np.argmin(np.abs(image_stamps - sweep))]
+        gaps[frame] = stamp - sweep
+        capture = stamp + offset_s
+        xy, uv = [], []
+        for (origin, direction), t0 in starts:
+            unit = direction / np.linalg.norm(direction)
+            here = origin + unit * (speed * sweep - 10.0 * t0)
+            there = origin + unit * (speed * capture - 10.0 * t0)
+            if not (6 < here[0] < 50 and -24 < here[1] < 24):
+                continue
+            xy.append(here + rng.normal(0, jitter_m, 2))
+            uv.append(project(H_TRUE, there[None])[0] + rng.normal(0, 2.0, 2))
+        for index in range(len(xy)):
+            pairs.append((frame, camera_count + index, lidar_count + index))
+        lidar_count += len(xy)
+        camera_count += len(uv)
+        xy_all.append(np.array(xy).reshape(-1, 2))
+        uv_all.append(np.array(uv).reshape(-1, 2))
+    return detection_set(uv_all, xy_all), pairs, sweep_times, gaps
+
+
+def estimate(
+    offset_s: float, seed: int = 0, speed: float = 10.0, jitter_m: float = 0.05
+) -> dict[str, float] | None:
+    rng = np.random.default_rng(seed)
+    det, pairs, times, gaps = intersection(offset_s, rng, speed=speed, jitter_m=jitter_m)
+    rows = np.array(pairs)
+    # the calibration a homography alone gives (it absorbs part of the displacement)
+    H = fit_homography(det.lidar_xy[rows[:, 2]], det.camera_uv[rows[:, 1]], 20.0).H
+    found = clock_offset_of(det, H, pairs, times, np.zeros(len(times), np.int64), gaps, 10.0)
+    return None if found is None else found.to_dict()
+
+
+@pytest.mark.parametrize("offset_s", [-0.08, 0.05])
+def test_an_offset_of_the_image_stamps_is_recovered_within_10_ms(offset_s: float) -> None:
+    found = estimate(offset_s)
+    assert found is not None
+    assert found["offset_s"] == pytest.approx(offset_s, abs=0.01)
+    assert 0 < found["standard_error_s"] < 0.01
+    assert found["median_speed_mps"] == pytest.approx(10.0, abs=0.5)
+
+
+def test_synchronized_stamps_give_an_estimate_near_zero() -> None:
+    found = estimate(0.0, seed=1)
+    assert found is not None
+    assert abs(found["offset_s"]) < 0.01
+
+
+def test_standing_objects_give_no_estimate() -> None:
+    assert estimate(-0.08, speed=0.0, jitter_m=0.02) is None  # their place says nothing of the clock
+
+
+def test_velocity_is_left_unknown_across_captures_and_at_the_ends() -> None:
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    rows = [np.array([0]), np.array([1]), np.array([2])]
+    times = np.array([0.0, 0.1, 0.2])
+    one_capture = pair_velocities(
+        xy, rows, times, np.zeros(3, np.int64), np.array([0, 1, 2]), np.array([0, 1, 2])
+    )
+    assert np.isnan(one_capture[[0, 2]]).all()
+    assert one_capture[1] == pytest.approx([10.0, 0.0])
+    two_captures = pair_velocities(xy, rows, times, np.array([0, 0, 1]), np.array([1]), np.array([1]))
+    assert np.isnan(two_captures).all()
+
+
+def test_the_warning_names_the_time_offset_to_rerun_with() -> None:
+    clock = {
+        "offset_s": -0.066,
+        "standard_error_s": 0.004,
+        "moving_pairs": 1042,
+        "median_speed_mps": 7.7,
+        "suggested_time_offset_s": -0.066,
+        "significant": True,
+    }
+    line = clock_warning(clock)
+    assert line is not None and "66 ms late" in line and "--time-offset -0.066" in line
+    assert clock_warning({**clock, "significant": False}) is None
+    assert clock_warning(None) is None
