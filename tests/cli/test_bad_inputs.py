@@ -239,7 +239,7 @@ def _cloud(**layout: object) -> SimpleNamespace:
     return SimpleNamespace(**message)
 
 
-CLOUD_CASES = {
+CLOUD_CASES: dict[str, tuple[dict[str, object], str]] = {
     "point_step smaller than the fields": ({"point_step": 8, "row_step": 32}, "point_step smaller"),
     "a field beyond point_step": (
         {

@@ -28,6 +28,13 @@ def synthetic(
     return detection_set(uv_all, xy_all)
 
 
+def frame_of(flag: dict[str, int | bool | None], key: str) -> int:
+    """A frame of a decalibration flag (-1: not yet)."""
+    value = flag[key]
+    assert isinstance(value, int), flag
+    return value
+
+
 def truth_aed(H: np.ndarray) -> float:
     grid = np.stack(np.meshgrid(np.linspace(8, 45, 12), np.linspace(-20, 20, 12)), -1).reshape(-1, 2)
     uv = project(H_TRUE, grid)
@@ -65,9 +72,9 @@ def test_bump_is_flagged_and_recovered() -> None:
     det = synthetic(400, np.random.default_rng(1), bump_frame=150, bump_px=12.0)
     result = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100))
     assert len(result.flags) == 1
-    flag = result.flags[0]
-    assert 150 <= flag["flagged_frame"] <= 200
-    assert 0 <= flag["reconverged_frame"] <= 350
+    flagged, reconverged = (frame_of(result.flags[0], key) for key in ("flagged_frame", "reconverged_frame"))
+    assert 150 <= flagged <= 200
+    assert 0 <= reconverged <= 350
     bumped = np.array([[1, 0, 12.0], [0, 1, 0], [0, 0, 1]]) @ H_TRUE
     grid = np.stack(np.meshgrid(np.linspace(8, 45, 10), np.linspace(-20, 20, 10)), -1).reshape(-1, 2)
     uv = project(bumped, grid)
@@ -117,9 +124,10 @@ def test_a_bump_in_biased_traffic_is_flagged_and_splits_the_recording_into_segme
     det = tracked_traffic(600, np.random.default_rng(5), bump_frame=300, bump_px=12.0)
     result = iterative_refinement(det, H_TRUE, RefineConfig())
     kept = [f for f in result.flags if not f.get("dismissed")]
-    assert len(kept) == 1 and 300 <= kept[0]["flagged_frame"] <= 350, result.flags
+    flagged = frame_of(kept[0], "flagged_frame") if kept else -1
+    assert len(kept) == 1 and 300 <= flagged <= 350, result.flags
     first, last = result.segments
-    assert first.first_frame == 0 and last.first_frame == first.last_frame + 1 == kept[0]["flagged_frame"] + 1
+    assert first.first_frame == 0 and last.first_frame == first.last_frame + 1 == flagged + 1
     assert last.last_frame == 599
     # the second segment's H is the first's moved by the bump
     grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)

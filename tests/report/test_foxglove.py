@@ -54,6 +54,7 @@ def test_the_mcap_holds_images_projected_points_pairs_and_the_tf(
     image = cv2.imdecode(
         np.frombuffer(base64.b64decode(str(messages["/calibrefine/image"][5]["data"])), np.uint8), 1
     )
+    assert image is not None
     height, width = image.shape[:2]
     assert (width, height) == (640, 360)
     points = messages["/calibrefine/lidar_points"][5]["points"][0]["points"]  # type: ignore[index]
