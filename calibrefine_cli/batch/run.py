@@ -64,6 +64,11 @@ class BagResult:
     seconds: float = 0.0
     report: str = ""
     truth_aed_px: float | None = None  # simulated bags only: the result's truth-pair AED
+    clock_offset_s: float | None = (
+        None  # the image-stamp offset measured on the moving matches (refine/clock.py)
+    )
+    # the --time-offset (manifest column time_offset_s) to rerun with, where that offset is a warning
+    suggested_time_offset_s: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -108,6 +113,7 @@ def calibrate_bag(task: BagTask) -> BagResult:
     except Exception as error:  # one bag's failure is its row, never the batch's
         return _error_row(task, error, started)
     evidence = summary.get("evidence") or {}
+    clock = summary.get("clock_offset") or {}
     truth = summary.get("truth") or {}
     truth_stage = truth.get(summary["stage"]) if isinstance(truth.get(summary["stage"]), dict) else None
     return BagResult(
@@ -128,6 +134,8 @@ def calibrate_bag(task: BagTask) -> BagResult:
         seconds=round(time.perf_counter() - started, 2),
         report=report_path,
         truth_aed_px=truth_stage["aed_px"] if truth_stage else None,
+        clock_offset_s=clock.get("offset_s"),
+        suggested_time_offset_s=clock["suggested_time_offset_s"] if clock.get("significant") else None,
     )
 
 

@@ -33,6 +33,8 @@ COLUMNS = (
     "work",
     "report",
     "truth_aed_px",
+    "clock_offset_s",
+    "suggested_time_offset_s",
 )
 
 
@@ -133,7 +135,15 @@ def index_html(rows: Sequence[BagResult], out: Path) -> str:
 def write_summary(out: Path, rows: Sequence[BagResult]) -> None:
     """summary.parquet / .csv / .json and index.html under `out`, each replaced atomically."""
     columns: dict[str, Any] = {name: [getattr(row, name) for row in rows] for name in COLUMNS}
-    for name in ("aed_px", "rmse_px", "coverage", "confidence", "truth_aed_px"):
+    for name in (
+        "aed_px",
+        "rmse_px",
+        "coverage",
+        "confidence",
+        "truth_aed_px",
+        "clock_offset_s",
+        "suggested_time_offset_s",
+    ):
         columns[name] = [float("nan") if value is None else float(value) for value in columns[name]]
     columns["pairs"] = [-1 if value is None else int(value) for value in columns["pairs"]]
     columns["H"] = [row.H for row in rows]

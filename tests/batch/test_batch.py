@@ -48,6 +48,7 @@ def test_a_batch_calibrates_each_bag_keeps_going_past_a_corrupt_one_and_resumes(
         row = rows[name]
         assert row["status"] == "ok" and row["matcher"].endswith("north/site.calib/match/model.pt"), row
         assert row["truth_aed_px"] < 8.0, row  # measured 3.66 and 4.08 px (640 x 360 images)
+        assert row["suggested_time_offset_s"] is None, row  # the simulated clocks agree: no clock warning
         assert Path(row["report"]).is_file()
     assert all(row["status"] in ("ok", "error") for row in rows.values())
     with (out / "summary.csv").open() as stream:

@@ -59,6 +59,18 @@ def test_report_has_every_section_and_exports(finished_run: Path, tmp_path: Path
     assert "static_transform_publisher" in (out / "static_transform_publisher.sh").read_text()
     ElementTree.fromstring((out / "urdf_joint.xml").read_text().split("-->", 1)[1])
     assert "Final stage" in (out / "summary.md").read_text()
+    # the simulated clocks agree: the offset is measured, and no warning is given
+    assert metrics["clock_offset"] is not None and not metrics["clock_offset"]["significant"]
+    assert "image stamps look" not in html
+    from calibrefine_cli.report.render import render_markdown
+
+    late = {
+        **metrics["clock_offset"],
+        "offset_s": -0.07,
+        "suggested_time_offset_s": -0.07,
+        "significant": True,
+    }
+    assert "rerun with --time-offset -0.07." in render_markdown({**metrics, "clock_offset": late}, {})
 
 
 def test_gates_exit_1_when_exceeded_and_0_otherwise(finished_run: Path, tmp_path: Path) -> None:
