@@ -58,8 +58,15 @@ def final_evidence(
     gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
     support_of = SupportScorer(det, gate, config.match.support_box_fraction, up)
     own = support_of(H)
-    matched_xy = det.lidar_xy[[p[2] for p in own.pairs]] if own.pairs else det.lidar_xy
-    alternatives = [support_of(o) for o in hypotheses if distinct_from(o, [H], matched_xy, gate)]
+    own_rows = {p[2] for p in own.pairs}
+    alternatives = []
+    for other in hypotheses:
+        support = support_of(other)
+        # distinct where either matches: an H that agrees with a rival on its own few matches but not on the many the
+        # rival explains (the search's H, say, where the refinement drifted off it) still has that rival
+        rows = sorted(own_rows | {p[2] for p in support.pairs})
+        if distinct_from(other, [H], det.lidar_xy[rows] if rows else det.lidar_xy, gate):
+            alternatives.append(support)
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     pair_frames = np.array([p[0] for p in pairs], np.int64)
