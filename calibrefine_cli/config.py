@@ -171,11 +171,9 @@ class CoarseConfig:
     block_stride: int = 1  # keep every (stride+1)-th block in each direction (paper: skip one)
     min_sampled: int = 32  # fewer block-sampled pairs than this: keep every block, then all inliers
     min_score: float = 0.9  # matches scored below this stay out of the fit (all are used when fewer than
-    # min_sampled reach it): measured over 5 label-free bags, the confident matches give a 1.1 % lower truth AED
-    # all pairs are used too when the confident matches' inliers fill fewer than min_sampled blocks and their H
-    # explains (within ransac_threshold_px) less than this share of the pairs the H of all pairs explains: 35
-    # confident matches of one car in one block fitted an H that explained 45 of 712 (seed 1203, 4 objects)
-    min_confident_consensus: float = 0.5
+    # min_sampled reach it, or when their RANSAC inliers fill fewer than min_sampled blocks of block_px: an H of a
+    # few blocks is extrapolated over the rest of the view): measured over 5 label-free bags, the confident matches
+    # give a 1.1 % lower truth AED
     border_margin_px: float = (
         2.0  # pixels, any image size: a box this close to an image edge is cut by it; its
     )
@@ -438,7 +436,6 @@ LIMITS: dict[str, Limit] = {
     "coarse.block_stride": NON_NEGATIVE,
     "coarse.min_sampled": _at_least(4),
     "coarse.min_score": _share(),
-    "coarse.min_confident_consensus": _share(),
     "coarse.border_margin_px": NON_NEGATIVE,
     "refine.border_margin_px": NON_NEGATIVE,
     "refine.interval_frames": COUNT,

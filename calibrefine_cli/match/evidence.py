@@ -10,7 +10,9 @@ Four measures, each mapped to a term in [0, 1]; the confidence is the weakest te
   - coverage advantage: the difference of their block coverages (matches per image block, at most 3 per
     block over all frames) as a share of H's. It is blind where few boxes fill few blocks (sparse frames),
     and sees through static clutter, which counts once.
-  Each maps 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1); the margin is the larger;
+  Each maps 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1). Against each alternative the larger of
+  its two terms counts, and the margin is the smallest of those: the closest alternative decides (and its two
+  advantages are the ones reported);
 - explained fraction: the share of the camera boxes (in frames with LiDAR detections) that H matches one to
   one; 0.1 -> 0.25, 0.4 or more -> 1 (low limits: automatic detectors make many boxes no LiDAR object
   explains; on the README's sample the true H explains 22 % of them);
@@ -108,12 +110,23 @@ def combine(
 ) -> Evidence:
     """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc)."""
     support_advantage = coverage_advantage = None
+    margin = advantage_term(None)
     if alternatives:
-        support_advantage = (own.score - max(a.score for a in alternatives)) / max(camera_boxes, 1)
-        coverage_advantage = (own.coverage - max(a.coverage for a in alternatives)) / max(own.coverage, 1.0)
+        # either measure may single H out against an alternative, each being blind where the other sees (module
+        # doc), and H must stand out against every one: the closest alternative decides (and is reported). One
+        # alternative close in support and another close in coverage do not add up to a rival close in both
+        margin, support_advantage, coverage_advantage = min(
+            (max(advantage_term(support), advantage_term(coverage)), support, coverage)
+            for support, coverage in (
+                (
+                    (own.score - a.score) / max(camera_boxes, 1),
+                    (own.coverage - a.coverage) / max(own.coverage, 1.0),
+                )
+                for a in alternatives
+            )
+        )
     terms = {
-        # either measure may single H out: each is blind where the other sees (module doc)
-        "margin": max(advantage_term(support_advantage), advantage_term(coverage_advantage)),
+        "margin": margin,
         "explained_fraction": _ramp(own.explained, 0.0, 0.4),
         "matches": _ramp(own.matches, 0.0, 40.0),
     }

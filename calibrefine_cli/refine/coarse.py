@@ -48,8 +48,7 @@ def coarse_calibration(
     """H from matched pairs LiDAR (N, 2) [m] -> pixels (N, 2): RANSAC, block sampling of inliers, refit.
 
     Only pairs whose match score (N,) reaches `min_score` enter the fit (all pairs when fewer than
-    `min_sampled` do, when those alone cannot fix H, or when their inliers fill fewer than `min_sampled` blocks and
-    their H explains less than `min_confident_consensus` of what the H of all pairs explains); errors and inliers cover every pair. weights (N, 2) scale each pair's u and v in the
+    `min_sampled` do, when those alone cannot fix H, or when their inliers fill fewer than `min_sampled` blocks); errors and inliers cover every pair. weights (N, 2) scale each pair's u and v in the
     robust refinement (`fit_homography`; 0 for a center coordinate the image border biases). Block sampling keeps one inlier per block on
     every (stride + 1)-th block; when that leaves fewer than `min_sampled` pairs it keeps every block,
     and when even that is too few it uses all inliers.
@@ -69,15 +68,10 @@ def coarse_calibration(
             # that put the horizon through the data): then all pairs, as when too few are confident
             with contextlib.suppress(DegenerateError):
                 fit_index, first = confident, ransac(confident)
-            # nor may they stand for the view when they fill a few blocks of it and the rest disagrees: one car's
-            # matches (seed 1203, 4 objects: 35 confident pairs in one block) fitted an H 2,300 px off elsewhere
+            # nor may they stand for the view when they fill a few blocks of it: their H is extrapolated over the
+            # rest (one car's 35 matches in one block, seed 1203 with 4 objects, fitted an H 2,300 px off elsewhere)
             if first is not None and _confined(uv[confident[first.inliers]], image_size, config):
-                with contextlib.suppress(DegenerateError):
-                    whole = ransac(np.arange(len(xy)))
-                    if _explained(first.H, xy, uv, config) < config.min_confident_consensus * _explained(
-                        whole.H, xy, uv, config
-                    ):
-                        first = None
+                first = None
     if first is None:
         fit_index = np.arange(len(xy))
         first = ransac(fit_index)
@@ -109,8 +103,3 @@ def coarse_calibration(
 def _confined(uv: np.ndarray, image_size: tuple[int, int], config: CoarseConfig) -> bool:
     """Whether camera points (N, 2) px fill fewer than `min_sampled` blocks of the image."""
     return len(block_sample(uv, image_size, config.block_px, 0)) < config.min_sampled
-
-
-def _explained(H: np.ndarray, xy: np.ndarray, uv: np.ndarray, config: CoarseConfig) -> int:
-    """How many pairs (N, 2) m -> (N, 2) px H maps within the RANSAC threshold."""
-    return int((reprojection_errors(H, xy, uv) <= config.ransac_threshold_px).sum())

@@ -190,3 +190,18 @@ def test_confidence_is_the_weakest_term_at_its_documented_limits() -> None:
     assert clutter.coverage_advantage == pytest.approx(0.4) and clutter.confidence > 0.8
     ambiguous = combine(support(10.0, 100.0), [support(9.0, 98.0)], 2.0, WIDTH, 30, 300)
     assert ambiguous.confidence < 0.05 and ambiguous.weakest() == "margin"
+
+
+def test_each_alternative_must_be_close_in_both_measures_to_be_a_rival() -> None:
+    # a crowded bag (seed 1203): the runner-up is close in support but covers 23 % fewer blocks, another is close in
+    # coverage but far behind in support; neither explains the detections almost as well as H
+    own = support(-670.0, 410.0)
+    close_in_support, close_in_coverage = support(-840.0, 315.0), support(-1395.0, 392.0)
+    apart = combine(own, [close_in_support, close_in_coverage], 2.0, WIDTH, 200, 3554)
+    assert apart.terms["margin"] > 0.25  # each alternative is clearly behind on one measure
+    # the closest alternative (its better measure the weakest: support, 0.20 per box) is the one reported
+    assert apart.support_advantage == pytest.approx(725 / 3554) and apart.coverage_advantage == pytest.approx(
+        18 / 410
+    )
+    rival = combine(own, [close_in_support, close_in_coverage, support(-700.0, 400.0)], 2.0, WIDTH, 200, 3554)
+    assert rival.terms["margin"] < 0.1  # one alternative close in both is a rival

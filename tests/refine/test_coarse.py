@@ -86,10 +86,10 @@ def test_confident_matches_on_one_line_fall_back_to_all_pairs() -> None:
     assert reprojection_errors(result.H, grid, project(H_TRUE, grid)).mean() < 3.0
 
 
-def test_confident_matches_of_one_object_that_disagree_with_the_rest_fall_back_to_all_pairs() -> None:
+def test_confident_matches_of_one_object_in_a_few_blocks_fall_back_to_all_pairs() -> None:
     """40 confident pairs of one car in one place (a 6 x 2 m patch, 4 blocks of the image) beside 150 pairs
-    spread over the view scored lower: a fit of the patch alone is wrong elsewhere and explains few of the other
-    pairs, so the fit uses all pairs, within 3 px (min_confident_consensus 0 keeps the patch's fit, far off)."""
+    spread over the view scored lower: a fit of the patch alone is wrong elsewhere, so the fit uses all pairs,
+    within 3 px (min_sampled 4, which the patch fills, keeps the patch's fit, far off)."""
     rng = np.random.default_rng(4)
     xy, uv = pairs(rng, 150, H_TRUE)
     patch = rng.uniform([28, 4], [34, 6], (40, 2))
@@ -99,7 +99,5 @@ def test_confident_matches_of_one_object_that_disagree_with_the_rest_fall_back_t
     grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
     result = coarse_calibration(xy, uv, (1920, 1080), CoarseConfig(block_px=40), scores)
     assert reprojection_errors(result.H, grid, project(H_TRUE, grid)).mean() < 3.0
-    kept = coarse_calibration(
-        xy, uv, (1920, 1080), CoarseConfig(block_px=40, min_confident_consensus=0), scores
-    )
+    kept = coarse_calibration(xy, uv, (1920, 1080), CoarseConfig(block_px=40, min_sampled=4), scores)
     assert reprojection_errors(kept.H, grid, project(H_TRUE, grid)).mean() > 20.0
