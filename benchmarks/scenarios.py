@@ -20,15 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from common import SMALL
+from common import SMALL, run_calib
 from short_captures import describe, format_row
 
 from calibrefine_cli.geometry.homography import aed, reprojection_errors
@@ -107,21 +105,7 @@ def scenario_bag(folder: Path, name: str, seed: int) -> Path:
 
 def refine(bag: Path, work: Path) -> dict[str, Any]:
     """`calib refine BAG --json -q`: its summary with exit 0, or the exit code and the last stderr line."""
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "calibrefine_cli.cli.app",
-            "refine",
-            str(bag),
-            "--work",
-            str(work),
-            "--json",
-            "-q",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    result = run_calib("refine", str(bag), "--work", str(work), "--json", "-q")
     if result.returncode != 0:
         lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
         return {"exit": result.returncode, "stage": "refine", "message": lines[-1] if lines else ""}
