@@ -204,8 +204,8 @@ class RefineConfig:
     monitor_persist: int = 15  # frames with matches in a row over the threshold before it flags
     monitor_refit_pairs: int = 40  # pairs gathered after a flag before it is verified (or 3 windows)
     # seconds: the image-stamp offset measured on the moving matches (refine/clock.py) is a warning, with the
-    # --time-offset to rerun with, from this size on and when 4 standard errors from 0 (0: never). On 13 simulated bags
-    # without an offset the estimates lay within 0.033 s; an 80 ms offset read 0.066 s
+    # --time-offset to rerun with, from this size on and when 4 standard errors from 0 (0: never). On about 60 simulated
+    # bags without an offset the estimates lay within 0.033 s; 80 ms offsets read 0.043-0.066 s, 60 ms 0.044-0.052 s
     clock_warning_s: float = 0.05
 
 

@@ -64,9 +64,8 @@ class BagResult:
     seconds: float = 0.0
     report: str = ""
     truth_aed_px: float | None = None  # simulated bags only: the result's truth-pair AED
-    clock_offset_s: float | None = (
-        None  # the image-stamp offset measured on the moving matches (refine/clock.py)
-    )
+    # the image-stamp offset measured on the moving matches (refine/clock.py), s
+    clock_offset_s: float | None = None
     # the --time-offset (manifest column time_offset_s) to rerun with, where that offset is a warning
     suggested_time_offset_s: float | None = None
 

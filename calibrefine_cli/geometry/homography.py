@@ -258,6 +258,15 @@ def projection_jacobian(parameters: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return matrix.reshape(-1, 8)
 
 
+def ground_jacobian(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N, 2, 2) derivative of the projected pixels (u, v) by the ground point (x, y), px/m, under H (3, 3) at
+    points xy (N, 2) m: du/dx = (h00 - u h20) / w and so on."""
+    homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    w = homogeneous[:, 2:3]
+    image = homogeneous[:, :2] / w
+    return (H[None, :2, :2] - image[:, :, None] * H[None, 2:3, :2]) / w[:, :, None]
+
+
 def _robust_refinement(
     H: np.ndarray, xy: np.ndarray, uv: np.ndarray, scale_px: float, weights: np.ndarray | None = None
 ) -> np.ndarray:

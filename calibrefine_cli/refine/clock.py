@@ -22,19 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from calibrefine_cli.geometry.homography import project, projection_jacobian
+from calibrefine_cli.geometry.homography import ground_jacobian, project, projection_jacobian
 from calibrefine_cli.io.detections import DetectionSet
 
-MAX_SPEED_MPS = (
-    30.0  # m/s: a LiDAR object's neighbour in the next sweep lies within this speed x the time between
-)
-TRACK_GATE_M, TRACK_GATE_PX = (
-    2.5,
-    90.0,
-)  # frame-to-frame gates of the tracks the error is clustered by (px at 1920)
-MIN_SPEED_MPS = (
-    1.0  # m/s: a pair counts as moving (stationary pairs enter the fit but say nothing of the clock)
-)
+# m/s: a LiDAR object's neighbour in the next sweep lies within this speed x the time between the sweeps
+MAX_SPEED_MPS = 30.0
+# frame-to-frame gates of the tracks the standard error is clustered by: metres, and pixels at 1920 px width
+TRACK_GATE_M, TRACK_GATE_PX = 2.5, 90.0
+# m/s: a pair counts as moving (stationary pairs enter the fit but say nothing of the clock)
+MIN_SPEED_MPS = 1.0
 
 
 @dataclass(frozen=True)
@@ -87,19 +83,6 @@ def pair_velocities(
     return velocity
 
 
-def _ground_jacobian(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """(N, 2, 2) derivative of the projected pixels (u, v) by the ground point (x, y) under H (3, 3)."""
-    homogeneous = np.column_stack([xy, np.ones(len(xy))]) @ H.T
-    w = homogeneous[:, 2]
-    image = homogeneous[:, :2] / w[:, None]
-    out = np.empty((len(xy), 2, 2))
-    out[:, 0, 0] = (H[0, 0] - image[:, 0] * H[2, 0]) / w
-    out[:, 0, 1] = (H[0, 1] - image[:, 0] * H[2, 1]) / w
-    out[:, 1, 0] = (H[1, 0] - image[:, 1] * H[2, 0]) / w
-    out[:, 1, 1] = (H[1, 1] - image[:, 1] * H[2, 1]) / w
-    return out
-
-
 def estimate_clock_offset(
     H: np.ndarray,
     xy: np.ndarray,
@@ -136,7 +119,7 @@ def estimate_clock_offset(
 
     def jacobian(parameters: np.ndarray) -> np.ndarray:
         points = moved(parameters)
-        by_offset = np.einsum("nij,nj->ni", _ground_jacobian(matrix(parameters), points), velocity)
+        by_offset = np.einsum("nij,nj->ni", ground_jacobian(matrix(parameters), points), velocity)
         return np.column_stack([projection_jacobian(parameters[:8], points), by_offset.ravel()])
 
     solution = least_squares(

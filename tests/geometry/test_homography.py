@@ -104,3 +104,15 @@ def test_block_balance_weights_give_every_occupied_block_the_same_total() -> Non
     np.testing.assert_allclose(weights[:30], 1 / 30)
     np.testing.assert_allclose(weights[30:], 1.0)
     np.testing.assert_allclose(block_balance_weights(quiet, (1920, 1080), 0), 1.0)  # 0: equal weights
+
+
+def test_ground_jacobian_matches_finite_differences() -> None:
+    from calibrefine_cli.geometry.homography import ground_jacobian, project
+
+    xy = np.array([[10.0, -5.0], [30.0, 12.0], [45.0, 0.5]])
+    step = 1e-5
+    numeric = np.stack(
+        [(project(H_TRUE, xy + step * e) - project(H_TRUE, xy - step * e)) / (2 * step) for e in np.eye(2)],
+        axis=-1,
+    )  # (N, 2 pixels, 2 ground axes)
+    np.testing.assert_allclose(ground_jacobian(H_TRUE, xy), numeric, rtol=1e-6)
