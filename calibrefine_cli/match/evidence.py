@@ -10,9 +10,16 @@ Four measures, each mapped to a term in [0, 1]; the confidence is the weakest te
   - coverage advantage: the difference of their block coverages (matches per image block, at most 3 per
     block over all frames) as a share of H's. It is blind where few boxes fill few blocks (sparse frames),
     and sees through static clutter, which counts once.
-  Each maps 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1). Against each alternative the larger of
-  its two terms counts, and the margin is the smallest of those: the closest alternative decides (and its two
-  advantages are the ones reported);
+  Each maps 0.15 -> 0.25, 0.45 or more -> 1 (no distinct alternative: 1). On a long capture a third measure can
+  single H out:
+  - sustained lead: H's support beats the alternative's in nearly every block of `BLOCK_FRAMES` consecutive
+    frames (3 s at 10 Hz), while H covers at least as many blocks of the image. Where the many boxes that no
+    hypothesis explains dilute both advantages (a busy intersection: 25-28 objects at 1080p left the right H
+    0.11-0.13 per camera box ahead of rivals 7-290x the floor, and the run was refused), a lead that holds
+    in every part of the capture is the evidence: a sign test over the blocks, p = 0.01 -> 0.5 and 0.001 -> 1
+    (at least 7 blocks, 21 s, can reach 0.01; a short capture is judged by the two advantages alone);
+  Against each alternative the largest of these terms counts, and the margin is the smallest of those: the
+  closest alternative decides (and its advantages and lead are the ones reported);
 - explained fraction: the share of the camera boxes (in frames with LiDAR detections) that H matches one to
   one; 0.1 -> 0.25, 0.4 or more -> 1 (low limits: automatic detectors make many boxes no LiDAR object
   explains; on the README's sample the true H explains 22 % of them);
@@ -35,6 +42,10 @@ from calibrefine_cli.match.search import Support
 # below it a result is reported with a warning (`calib refine`, the report's warning box); below
 # match.min_confidence it is refused
 LOW_CONFIDENCE = 0.5
+# the sustained-lead measure (module doc): frames per block (3 s at a 10 Hz LiDAR; a remainder joins the last block),
+# and the sign-test p-values that map to a term of 0.5 and of 1
+BLOCK_FRAMES = 30
+LEAD_P_HALF, LEAD_P_FULL = 0.01, 0.001
 
 
 @dataclass(frozen=True)
@@ -48,6 +59,8 @@ class Evidence:
     frames: int  # frames with detections in both sensors
     camera_boxes: int
     terms: dict[str, float]
+    # (blocks of BLOCK_FRAMES in which H's support leads the closest alternative's, blocks); None: no alternative
+    lead_blocks: tuple[int, int] | None = None
 
     def weakest(self) -> str:
         return min(self.terms, key=lambda k: self.terms[k])
@@ -56,9 +69,15 @@ class Evidence:
         """What the weakest term says, in words."""
         weakest = self.weakest()
         if weakest == "margin":
+            lead = (
+                f", H's support ahead in {self.lead_blocks[0]} of {self.lead_blocks[1]} blocks of {BLOCK_FRAMES} frames"
+                if self.lead_blocks is not None and self.lead_blocks[1] >= 2
+                else ""
+            )
             return (
                 "two different homographies explain the detections almost equally well (support advantage "
-                f"{self.support_advantage:.2f} per camera box, coverage advantage {self.coverage_advantage:.2f})"
+                f"{self.support_advantage:.2f} per camera box, coverage advantage {self.coverage_advantage:.2f}"
+                f"{lead})"
             )
         if weakest == "explained_fraction":
             return (
@@ -81,6 +100,7 @@ class Evidence:
             "spread_px": rounded(self.spread_px, 2),
             "frames": self.frames,
             "camera_boxes": self.camera_boxes,
+            "lead_blocks": list(self.lead_blocks) if self.lead_blocks is not None else None,
             "terms": {k: round(v, 4) for k, v in self.terms.items()},
             "weakest": self.weakest(),
         }
@@ -100,6 +120,43 @@ def advantage_term(advantage: float | None) -> float:
     return 0.25 * _ramp(advantage, 0.0, 0.15)
 
 
+def lead_blocks(own: Support, other: Support) -> tuple[int, int]:
+    """(Blocks in which `own`'s support beats `other`'s, blocks): the frames both scored, in order, cut into blocks of
+    BLOCK_FRAMES (a remainder joins the last block; fewer frames: no block)."""
+    common, own_index, other_index = np.intersect1d(
+        own.frame_scores[:, 0], other.frame_scores[:, 0], return_indices=True
+    )
+    blocks = len(common) // BLOCK_FRAMES
+    if blocks == 0:
+        return 0, 0
+    block = np.minimum(np.arange(len(common)) // BLOCK_FRAMES, blocks - 1)
+    difference = own.frame_scores[own_index, 1] - other.frame_scores[other_index, 1]
+    return int((np.bincount(block, difference, minlength=blocks) > 0).sum()), blocks
+
+
+def lead_term(wins: int, blocks: int) -> float:
+    """The sustained-lead term of `wins` of `blocks` (module doc): 0 above p = LEAD_P_HALF of a one-sided sign test,
+    0.5 at it, 1 at LEAD_P_FULL or below."""
+    import math
+
+    p = sum(math.comb(blocks, k) for k in range(wins, blocks + 1)) / 2.0**blocks if blocks else 1.0
+    if p > LEAD_P_HALF:
+        return 0.0
+    return 0.5 + 0.5 * _ramp(-math.log10(p), -math.log10(LEAD_P_HALF), -math.log10(LEAD_P_FULL))
+
+
+def _alternative_margin(
+    own: Support, other: Support, camera_boxes: int
+) -> tuple[float, float, float, tuple[int, int]]:
+    """(Margin term, support advantage, coverage advantage, lead blocks) of H against one alternative."""
+    support = (own.score - other.score) / max(camera_boxes, 1)
+    coverage = (own.coverage - other.coverage) / max(own.coverage, 1.0)
+    wins, blocks = lead_blocks(own, other)
+    # a lead where H also covers less of the image may be static clutter, which the support is blind to
+    lead = lead_term(wins, blocks) if coverage >= 0 else 0.0
+    return max(advantage_term(support), advantage_term(coverage), lead), support, coverage, (wins, blocks)
+
+
 def combine(
     own: Support,
     alternatives: list[Support],
@@ -110,20 +167,14 @@ def combine(
 ) -> Evidence:
     """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc)."""
     support_advantage = coverage_advantage = None
+    lead: tuple[int, int] | None = None
     margin = advantage_term(None)
     if alternatives:
-        # either measure may single H out against an alternative, each being blind where the other sees (module
-        # doc), and H must stand out against every one: the closest alternative decides (and is reported). One
+        # any measure may single H out against an alternative, each being blind where another sees (module doc),
+        # and H must stand out against every one: the closest alternative decides (and is reported). One
         # alternative close in support and another close in coverage do not add up to a rival close in both
-        margin, support_advantage, coverage_advantage = min(
-            (max(advantage_term(support), advantage_term(coverage)), support, coverage)
-            for support, coverage in (
-                (
-                    (own.score - a.score) / max(camera_boxes, 1),
-                    (own.coverage - a.coverage) / max(own.coverage, 1.0),
-                )
-                for a in alternatives
-            )
+        margin, support_advantage, coverage_advantage, lead = min(
+            (_alternative_margin(own, a, camera_boxes) for a in alternatives), key=lambda found: found[:3]
         )
     terms = {
         "margin": margin,
@@ -143,6 +194,7 @@ def combine(
         frames,
         camera_boxes,
         terms,
+        lead,
     )
 
 

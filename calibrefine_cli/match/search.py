@@ -19,7 +19,7 @@ is fixed by `samples`, never by time, so the result depends only on the input an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -231,6 +231,8 @@ class Support:
     coverage: (
         float  # matches counted per image block with a cap (a static false box counts once, not per frame)
     )
+    # (F, 2) float64: each scored frame (with LiDAR detections) and its share of `score`, in frame order
+    frame_scores: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
 def _frame_matches(
@@ -309,6 +311,7 @@ def assignment_support(
     matches = misses = boxes = 0
     pairs: list[tuple[int, int, int]] = []
     matched_uv: list[np.ndarray] = []
+    frame_scores: list[tuple[int, float]] = []
     for frame in frames:
         uv, xy = camera_uv[frame], lidar_xy[frame]
         if len(xy) == 0:
@@ -316,6 +319,12 @@ def assignment_support(
         boxes += len(uv)
         weight, lidar_index, camera_index, missed = _frame_matches(
             H, uv, xy, camera_heights[frame], lidar_heights[frame], gates[frame], image_size, (focal, scale)
+        )
+        frame_scores.append(
+            (
+                frame,
+                float(weight.sum()) - miss_weight * missed - unexplained_weight * (len(uv) - len(weight)),
+            )
         )
         matched_weight += float(weight.sum())
         matches += len(weight)
@@ -330,6 +339,7 @@ def assignment_support(
         misses,
         pairs,
         block_coverage(matched_uv, block_px, block_cap),
+        np.array(sorted(frame_scores), float).reshape(-1, 2),
     )
 
 

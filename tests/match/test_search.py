@@ -205,3 +205,43 @@ def test_each_alternative_must_be_close_in_both_measures_to_be_a_rival() -> None
     )
     rival = combine(own, [close_in_support, close_in_coverage, support(-700.0, 400.0)], 2.0, WIDTH, 200, 3554)
     assert rival.terms["margin"] < 0.1  # one alternative close in both is a rival
+
+
+def per_frame(scores: np.ndarray, coverage: float) -> Support:
+    """A support made of per-frame scores (frames 0..F-1)."""
+    frame_scores = np.column_stack([np.arange(len(scores)), scores]).astype(float)
+    return Support(float(scores.sum()), 80, 0.25, 0, [], coverage, frame_scores)
+
+
+def test_a_lead_in_every_part_of_a_long_capture_singles_h_out() -> None:
+    # a busy intersection (bump benchmark seed 911: 11,070 camera boxes over 300 frames): H ahead of the runner-up by
+    # 0.11 per camera box and 14 % in coverage, too little for either advantage, but in each of the ten 3 s blocks
+    rng = np.random.default_rng(3)
+    own = per_frame(-9.7 + rng.normal(0, 2.0, 300), 428.0)
+    runner_up = per_frame(own.frame_scores[:, 1] - 4.1 + rng.normal(0, 2.0, 300), 370.0)
+    busy = combine(own, [runner_up], 2.0, WIDTH, 300, 11070)
+    assert 0.09 < busy.support_advantage < 0.13 and busy.coverage_advantage == pytest.approx(58 / 428)
+    assert busy.lead_blocks == (10, 10) and busy.terms["margin"] > 0.95
+    # the same lead where H covers fewer image blocks than the alternative: static clutter may be what leads
+    clutter = combine(own, [per_frame(runner_up.frame_scores[:, 1], 440.0)], 2.0, WIDTH, 300, 11070)
+    assert clutter.terms["margin"] < 0.25
+    # a lead over six blocks (18 s) is not enough for the sign test (p = 1/64); nor a lead in 9 of 10 blocks
+    six = combine(
+        per_frame(own.frame_scores[:180, 1], 428.0),
+        [per_frame(runner_up.frame_scores[:180, 1], 370.0)],
+        2.0,
+        WIDTH,
+        180,
+        6642,
+    )
+    assert six.lead_blocks == (6, 6) and six.terms["margin"] < 0.25
+    mixed = runner_up.frame_scores[:, 1].copy()
+    mixed[120:150] += 30.0  # the runner-up ahead in the fifth block
+    nine = combine(own, [per_frame(mixed, 370.0)], 2.0, WIDTH, 300, 11070)
+    assert nine.lead_blocks == (9, 10) and nine.terms["margin"] < 0.25
+
+
+def test_frame_scores_add_up_to_the_support() -> None:
+    det = sparse_scene(H_TRUE, 12, seed=4)
+    found = SupportScorer(det, 30.0, 0.0)(H_TRUE)
+    assert len(found.frame_scores) == 12 and found.frame_scores[:, 1].sum() == pytest.approx(found.score)
