@@ -126,7 +126,7 @@ def _pnp(points: np.ndarray, pixels: np.ndarray, K: np.ndarray, D: np.ndarray, t
     )
     if not ok or inliers is None or len(inliers) < 6:
         return None
-    rows = inliers.ravel()
+    rows = np.asarray(inliers, np.int64).ravel()
     rvec, tvec = cv2.solvePnPRefineLM(points[rows], pixels[rows], K, D, rvec, tvec)
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(rvec)[0]

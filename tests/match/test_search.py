@@ -220,7 +220,8 @@ def test_a_lead_in_every_part_of_a_long_capture_singles_h_out() -> None:
     own = per_frame(-9.7 + rng.normal(0, 2.0, 300), 428.0)
     runner_up = per_frame(own.frame_scores[:, 1] - 4.1 + rng.normal(0, 2.0, 300), 370.0)
     busy = combine(own, [runner_up], 2.0, WIDTH, 300, 11070)
-    assert 0.09 < busy.support_advantage < 0.13 and busy.coverage_advantage == pytest.approx(58 / 428)
+    assert busy.support_advantage is not None and 0.09 < busy.support_advantage < 0.13
+    assert busy.coverage_advantage == pytest.approx(58 / 428)
     assert busy.lead_blocks == (10, 10) and busy.terms["margin"] > 0.95
     # the same lead where H covers fewer image blocks than the alternative: static clutter may be what leads
     clutter = combine(own, [per_frame(runner_up.frame_scores[:, 1], 440.0)], 2.0, WIDTH, 300, 11070)
