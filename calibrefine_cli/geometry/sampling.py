@@ -85,8 +85,9 @@ def match_points(projected: np.ndarray, camera: np.ndarray, gate_px: float) -> l
 
 
 def frame_resamples(frames: np.ndarray, replicates: int, seed: int = 0) -> Iterator[np.ndarray]:
-    """Row indices of `replicates` bootstrap resamples of the frames: each draws as many frames as there are, with
-    replacement, and brings every row (N,) of each frame drawn. None with fewer than 2 frames."""
+    """Row indices of `replicates` bootstrap resamples of the frames (N,) (or of any other grouping of the rows, such as
+    objects): each draws as many frames as there are, with replacement, and brings every row of each frame drawn.
+    None with fewer than 2 frames."""
     unique = np.unique(frames)
     if len(unique) < 2:
         return

@@ -24,8 +24,12 @@ Four measures, each mapped to a term in [0, 1]; the confidence is the weakest te
   one; 0.1 -> 0.25, 0.4 or more -> 1 (low limits: automatic detectors make many boxes no LiDAR object
   explains; on the README's sample the true H explains 22 % of them);
 - matches: one-to-one matches; 10 -> 0.25, 40 or more -> 1;
-- spread: how far H moves (pixels, 90th percentile over bootstrap resamples of the frames, median over the
-  matched points) when fitted again to resampled frames; 3.75 % of the image width -> 0.25, 0 -> 1.
+- spread: how far H moves (pixels, 90th percentile over bootstrap resamples of the objects, median over the
+  matched points) when fitted again to resampled objects (the LiDAR tracks of its pairs, each with all its
+  frames); 3.75 % of the image width -> 0.25, 0 -> 1. Objects, not frames: the frames of a short capture
+  show the same few objects, so resampling frames hides that H rests on them (a 2 s capture 3x the floor moved
+  0.09 % of the width under a frame bootstrap and 2.5 % under an object bootstrap; a 4 s one resting on two
+  objects 0.15 % and 46 %; right results 0.1-0.7 % in both).
 A result below `min_confidence` (0.25 by default: any one measure at its limit) is refused, not reported.
 """
 
@@ -85,7 +89,7 @@ class Evidence:
             )
         if weakest == "matches":
             return f"the best homography matches only {self.matches} detections"
-        return f"H moves by {self.spread_px:.0f} px when frames are left out"
+        return f"H moves by {self.spread_px:.0f} px when objects are left out"
 
     def to_dict(self) -> dict[str, Any]:
         def rounded(value: float | None, digits: int) -> float | None:
@@ -198,27 +202,27 @@ def combine(
     )
 
 
-def frame_bootstrap_spread(
+def bootstrap_spread(
     H: np.ndarray,
     xy: np.ndarray,
     uv: np.ndarray,
-    frames: np.ndarray,
+    groups: np.ndarray,
     threshold_px: float,
     replicates: int = 20,
     seed: int = 0,
 ) -> float:
-    """90th percentile over `replicates` frame resamples of the median distance (pixels) by which the refit H
-    moves the matched LiDAR points xy (N, 2) [m]; pairs uv (N, 2) px of frames (N,). inf when more than a
-    fifth of the refits fail (too few frames to stand on their own)."""
+    """90th percentile over `replicates` bootstrap resamples of the groups (N,) (e.g. the object of each pair) of
+    the median distance (pixels) by which the refit H moves the matched LiDAR points xy (N, 2) [m]; pairs uv
+    (N, 2) px. inf when more than a fifth of the refits fail (too few groups to stand on their own)."""
     from calibrefine_cli.geometry.homography import fit_homography, project
     from calibrefine_cli.geometry.sampling import frame_resamples
 
-    if len(np.unique(frames)) < 2:
+    if len(np.unique(groups)) < 2:
         return float("inf")
     reference = project(H, xy)
     moves: list[float] = []
     failures = 0
-    for rows in frame_resamples(frames, replicates, seed):
+    for rows in frame_resamples(groups, replicates, seed):
         try:
             refit = fit_homography(xy[rows], uv[rows], threshold_px).H
         except DegenerateError:

@@ -80,7 +80,7 @@ def selection_residuals(
 
 
 def bootstrap_evidence(result: BootstrapResult, det: DetectionSet) -> Evidence:
-    """The evidence of the label-free search's own choice (no frame bootstrap: that is the refine stage's)."""
+    """The evidence of the label-free search's own choice (no bootstrap spread: that is the refine stage's)."""
     return combine(
         result.alternatives[0].support,
         [a.support for a in result.alternatives[1:]],

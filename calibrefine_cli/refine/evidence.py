@@ -2,7 +2,7 @@
 
 The evidence of an H (`match/evidence.py`) is its support against the label-free search's distinct
 alternatives (match/hypotheses.npz, when the match stage wrote one), its one-to-one matches over all frames,
-and its spread under a bootstrap over the frames of its pairs."""
+and its spread under a bootstrap over the objects (LiDAR tracks) of its pairs."""
 
 from __future__ import annotations
 
@@ -53,7 +53,8 @@ def final_evidence(
     """`match.evidence` of H over the frames of `det` (module doc). up: +1 when the LiDAR sits above its
     ground plane; hypotheses: the label-free search's matrices (3, 3) (none: H has no rival)."""
     from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
-    from calibrefine_cli.match.evidence import combine, frame_bootstrap_spread
+    from calibrefine_cli.match.evidence import bootstrap_spread, combine
+    from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, track_ids
 
     gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
     support_of = SupportScorer(det, gate, config.match.support_box_fraction, up)
@@ -69,8 +70,10 @@ def final_evidence(
             alternatives.append(support)
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
-    pair_frames = np.array([p[0] for p in pairs], np.int64)
-    spread = frame_bootstrap_spread(H, xy, uv, pair_frames, gate, seed=config.match.seed)
+    # the spread resamples objects (their LiDAR tracks), not frames: a short capture's frames repeat its few objects
+    _, lidar_track = track_ids(det, TRACK_GATE_PX * det.image_size[0] / 1920.0, TRACK_GATE_M, 1)
+    pair_objects = lidar_track[[p[2] for p in pairs]] if pairs else np.zeros(0, np.int64)
+    spread = bootstrap_spread(H, xy, uv, pair_objects, gate, seed=config.match.seed)
     return combine(
         own,
         alternatives,

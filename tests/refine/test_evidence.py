@@ -1,11 +1,15 @@
-"""The final H's evidence: the label-free search's H stays its rival wherever either of them matches."""
+"""The final H's evidence: the label-free search's H stays its rival wherever either of them matches; the spread
+resamples objects, not frames."""
 
 import numpy as np
 
 from calibrefine_cli.config import Config
 from calibrefine_cli.geometry.homography import project
+from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.bootstrap import gated_matches
+from calibrefine_cli.match.evidence import bootstrap_spread
 from calibrefine_cli.refine.evidence import final_evidence
+from tests.detections import detection_set
 from tests.match.test_search import H_TRUE, sparse_scene
 
 
@@ -24,3 +28,36 @@ def test_an_h_that_agrees_with_the_search_only_on_its_own_few_matches_is_judged_
     assert evidence.confidence == 0.0  # refused: the search's H explains the detections far better
     right = final_evidence(det, H_TRUE, gated_matches(H_TRUE, det, gate), Config(), 1.0, [H_TRUE])
     assert right.confidence > 0.5  # the search's own H is no rival of itself
+
+
+def moving_objects(count: int, frames: int, seed: int) -> DetectionSet:
+    """`count` objects driving straight across the view (10 m/s, 10 Hz) for `frames` frames, seen by both sensors
+    (3 px, 0.1 m noise), as a short capture shows them."""
+    rng = np.random.default_rng(seed)
+    start = rng.uniform([0, 0], [25, 35], (count, 2))
+    heading = rng.uniform(0, 2 * np.pi, count)
+    velocity = 1.0 * np.column_stack([np.cos(heading), np.sin(heading)])  # m per frame
+    uv_all, xy_all, boxes_all = [], [], []
+    for frame in range(frames):
+        xy = start + frame * velocity
+        uv = project(H_TRUE, xy) + rng.normal(0, 3.0, (count, 2))
+        uv_all.append(uv)
+        xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
+        boxes_all.append(np.column_stack([uv - 40.0, uv + 40.0]))
+    heights = [np.full(count, 1.5) for _ in range(frames)]
+    return detection_set(uv_all, xy_all, (1920, 1080), boxes_all, heights)
+
+
+def test_an_h_resting_on_two_objects_is_refused_however_many_frames_show_them() -> None:
+    # 40 frames of two objects: a frame bootstrap refits on every frame's two objects and barely moves; resampling
+    # the objects shows that H rests on two tracks
+    two = moving_objects(2, 40, seed=3)
+    pairs = gated_matches(H_TRUE, two, 40.0)
+    rows = np.array([p[2] for p in pairs])
+    xy, uv = two.lidar_xy[rows], two.camera_uv[np.array([p[1] for p in pairs])]
+    frames = np.array([p[0] for p in pairs])
+    assert bootstrap_spread(H_TRUE, xy, uv, frames, 40.0) < 0.01 * 1920
+    evidence = final_evidence(two, H_TRUE, pairs, Config(), 1.0, [])
+    assert evidence.terms["spread"] < 0.25 and evidence.confidence < 0.25
+    many = moving_objects(12, 40, seed=3)
+    assert final_evidence(many, H_TRUE, gated_matches(H_TRUE, many, 40.0), Config(), 1.0, []).confidence > 0.8
