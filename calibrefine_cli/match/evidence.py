@@ -29,7 +29,7 @@ Four measures, each mapped to a term in [0, 1]; the confidence is the weakest te
   frames); 3.75 % of the image width -> 0.25, 0 -> 1. Objects, not frames: the frames of a short capture
   show the same few objects, so resampling frames hides that H rests on them (a 2 s capture 3x the floor moved
   0.09 % of the width under a frame bootstrap and 2.5 % under an object bootstrap; a 4 s one resting on two
-  objects 0.15 % and 46 %; right results 0.1-0.7 % in both).
+  objects 0.15 % and 46 %; right results 0.05-0.4 % and 0.1-0.7 %).
 A result below `min_confidence` (0.25 by default: any one measure at its limit) is refused, not reported.
 """
 
