@@ -35,6 +35,7 @@ A result below `min_confidence` (0.25 by default: any one measure at its limit) 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -141,8 +142,6 @@ def lead_blocks(own: Support, other: Support) -> tuple[int, int]:
 def lead_term(wins: int, blocks: int) -> float:
     """The sustained-lead term of `wins` of `blocks` (module doc): 0 above p = LEAD_P_HALF of a one-sided sign test,
     0.5 at it, 1 at LEAD_P_FULL or below."""
-    import math
-
     p = sum(math.comb(blocks, k) for k in range(wins, blocks + 1)) / 2.0**blocks if blocks else 1.0
     if p > LEAD_P_HALF:
         return 0.0

@@ -40,6 +40,16 @@ def track_ids(
     return camera, lidar
 
 
+def lidar_track_ids(det: DetectionSet) -> np.ndarray:
+    """(Nl,) the track index of every LiDAR row: ground centers linked frame to frame within TRACK_GATE_M, every
+    row on a track (a row linked to none is a track of its own): the objects of a capture."""
+    ids = np.full(len(det.lidar_xy), -1, np.int64)
+    for track, members in enumerate(build_tracks([det.lidar_xy[r] for r in det.lidar_rows], TRACK_GATE_M, 1)):
+        for frame, index in members:
+            ids[det.lidar_rows[frame][index]] = track
+    return ids
+
+
 def smooth_along_tracks(
     scores: Scores, camera_track: np.ndarray, lidar_track: np.ndarray, window: int, own_weight: float
 ) -> Scores:

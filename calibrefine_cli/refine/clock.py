@@ -27,8 +27,6 @@ from calibrefine_cli.io.detections import DetectionSet
 
 # m/s: a LiDAR object's neighbour in the next sweep lies within this speed x the time between the sweeps
 MAX_SPEED_MPS = 30.0
-# frame-to-frame gates of the tracks the standard error is clustered by: metres, and pixels at 1920 px width
-TRACK_GATE_M, TRACK_GATE_PX = 2.5, 90.0
 # m/s: a pair counts as moving (stationary pairs enter the fit but say nothing of the clock)
 MIN_SPEED_MPS = 1.0
 
@@ -158,14 +156,12 @@ def clock_offset_of(
 
     cloud_time_s: (F,) sweep stamps, s; capture: (F,) capture index of each frame; gap_s: (F,) image minus sweep
     stamp of each frame (dt_s), s."""
-    from calibrefine_cli.match.smoothing import track_ids
+    from calibrefine_cli.match.smoothing import lidar_track_ids
 
     distinct = np.array(sorted(set(pairs)), np.int64).reshape(-1, 3)
     frames, camera_rows, lidar_rows = distinct.T
     velocity = pair_velocities(det.lidar_xy, det.lidar_rows, cloud_time_s, capture, frames, lidar_rows)
-    _, lidar_track = track_ids(det, TRACK_GATE_PX * det.image_size[0] / 1920.0, TRACK_GATE_M, 1)
-    # rows on no track (none with min_length 1) keep their own cluster
-    tracks = np.where(lidar_track[lidar_rows] >= 0, lidar_track[lidar_rows], -1 - lidar_rows)
+    tracks = lidar_track_ids(det)[lidar_rows]
     return estimate_clock_offset(
         H, det.lidar_xy[lidar_rows], det.camera_uv[camera_rows], velocity, gap_s[frames], tracks, scale_px
     )

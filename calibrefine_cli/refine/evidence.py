@@ -54,7 +54,7 @@ def final_evidence(
     ground plane; hypotheses: the label-free search's matrices (3, 3) (none: H has no rival)."""
     from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
     from calibrefine_cli.match.evidence import bootstrap_spread, combine
-    from calibrefine_cli.match.smoothing import TRACK_GATE_M, TRACK_GATE_PX, track_ids
+    from calibrefine_cli.match.smoothing import lidar_track_ids
 
     gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
     support_of = SupportScorer(det, gate, config.match.support_box_fraction, up)
@@ -71,8 +71,7 @@ def final_evidence(
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     # the spread resamples objects (their LiDAR tracks), not frames: a short capture's frames repeat its few objects
-    _, lidar_track = track_ids(det, TRACK_GATE_PX * det.image_size[0] / 1920.0, TRACK_GATE_M, 1)
-    pair_objects = lidar_track[[p[2] for p in pairs]] if pairs else np.zeros(0, np.int64)
+    pair_objects = lidar_track_ids(det)[[p[2] for p in pairs]] if pairs else np.zeros(0, np.int64)
     spread = bootstrap_spread(H, xy, uv, pair_objects, gate, seed=config.match.seed)
     return combine(
         own,
