@@ -17,7 +17,10 @@ Four measures, each mapped to a term in [0, 1]; the confidence is the weakest te
     hypothesis explains dilute both advantages (a busy intersection: 25-28 objects at 1080p left the right H
     0.11-0.13 per camera box ahead of rivals 7-290x the floor, and the run was refused), a lead that holds
     in every part of the capture is the evidence: a sign test over the blocks, p = 0.01 -> 0.5 and 0.001 -> 1
-    (at least 7 blocks, 21 s, can reach 0.01; a short capture is judged by the two advantages alone);
+    (at least 7 blocks, 21 s, can reach 0.01; a short capture is judged by the two advantages alone). After a
+    verified decalibration flag the blocks of the earlier segments count too, each under its own H (a segment
+    of 150 frames alone is five blocks, too few, and a camera moved by a degree is not a rival hundreds of
+    pixels away: the search's alternatives are constant matrices, which the earlier frames judge as well);
   Against each alternative the largest of these terms counts, and the margin is the smallest of those: the
   closest alternative decides (and its advantages and lead are the ones reported);
 - explained fraction: the share of the camera boxes (in frames with LiDAR detections) that H matches one to
@@ -149,12 +152,14 @@ def lead_term(wins: int, blocks: int) -> float:
 
 
 def _alternative_margin(
-    own: Support, other: Support, camera_boxes: int
+    own: Support, other: Support, camera_boxes: int, earlier: tuple[int, int] = (0, 0)
 ) -> tuple[float, float, float, tuple[int, int]]:
-    """(Margin term, support advantage, coverage advantage, lead blocks) of H against one alternative."""
+    """(Margin term, support advantage, coverage advantage, lead blocks) of H against one alternative; earlier:
+    (wins, blocks) of the earlier segments' H against it (`combine`), pooled into the lead."""
     support = (own.score - other.score) / max(camera_boxes, 1)
     coverage = (own.coverage - other.coverage) / max(own.coverage, 1.0)
     wins, blocks = lead_blocks(own, other)
+    wins, blocks = wins + earlier[0], blocks + earlier[1]
     # a lead where H also covers less of the image may be static clutter, which the support is blind to
     lead = lead_term(wins, blocks) if coverage >= 0 else 0.0
     return max(advantage_term(support), advantage_term(coverage), lead), support, coverage, (wins, blocks)
@@ -167,8 +172,12 @@ def combine(
     image_width: int,
     frames: int,
     camera_boxes: int,
+    earlier_leads: list[tuple[int, int]] | None = None,
 ) -> Evidence:
-    """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc)."""
+    """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc).
+
+    earlier_leads: per alternative, the (wins, blocks) of the H of each earlier segment of the recording (the
+    frames before a verified decalibration flag) against it on that segment's frames, pooled into the lead."""
     support_advantage = coverage_advantage = None
     lead: tuple[int, int] | None = None
     margin = advantage_term(None)
@@ -177,7 +186,13 @@ def combine(
         # and H must stand out against every one: the closest alternative decides (and is reported). One
         # alternative close in support and another close in coverage do not add up to a rival close in both
         margin, support_advantage, coverage_advantage, lead = min(
-            (_alternative_margin(own, a, camera_boxes) for a in alternatives), key=lambda found: found[:3]
+            (
+                _alternative_margin(own, a, camera_boxes, earlier)
+                for a, earlier in zip(
+                    alternatives, earlier_leads or [(0, 0)] * len(alternatives), strict=True
+                )
+            ),
+            key=lambda found: found[:3],
         )
     terms = {
         "margin": margin,

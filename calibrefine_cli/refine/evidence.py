@@ -49,18 +49,20 @@ def final_evidence(
     config: Config,
     up: float,
     hypotheses: list[np.ndarray],
+    earlier: list[tuple[DetectionSet, np.ndarray]] | None = None,
 ) -> Evidence:
     """`match.evidence` of H over the frames of `det` (module doc). up: +1 when the LiDAR sits above its
-    ground plane; hypotheses: the label-free search's matrices (3, 3) (none: H has no rival)."""
+    ground plane; hypotheses: the label-free search's matrices (3, 3) (none: H has no rival); earlier: the
+    detections and H (3, 3) of each earlier segment, whose lead over each alternative is pooled into H's."""
     from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
-    from calibrefine_cli.match.evidence import bootstrap_spread, combine
+    from calibrefine_cli.match.evidence import bootstrap_spread, combine, lead_blocks
     from calibrefine_cli.match.smoothing import lidar_track_ids
 
     gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
     support_of = SupportScorer(det, gate, config.match.support_box_fraction, up)
     own = support_of(H)
     own_rows = {p[2] for p in own.pairs}
-    alternatives = []
+    alternatives, distinct = [], []
     for other in hypotheses:
         support = support_of(other)
         # distinct where either matches: an H that agrees with a rival on its own few matches but not on the many the
@@ -68,6 +70,17 @@ def final_evidence(
         rows = sorted(own_rows | {p[2] for p in support.pairs})
         if distinct_from(other, [H], det.lidar_xy[rows] if rows else det.lidar_xy, gate):
             alternatives.append(support)
+            distinct.append(other)
+    earlier_leads = [(0, 0)] * len(distinct)
+    for segment_det, segment_H in earlier or []:
+        scorer = SupportScorer(segment_det, gate, config.match.support_box_fraction, up)
+        segment_own = scorer(segment_H)
+        for index, other in enumerate(distinct):
+            rival = scorer(other)
+            # as in the lead itself: not where H covers less of the image (static clutter)
+            if segment_own.coverage >= rival.coverage:
+                wins, blocks = lead_blocks(segment_own, rival)
+                earlier_leads[index] = (earlier_leads[index][0] + wins, earlier_leads[index][1] + blocks)
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     # the spread resamples objects (their LiDAR tracks), not frames: a short capture's frames repeat its few objects
@@ -80,6 +93,7 @@ def final_evidence(
         det.image_size[0],
         len(det.paired_frames()),
         sum(len(r) for r in det.camera_rows),
+        earlier_leads,
     )
 
 
@@ -92,12 +106,14 @@ def refine_metrics(
     the result's evidence is the last segment's: the final H is judged on the frames it holds for."""
     segments = []
     evidence = None
+    earlier: list[tuple[DetectionSet, np.ndarray]] = []
     for segment in result.segments:
         first, last, H = segment.first_frame, segment.last_frame, segment.H
         own = [p for p in result.pairs if first <= p[0] <= last] if segment is result.segments[-1] else []
         part = det.within(first, last)
         matched = segment_pairs(part, H, config)
-        evidence = final_evidence(part, H, own or matched, config, up, hypotheses)
+        evidence = final_evidence(part, H, own or matched, config, up, hypotheses, earlier)
+        earlier.append((part, H))
         errors = pair_errors(part, H, matched)
         segments.append(
             {

@@ -246,3 +246,18 @@ def test_frame_scores_add_up_to_the_support() -> None:
     det = sparse_scene(H_TRUE, 12, seed=4)
     found = SupportScorer(det, 30.0, 0.0)(H_TRUE)
     assert len(found.frame_scores) == 12 and found.frame_scores[:, 1].sum() == pytest.approx(found.score)
+
+
+def test_a_segment_after_a_bump_pools_the_earlier_segments_lead() -> None:
+    # a 1.0 deg bump at sweep 150 of a busy 300-sweep site (bump benchmark seed 913): the post-bump segment's 128
+    # frames are four blocks, all led, with advantages of 0.14 and 0.12 against the closest rival: refused alone
+    rng = np.random.default_rng(5)
+    own = per_frame(-9.7 + rng.normal(0, 2.0, 128), 428.0)
+    rival = per_frame(own.frame_scores[:, 1] - 4.5 + rng.normal(0, 2.0, 128), 377.0)
+    alone = combine(own, [rival], 2.0, WIDTH, 128, 4167)
+    assert alone.lead_blocks == (4, 4) and alone.terms["margin"] < 0.25
+    # the H before the flag led the same (constant) rival in all five blocks of its frames: 9 of 9 (p = 0.002)
+    pooled = combine(own, [rival], 2.0, WIDTH, 128, 4167, [(5, 5)])
+    assert pooled.lead_blocks == (9, 9) and pooled.terms["margin"] > 0.8
+    # an earlier segment where the rival led once is no such evidence: 8 of 9 (p = 0.02)
+    assert combine(own, [rival], 2.0, WIDTH, 128, 4167, [(4, 5)]).terms["margin"] < 0.25

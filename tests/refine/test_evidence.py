@@ -61,3 +61,18 @@ def test_an_h_resting_on_two_objects_is_refused_however_many_frames_show_them() 
     assert evidence.terms["spread"] < 0.25 and evidence.confidence < 0.25
     many = moving_objects(12, 40, seed=3)
     assert final_evidence(many, H_TRUE, gated_matches(H_TRUE, many, 40.0), Config(), 1.0, []).confidence > 0.8
+
+
+def test_the_earlier_segments_lead_counts_where_their_h_covers_the_image_at_least_as_well() -> None:
+    # a rival 60 px off the true H; before the flag (180 frames, six blocks) and after it (120 frames, four)
+    rival = np.array([[1.0, 0.0, 60.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ H_TRUE
+    before, after = sparse_scene(H_TRUE, 180, seed=11), sparse_scene(H_TRUE, 120, seed=12)
+    pairs = gated_matches(H_TRUE, after, 40.0)
+    alone = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival])
+    assert alone.lead_blocks == (4, 4)
+    pooled = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival], [(before, H_TRUE)])
+    assert pooled.lead_blocks == (10, 10)
+    # frames the rival explains: the earlier H covers less of the image there, so its blocks do not count
+    explained_by_rival = sparse_scene(rival, 180, seed=11)
+    other = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival], [(explained_by_rival, H_TRUE)])
+    assert other.lead_blocks == (4, 4)
