@@ -203,6 +203,17 @@ class RefineConfig:
     monitor_min_shift_px: float = 7.5  # pixels: a smaller window shift never flags; re-convergence threshold
     monitor_persist: int = 15  # frames with matches in a row over the threshold before it flags
     monitor_refit_pairs: int = 40  # pairs gathered after a flag before it is verified (or 3 windows)
+    # camera motion from the images (detect/motion.py): a step in the image's shift from the first frame is a
+    # decalibration flag at its frame, verified like the monitor's
+    image_motion: bool = (
+        True  # flag the camera's moves that the images show (false: the residual monitor alone)
+    )
+    image_motion_frames: int = 5  # frames on each side of a step whose median image shifts are compared
+    image_motion_threshold: float = 10.0  # spreads of that step statistic over the run (its stable frames)
+    image_motion_min_shift_px: float = (
+        3.0  # pixels: the smallest image step that is a move (0.25 deg: about 6)
+    )
+    image_motion_persist: int = 20  # frames the image's new position must hold
     # seconds: the image-stamp offset measured on the moving matches (refine/clock.py) is a warning, with the
     # --time-offset to rerun with, from this size on and when 4 standard errors from 0 (0: never). On about 60 simulated
     # bags without an offset the estimates lay within 0.033 s; 80 ms offsets read 0.043-0.066 s, 60 ms 0.044-0.052 s
@@ -279,6 +290,7 @@ PIXEL_FIELDS = {
         "score_cap_px",
         "block_px",
         "monitor_min_shift_px",
+        "image_motion_min_shift_px",
     ),
     "AttentionConfig": ("gate_px", "balance_block_px"),
 }
@@ -451,6 +463,10 @@ LIMITS: dict[str, Limit] = {
     "refine.monitor_min_shift_px": NON_NEGATIVE,
     "refine.monitor_persist": COUNT,
     "refine.monitor_refit_pairs": _at_least(4),
+    "refine.image_motion_frames": COUNT,
+    "refine.image_motion_threshold": _positive(),
+    "refine.image_motion_min_shift_px": NON_NEGATIVE,
+    "refine.image_motion_persist": COUNT,
     "refine.clock_warning_s": NON_NEGATIVE,
     "attention.image_size": Limit(16, 2048),
     "attention.patch": COUNT,

@@ -16,6 +16,7 @@ from calibrefine_cli.detect.camera import BackgroundModel, CameraDetections, Yol
 from calibrefine_cli.detect.footprint import complete_footprints
 from calibrefine_cli.detect.imports import CAMERA_COLUMNS, LIDAR_COLUMNS, assign_frames, read_detection_table
 from calibrefine_cli.detect.lidar import Clusters
+from calibrefine_cli.detect.motion import ImageMotion
 from calibrefine_cli.detect.sweeps import ImportedBoxes, LidarPipeline, sample_indices
 from calibrefine_cli.errors import AmbiguousError, InputError
 from calibrefine_cli.io.arrays import MemoryRows, Rows, RowSink
@@ -115,6 +116,9 @@ class Detections:
     points: RowSink  # (Nl, P, 4) float32 point samples of the clusters (likewise)
     ground: tuple[float, float, float]  # z = a x + b y + c, LiDAR frame, m
     counts: dict[str, Any]
+    # camera_motion.parquet: frame, shift_u, shift_v (the image's shift from the first frame, full-resolution
+    # pixels), response (detect/motion.py)
+    motion: dict[str, np.ndarray]
 
 
 def _imported_boxes(
@@ -169,6 +173,10 @@ class _FrameRows:
         }
     )
     lidar: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in LIDAR_ROW_COLUMNS})
+    # per frame, the image's shift from the first frame (detect/motion.py)
+    motion: dict[str, list[float]] = field(
+        default_factory=lambda: {k: [] for k in ("frame", "shift_u", "shift_v", "response")}
+    )
 
 
 def _detect_loop(
@@ -191,16 +199,28 @@ def _detect_loop(
     ready: deque[Clusters] = deque()
     pending, next_request = requests
 
-    def decode(frame: int) -> tuple[np.ndarray, float]:
+    motion: list[ImageMotion] = []  # the registration to the first frame, made from it
+
+    def decode(frame: int) -> tuple[np.ndarray, float, tuple[float, float, float], float]:
+        """The frame's image and its shift from the first frame, with the seconds each took (one frame at a time:
+        the next is submitted once this one is taken)."""
         tick = time.perf_counter()
-        return store.image(frame, reduction), time.perf_counter() - tick
+        image = store.image(frame, reduction)
+        decoded = time.perf_counter()
+        if not motion:
+            motion.append(ImageMotion(image, store.image_size[0]))
+        shift = motion[0].shift(image)
+        return image, decoded - tick, shift, time.perf_counter() - decoded
 
     with ThreadPoolExecutor(1) as decoder:
         next_image = decoder.submit(decode, 0) if count else None
         for frame in range(count):
             assert next_image is not None
-            image, seconds = next_image.result()
+            image, seconds, shift, motion_s = next_image.result()
             timings["decode_s"] += seconds
+            timings["motion_s"] += motion_s
+            for key, value in zip(rows.motion, (frame, *shift), strict=True):
+                rows.motion[key].append(value)
             if frame + 1 < count:
                 next_image = decoder.submit(decode, frame + 1)
             tick = time.perf_counter()
@@ -248,7 +268,7 @@ def detect_frames(
     import time
 
     count = len(store)
-    timings = {"camera_s": 0.0, "lidar_s": 0.0, "decode_s": 0.0}
+    timings = {"camera_s": 0.0, "lidar_s": 0.0, "decode_s": 0.0, "motion_s": 0.0}
     started = time.perf_counter()
     imported_camera, imported_lidar, unmatched = _imported_boxes(store, camera, lidar)
     in_worker = 0 <= lidar.parallel_min_frames <= count
@@ -303,7 +323,11 @@ def detect_frames(
         },
     }
     plane = (float(ground[0]), float(ground[1]), float(ground[2]))
-    return Detections(camera_table, lidar_table, rows.crops, rows.samples, plane, counts)
+    motion = {
+        "frame": np.asarray(rows.motion["frame"], np.int64),
+        **{k: np.asarray(rows.motion[k], np.float64) for k in ("shift_u", "shift_v", "response")},
+    }
+    return Detections(camera_table, lidar_table, rows.crops, rows.samples, plane, counts, motion)
 
 
 def _completed_footprints(

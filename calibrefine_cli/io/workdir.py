@@ -75,6 +75,10 @@ class WorkDir:
         return self.root / "detect" / "lidar.parquet"
 
     @property
+    def camera_motion(self) -> Path:
+        return self.root / "detect" / "camera_motion.parquet"
+
+    @property
     def crops(self) -> Path:
         return self.root / "detect" / "crops.npy"
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from calibrefine_cli.config import RefineConfig
+from calibrefine_cli.detect.motion import CameraMove
 from calibrefine_cli.io.arrays import NpyRows
 from calibrefine_cli.io.artifacts import read_json, read_table
 from calibrefine_cli.io.detections import DetectionSet, load_detections
@@ -57,3 +59,19 @@ def coarse_pairs(work: Path) -> list[tuple[int, int, int]]:
         )
         if keep
     ]
+
+
+def recorded_camera_moves(work: Path, config: RefineConfig) -> list[CameraMove]:
+    """The camera's moves that the detect stage's image registration shows (`detect.motion.camera_moves`, with
+    `config`'s pixels already scaled to the image); none when `refine.image_motion` is off or the work dir has no
+    registration (a joint work dir: each capture has its own)."""
+    from calibrefine_cli.detect.motion import camera_moves
+    from calibrefine_cli.refine.iterative import motion_settings
+
+    path = WorkDir(work).camera_motion
+    if not config.image_motion or not path.is_file():
+        return []
+    table = read_table(path)
+    order = np.argsort(table["frame"])
+    shifts = np.column_stack([table["shift_u"][order], table["shift_v"][order]])
+    return camera_moves(shifts, motion_settings(config))

@@ -91,6 +91,7 @@ def run_detect(
         )
         write_table(paths.camera_table, found.camera)
         write_table(paths.lidar_table, found.lidar)
+        write_table(paths.camera_motion, found.motion)
         crops.commit()
         samples.commit()
     a, b, c = found.ground
@@ -98,7 +99,15 @@ def run_detect(
         WorkDir(work).ground, {"equation": "z = a*x + b*y + c (LiDAR frame, m)", "a": a, "b": b, "c": c}
     )
     return stage.finish(
-        ["camera.parquet", "lidar.parquet", "crops.npy", "points.npy", "ground.json"], found.counts
+        [
+            "camera.parquet",
+            "lidar.parquet",
+            "camera_motion.parquet",
+            "crops.npy",
+            "points.npy",
+            "ground.json",
+        ],
+        found.counts,
     )
 
 
@@ -257,7 +266,12 @@ def run_refine(
     from calibrefine_cli.io.artifacts import read_npz
     from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.match.evidence import refuse_unless_confident
-    from calibrefine_cli.pipeline.inputs import automatic_detectors, coarse_pairs, lidar_up
+    from calibrefine_cli.pipeline.inputs import (
+        automatic_detectors,
+        coarse_pairs,
+        lidar_up,
+        recorded_camera_moves,
+    )
     from calibrefine_cli.refine.evidence import refine_metrics
     from calibrefine_cli.refine.files import Calibration
     from calibrefine_cli.refine.iterative import iterative_refinement
@@ -268,8 +282,14 @@ def run_refine(
     stage_dir = stage.begin()
     coarse = Calibration.load(WorkDir(work).calibration("coarse"))
     det = load_detections(work)
+    refine_config = scaled_pixels(config.refine, det.image_size[0])
     result = iterative_refinement(
-        det, coarse.H, scaled_pixels(config.refine, det.image_size[0]), progress("refine"), coarse_pairs(work)
+        det,
+        coarse.H,
+        refine_config,
+        progress("refine"),
+        coarse_pairs(work),
+        recorded_camera_moves(work, refine_config),
     )
     hypotheses = WorkDir(work).hypotheses
     rivals = list(read_npz(hypotheses)["H"]) if hypotheses.is_file() else []

@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from calibrefine_cli.config import RefineConfig
+from calibrefine_cli.detect.motion import CameraMove, MotionSettings
 from calibrefine_cli.errors import DegenerateError
 from calibrefine_cli.geometry.homography import (
     aed,
@@ -89,7 +91,7 @@ class RefineResult:
     H: np.ndarray
     evolution: list[dict[str, float | int | bool]] = field(default_factory=list)
     monitor: list[dict[str, float | int | bool]] = field(default_factory=list)
-    flags: list[dict[str, int | bool | None]] = field(default_factory=list)
+    flags: list[dict[str, Any]] = field(default_factory=list)
     pairs: list[tuple[int, int, int]] = field(
         default_factory=list
     )  # accumulated (frame, camera row, lidar row)
@@ -114,6 +116,7 @@ class _Run:
     prior: tuple[np.ndarray, list[tuple[int, int, int]], int, int] | None = None  # state before the last flag
     persisted: int = 0
     segment_start: int = 0  # first frame of the H in force (moves on at a verified flag)
+    camera_moves: dict[int, np.ndarray] = field(default_factory=dict)  # first frame -> image shift (2,) px
 
     def rebaseline(self, first: int, frame: int) -> None:
         """The monitor's baseline: frames first..frame re-matched under the H in force."""
@@ -123,14 +126,22 @@ class _Run:
         )
         self.monitor.reset()
 
-    def flag(self, frame: int, offset: np.ndarray) -> None:
-        """A decalibration flag: move the projection by the measured image shift, then re-acquire pairs."""
+    def flag(self, frame: int, offset: np.ndarray, source: str = "residuals") -> None:
+        """A decalibration flag after `frame`: move the projection by the measured image shift (2,) px, then
+        re-acquire pairs from the next frame on. source: "residuals" (the monitor, flagged at `frame`) or "image"
+        (a camera move the images show from frame + 1 on, `detect/motion.py`)."""
         self.recovering_since = frame
-        self.result.flags.append({"flagged_frame": frame, "reconverged_frame": None})
+        flagged = frame + 1 if source == "image" else frame
+        self.result.flags.append(
+            {
+                "flagged_frame": flagged,
+                "reconverged_frame": None,
+                "source": source,
+                "shift_px": [round(float(offset[0]), 2), round(float(offset[1]), 2)],
+            }
+        )
         self.prior = (self.H_best, self.accumulated, self.start_frame, self.adopted_frame)
-        translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
-        self.H_best = translation @ self.H_best
-        self.H_best /= abs(self.H_best[2, 2])
+        self.H_best = _shifted(self.H_best, offset)
         self.adopted_frame = frame + 1
         self.monitor.reset()
         self.accumulated = []
@@ -205,9 +216,22 @@ class _Run:
             <= config.monitor_min_shift_px
         )
 
+    def camera_moved(self, frame: int, shift: np.ndarray) -> None:
+        """The images show the camera moved by `shift` (2,) px from `frame` on: a flag, or, while the last flag
+        awaits its verification, the projection moved along (the camera moved again)."""
+        if self.recovering_since is None:
+            self.flag(frame - 1, shift, "image")
+            return
+        self.H_best = _shifted(self.H_best, shift)
+        self.result.flags[-1].setdefault("later_moves", []).append(
+            {"frame": frame, "shift_px": [round(float(shift[0]), 2), round(float(shift[1]), 2)]}
+        )
+
     def step(self, frame: int) -> None:
         """One frame of Algorithm 1: match, block-sample, accumulate, test for a change, recalibrate every N."""
         det, config = self.det, self.config
+        if frame in self.camera_moves:
+            self.camera_moved(frame, self.camera_moves[frame])
         camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
         uv = det.camera_uv[camera_rows]
         xy = det.lidar_xy[lidar_rows]
@@ -265,11 +289,13 @@ def iterative_refinement(
     config: RefineConfig,
     progress: object = None,
     initial_pairs: list[tuple[int, int, int]] | None = None,
+    camera_moves: list[CameraMove] | None = None,
 ) -> RefineResult:
     """Algorithm 1 over the frames in order, from H0 = H_coarse (see module doc).
 
     initial_pairs: (frame, camera row, lidar row) of the coarse calibration, the paper's initial
-    accumulated set A (dropped, like every accumulated pair, when a decalibration is flagged)."""
+    accumulated set A (dropped, like every accumulated pair, when a decalibration is flagged); camera_moves: the
+    moves the images show (`detect.motion.camera_moves`), each a flag at its frame."""
     H_best = H0.copy()
     result = RefineResult(H_best)
     run = _Run(
@@ -279,6 +305,7 @@ def iterative_refinement(
         list(initial_pairs or []),
         ChangeMonitor(monitor_settings(config), det.image_size),
         result,
+        camera_moves={move.frame: move.shift for move in camera_moves or [] if move.frame > 0},
     )
     for frame in range(det.frames):
         run.step(frame)
@@ -370,6 +397,23 @@ def monitor_settings(config: RefineConfig) -> MonitorSettings:
         regions=config.monitor_regions,
         persist=config.monitor_persist,
     )
+
+
+def motion_settings(config: RefineConfig) -> MotionSettings:
+    """The camera-move test's settings (pixels as given: scale `config` to the image first)."""
+    return MotionSettings(
+        frames=config.image_motion_frames,
+        threshold=config.image_motion_threshold,
+        min_shift_px=config.image_motion_min_shift_px,
+        persist=config.image_motion_persist,
+    )
+
+
+def _shifted(H: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """H (3, 3) followed by an image translation by offset (2,) px, normalized."""
+    translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+    shifted = translation @ H
+    return np.asarray(shifted / abs(shifted[2, 2]))
 
 
 def _residual_entries(H: np.ndarray, det: DetectionSet, frames: range, gate: float) -> list[Entry]:

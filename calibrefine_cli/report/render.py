@@ -370,6 +370,14 @@ def _html_figures(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[st
     return parts
 
 
+def flag_source(flag: dict[str, Any]) -> str:
+    """What raised a decalibration flag, in words: the image moving against its first frame, or the residuals."""
+    if flag.get("source") == "image":
+        shift = flag.get("shift_px") or [0.0, 0.0]
+        return f"the image, moved by ({shift[0]:+.1f}, {shift[1]:+.1f}) px"
+    return "the match residuals"
+
+
 def _html_monitor(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[str]:
     """The decalibration monitor's flags, its plot and the dismissed flags."""
     parts: list[str] = []
@@ -378,10 +386,11 @@ def _html_monitor(metrics: dict[str, Any], figures: dict[str, bytes]) -> list[st
     if flags:
         parts.append(
             _table(
-                ["flagged at frame", "re-calibrated at frame", "re-converged at frame"],
+                ["flagged at frame", "seen in", "re-calibrated at frame", "re-converged at frame"],
                 [
                     [
                         f["flagged_frame"],
+                        flag_source(f),
                         f.get("recalibrated_frame", "-"),
                         f["reconverged_frame"] if reconverged(f) else "not yet",
                     ]
@@ -532,7 +541,7 @@ def render_markdown(metrics: dict[str, Any], exports: dict[str, Any]) -> str:
         ]
     for flag in metrics.get("decalibration_flags") or []:
         lines.append(
-            f"- decalibration flagged at frame {flag['flagged_frame']}, "
+            f"- decalibration flagged at frame {flag['flagged_frame']} ({flag_source(flag)}), "
             + (
                 f"re-converged at {flag['reconverged_frame']}"
                 if reconverged(flag)

@@ -1,6 +1,7 @@
 import numpy as np
 
 from calibrefine_cli.config import RefineConfig
+from calibrefine_cli.detect.motion import CameraMove
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.refine.iterative import iterative_refinement
@@ -133,3 +134,31 @@ def test_a_bump_in_biased_traffic_is_flagged_and_splits_the_recording_into_segme
     grid = np.stack(np.meshgrid(np.linspace(10, 40, 8), np.linspace(-15, 15, 8)), -1).reshape(-1, 2)
     moved = (project(last.H, grid) - project(first.H, grid)).mean(axis=0)
     assert abs(moved[0] - 12.0) < 4.0 and abs(moved[1]) < 4.0, moved
+
+
+def test_a_camera_move_the_images_show_is_flagged_at_its_frame() -> None:
+    # a 5 px pan at frame 150: under the residual monitor's smallest shift (7.5 px), so it alone never flags it
+    det = synthetic(400, np.random.default_rng(1), bump_frame=150, bump_px=5.0)
+    bumped = np.array([[1, 0, 5.0], [0, 1, 0], [0, 0, 1]]) @ H_TRUE
+    alone = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100))
+    assert alone.flags == []
+    moves = [CameraMove(150, np.array([4.6, 0.3]))]  # as the registration measures it (within a pixel)
+    result = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100), camera_moves=moves)
+    assert len(result.flags) == 1 and not result.flags[0].get("dismissed")
+    assert result.flags[0]["flagged_frame"] == 150 and result.flags[0]["source"] == "image"
+    assert [(s.first_frame, s.last_frame) for s in result.segments] == [(0, 149), (150, 399)]
+    grid = np.stack(np.meshgrid(np.linspace(8, 45, 10), np.linspace(-20, 20, 10)), -1).reshape(-1, 2)
+    uv = project(bumped, grid)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
+    assert reprojection_errors(result.H, grid[inside], uv[inside]).mean() < 1.5
+    assert reprojection_errors(alone.H, grid[inside], uv[inside]).mean() > 2.0
+
+
+def test_an_image_move_the_matches_do_not_bear_out_is_dismissed() -> None:
+    # the image moved but the matches did not (the camera and the LiDAR on one pole, moved together): the matrix
+    # before the flag still explains the later frames best
+    det = synthetic(400, np.random.default_rng(2))
+    moves = [CameraMove(150, np.array([9.0, 0.0]))]
+    result = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100), camera_moves=moves)
+    assert len(result.flags) == 1 and result.flags[0]["dismissed"]
+    assert len(result.segments) == 1 and truth_aed(result.H) < 1.5
