@@ -8,7 +8,8 @@ Usage:
 Each seed draws its traffic density from 10 to 30 objects. For every bumped bag (the camera panned by the bump
 from --bump-at on) it prints the frames from the bump to the first kept flag (target <= 50 for 0.5 deg and
 more) and to re-convergence (target <= 200), and the final H's truth-pair AED on the post-bump frames against
-the homography fitted to their true pairs (target <= 1.3x). For every stable bag it prints every flag, raised or
+the homography fitted to their true pairs (target <= 1.3x), and what saw the move (the image registration or the
+residual monitor). For every stable bag it prints every flag, raised or
 dismissed (target: none). The poses: `default` (the README's site) and `other` (camera 9 m high, yaw 30 deg,
 pitch 24 deg, barrel distortion k1 -0.05, and its bumps turn the camera by pan and tilt alike: 0.35 + 0.35 deg
 for a 0.5 deg bump, a move that is not the same in every part of the image).
@@ -83,6 +84,8 @@ def main() -> None:
                     print(
                         f"{bump:4.2f} {pose:7s} {seed} {overrides['objects']:2d} | refused: {summary['refused']}"
                     )
+                    if bump >= 0.5:  # a refusal is honest, but it is no re-calibration either
+                        missed.append((bump, pose, seed))
                     continue
                 iterative = summary["stages"]["iterative"]
                 flags = iterative["decalibration_flags"]
@@ -100,6 +103,7 @@ def main() -> None:
                     f"{bump:4.2f} {pose:7s} {seed} {overrides['objects']:2d} | {delay} {reconverged} | "
                     f"{truth['iterative']['aed_px']:.2f} / {truth['floor']['aed_px']:.2f} = {ratio:.2f}x | "
                     f"{summary['evidence']['confidence']:.2f}"
+                    + (f" | seen in {first.get('source', 'residuals')}" if first else "")
                     + (f" | flags before the bump: {early}" if early else "")
                     + f" | dismissed {len(iterative.get('dismissed_flags', []))}",
                     flush=True,
@@ -121,7 +125,9 @@ def main() -> None:
             f"dismissed {dismissed}; final/floor {truth['iterative']['aed_px'] / truth['floor']['aed_px']:.2f}x",
             flush=True,
         )
-    print(f"bumps of 0.5 deg or more not flagged within 50 frames or not within 1.3x: {missed or 'none'}")
+    print(
+        f"bumps of 0.5 deg or more refused, not flagged within 50 frames or not within 1.3x: {missed or 'none'}"
+    )
 
 
 if __name__ == "__main__":
