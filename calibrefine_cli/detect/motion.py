@@ -2,9 +2,9 @@
 
 Every frame is registered to the first by phase correlation (OpenCV's `phaseCorrelate`, Hanning-windowed) of
 grey thumbnails `THUMBNAIL_WIDTH` pixels wide. The static scene (road markings, kerbs, buildings, poles)
-dominates the correlation peak, so moving traffic barely moves it: on 28 stable simulated recordings (1080p
-and 960 px, 4 to 40 objects) the step statistic below stayed under 1.6 px (at 1920 px width), while a 0.5 deg
-pan moves the image by 10.7-11.9 px and a 0.25 deg pan by about 6.
+dominates the correlation peak, so moving traffic barely moves it: on 71 stable simulated work dirs (1920 to
+640 px wide, 4 to 40 objects) the step statistic below stayed under 1.6 px (at 1920 px width), while a 0.5 deg
+pan moves a 1080p image by 10.7-11.9 px and a 0.25 deg pan by 4.4-5.0 px.
 
 `camera_moves` finds the steps in that series: a frame c where the median shift of the `frames` frames from c
 on differs from that of the `frames` before it by at least `min_shift_px` and by `threshold` spreads of the
