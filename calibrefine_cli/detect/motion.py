@@ -16,9 +16,14 @@ of a degree shifts its image; the refinement refits the rest (`refine/iterative.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from calibrefine_cli.io.detections import DetectionSet
 
 THUMBNAIL_WIDTH = 480  # pixels: at 240 the step statistic of a crowded stable scene reached 11 px, at 480 1.6
 
@@ -126,3 +131,27 @@ def camera_moves(shifts: np.ndarray, settings: MotionSettings) -> list[CameraMov
             view = np.median(after, axis=0)
         c = end + 1
     return moves
+
+
+def view_shifts(moves: list[CameraMove], frames: int) -> np.ndarray:
+    """(frames, 2) px: each frame's image shift from the first frame's view, the sum of every move up to it."""
+    shifts = np.zeros((frames, 2))
+    for move in moves:
+        if 0 <= move.frame < frames:
+            shifts[move.frame :] += np.asarray(move.shift, float)
+    return shifts
+
+
+def in_first_view(det: DetectionSet, moves: list[CameraMove]) -> DetectionSet:
+    """The detections with each camera box center (Nc, 2) px moved back into the first frame's view (less
+    `view_shifts` of its frame), so that one homography explains the whole recording; the boxes stay as
+    recorded (their heights and the image border's cuts are the image's own). The same set when there is no
+    move."""
+    if not moves or len(det.camera_uv) == 0:
+        return det
+    shifts = view_shifts(moves, det.frames)
+    uv = det.camera_uv.copy()
+    for frame, rows in enumerate(det.camera_rows):
+        if len(rows):
+            uv[rows] -= shifts[frame]
+    return dataclasses.replace(det, camera_uv=uv)

@@ -55,6 +55,13 @@ def normalized(H: np.ndarray) -> np.ndarray:
     return scaled if scaled[2, 2] >= 0 else -scaled
 
 
+def translated(H: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """H (3, 3) followed by an image translation by offset (2,) px, normalized."""
+    translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+    shifted = translation @ H
+    return np.asarray(shifted / abs(shifted[2, 2]))
+
+
 def _hartley(points: np.ndarray) -> np.ndarray:
     center = points.mean(axis=0)
     spread = np.sqrt(((points - center) ** 2).sum(axis=1)).mean()

@@ -61,6 +61,11 @@ def coarse_pairs(work: Path) -> list[tuple[int, int, int]]:
     ]
 
 
+def image_width(work: Path) -> int:
+    """The camera images' width, pixels, as the detect stage recorded it."""
+    return int(read_table(WorkDir(work).frames)["image_width"][0])
+
+
 def recorded_camera_moves(work: Path, config: RefineConfig) -> list[CameraMove]:
     """The camera's moves that the detect stage's image registration shows (`detect.motion.camera_moves`, with
     `config`'s pixels already scaled to the image); none when `refine.image_motion` is off or the work dir has no

@@ -10,6 +10,8 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from calibrefine_cli.config import Config, scaled_pixels, to_dict
 from calibrefine_cli.errors import ArtifactError, InputError, ModelError
 from calibrefine_cli.io.artifacts import file_fingerprint, holds_work_lock, load_manifest
@@ -17,8 +19,7 @@ from calibrefine_cli.io.workdir import WorkDir
 from calibrefine_cli.pipeline.stage import CachedStage, ProgressFactory, StageResult, no_progress, upstream
 
 if TYPE_CHECKING:
-    import numpy as np
-
+    from calibrefine_cli.detect.motion import CameraMove
     from calibrefine_cli.io.detections import DetectionSet
 
 
@@ -67,8 +68,6 @@ def run_detect(
     stage = CachedStage(work, "detect", params, inputs, force)
     if stage.is_current():
         return stage.skipped()
-    import numpy as np
-
     from calibrefine_cli.detect.run import detect_frames
     from calibrefine_cli.io.arrays import NpyRowWriter
     from calibrefine_cli.io.artifacts import write_json, write_table
@@ -111,11 +110,18 @@ def run_detect(
     )
 
 
-def _match_inputs(work: Path, params: dict[str, Any]) -> dict[str, str]:
-    """The match stage's inputs: the detect run, and the checkpoint or label table it reads."""
+def _match_inputs(work: Path, config: Config) -> tuple[dict[str, Any], list[CameraMove]]:
+    """The match stage's inputs: the detect run, the camera moves its detections are registered by (a camera
+    that moved during the recording has its boxes matched in the first frame's view), and the checkpoint or
+    label table it reads."""
     from calibrefine_cli.match.checkpoint_paths import resolve_model
+    from calibrefine_cli.pipeline.inputs import image_width, recorded_camera_moves
 
-    inputs = upstream(work, "detect")
+    params = to_dict(config.match)
+    inputs: dict[str, Any] = upstream(work, "detect")
+    moves = recorded_camera_moves(work, scaled_pixels(config.refine, image_width(work)))
+    if moves:
+        inputs["camera_moves"] = [[int(move.frame), *np.round(move.shift, 4).tolist()] for move in moves]
     if params["model"]:
         model_path = resolve_model(params["model"])
         if not model_path.is_file():
@@ -129,7 +135,7 @@ def _match_inputs(work: Path, params: dict[str, Any]) -> dict[str, str]:
                 f"{params['labels']}: no such label table; give a CSV/Parquet of frame, camera_det, lidar_det"
             )
         inputs["labels"] = file_fingerprint(Path(params["labels"]))
-    return inputs
+    return inputs, moves
 
 
 @holds_work_lock
@@ -138,10 +144,11 @@ def run_match(
 ) -> StageResult:
     """The match stage: a given checkpoint (`match.model`), a label table (`match.labels`; "truth": the
     simulator's), or the label-free search's pseudo-labels train the CFD, which then matches every frame."""
-    params = to_dict(config.match)
-    stage = CachedStage(work, "match", params, _match_inputs(work, params), force)
+    inputs, moves = _match_inputs(work, config)
+    stage = CachedStage(work, "match", to_dict(config.match), inputs, force)
     if stage.is_current():
         return stage.skipped()
+    from calibrefine_cli.detect.motion import in_first_view
     from calibrefine_cli.io.artifacts import write_json, write_npz, write_table
     from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.match.run import alternatives_arrays, match_detections, pseudo_labels, read_labels
@@ -154,13 +161,13 @@ def run_match(
     if match.model or match.labels:
         for name in label_free:  # a label-free run's leftovers would describe another run
             (stage_dir / name).unlink(missing_ok=True)
-    det = load_detections(work)
+    det = in_first_view(load_detections(work), moves)
     if sum(len(r) for r in det.camera_rows) == 0 or sum(len(r) for r in det.lidar_rows) == 0:
         raise InputError(
             f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)"
         )
     data = training_data(work, det)
-    counts: dict[str, Any] = {}
+    counts: dict[str, Any] = {"camera_moves": len(moves)} if moves else {}
     prior_H = None
     validation_frames = None
     if match.model is not None:
@@ -215,8 +222,6 @@ def _truth_errors(work: Path, matrices: dict[str, Any], framewise: dict[str, Any
 def run_coarse(
     work: Path, config: Config, force: bool = False, progress: ProgressFactory = no_progress
 ) -> StageResult:
-    import numpy as np
-
     from calibrefine_cli.io.artifacts import read_table, write_table
     from calibrefine_cli.io.detections import load_detections
     from calibrefine_cli.refine.coarse import coarse_calibration
@@ -283,17 +288,11 @@ def run_refine(
     coarse = Calibration.load(WorkDir(work).calibration("coarse"))
     det = load_detections(work)
     refine_config = scaled_pixels(config.refine, det.image_size[0])
-    result = iterative_refinement(
-        det,
-        coarse.H,
-        refine_config,
-        progress("refine"),
-        coarse_pairs(work),
-        recorded_camera_moves(work, refine_config),
-    )
+    moves = recorded_camera_moves(work, refine_config)
+    result = iterative_refinement(det, coarse.H, refine_config, progress("refine"), coarse_pairs(work), moves)
     hypotheses = WorkDir(work).hypotheses
     rivals = list(read_npz(hypotheses)["H"]) if hypotheses.is_file() else []
-    metrics, evidence = refine_metrics(det, result, config, lidar_up(work), rivals)
+    metrics, evidence = refine_metrics(det, result, config, lidar_up(work), rivals, moves)
     refuse_unless_confident(evidence, config.match.min_confidence, automatic_detectors(work))
     metrics["clock_offset"] = _clock_offset(work, det, result.H, result.pairs, config)
     _write_refine_tables(stage_dir, result)
@@ -316,8 +315,6 @@ def _clock_offset(
     """The image-stamp offset measured on the final matches (refine/clock.py), with the total --time-offset it
     implies and whether it is large and certain enough to warn of; None without enough moving matches, and for a
     joint work dir (each capture has its own clock and --time-offset: calibrate one alone to measure it)."""
-    import numpy as np
-
     from calibrefine_cli.io.artifacts import read_table
     from calibrefine_cli.refine.clock import clock_offset_of
 
@@ -351,8 +348,6 @@ def run_attention(
 ) -> StageResult:
     """The attention refinement over a work directory whose refine stage is done (refine/attention_stage.py)."""
     import time
-
-    import numpy as np
 
     from calibrefine_cli.io.artifacts import write_npz, write_table
     from calibrefine_cli.io.detections import load_detections
@@ -412,8 +407,6 @@ def run_attention(
 def _write_refine_tables(stage_dir: Path, result: Any) -> None:
     """evolution.parquet (one row per recalibration), monitor.parquet (per frame), pairs.parquet (accumulated)
     of a `refine.iterative.RefineResult`."""
-    import numpy as np
-
     from calibrefine_cli.io.artifacts import write_table
 
     evolution = result.evolution or [

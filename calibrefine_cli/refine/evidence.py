@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 
 from calibrefine_cli.config import Config, scaled_pixels
-from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse
+from calibrefine_cli.detect.motion import CameraMove, view_shifts
+from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse, translated
 from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.evidence import Evidence
 from calibrefine_cli.refine.iterative import RefineResult, frame_matches
@@ -49,11 +50,12 @@ def final_evidence(
     config: Config,
     up: float,
     hypotheses: list[np.ndarray],
-    earlier: list[tuple[DetectionSet, np.ndarray]] | None = None,
+    earlier: list[tuple[DetectionSet, np.ndarray, np.ndarray]] | None = None,
 ) -> Evidence:
     """`match.evidence` of H over the frames of `det` (module doc). up: +1 when the LiDAR sits above its
     ground plane; hypotheses: the label-free search's matrices (3, 3) (none: H has no rival); earlier: the
-    detections and H (3, 3) of each earlier segment, whose lead over each alternative is pooled into H's."""
+    detections, H (3, 3) and image offset (2,) px from this segment's view of each earlier segment, whose lead
+    over each alternative (moved by that offset) is pooled into H's."""
     from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
     from calibrefine_cli.match.evidence import bootstrap_spread, combine, lead_blocks
     from calibrefine_cli.match.smoothing import lidar_track_ids
@@ -72,11 +74,11 @@ def final_evidence(
             alternatives.append(support)
             distinct.append(other)
     earlier_leads = [(0, 0)] * len(distinct)
-    for segment_det, segment_H in earlier or []:
+    for segment_det, segment_H, offset in earlier or []:
         scorer = SupportScorer(segment_det, gate, config.match.support_box_fraction, up)
         segment_own = scorer(segment_H)
         for index, other in enumerate(distinct):
-            rival = scorer(other)
+            rival = scorer(translated(other, offset) if offset.any() else other)
             # as in the lead itself: not where H covers less of the image (static clutter)
             if segment_own.coverage >= rival.coverage:
                 wins, blocks = lead_blocks(segment_own, rival)
@@ -98,22 +100,33 @@ def final_evidence(
 
 
 def refine_metrics(
-    det: DetectionSet, result: RefineResult, config: Config, up: float, hypotheses: list[np.ndarray]
+    det: DetectionSet,
+    result: RefineResult,
+    config: Config,
+    up: float,
+    hypotheses: list[np.ndarray],
+    camera_moves: list[CameraMove] | None = None,
 ) -> tuple[dict[str, Any], Evidence]:
     """The refine stage's metrics and the final H's evidence (up, hypotheses: `final_evidence`).
 
     Each segment (the frames one H holds for, split at verified decalibration flags) gets its own evidence;
-    the result's evidence is the last segment's: the final H is judged on the frames it holds for."""
+    the result's evidence is the last segment's: the final H is judged on the frames it holds for. The
+    hypotheses are the first view's (`detect.motion.in_first_view`): after camera_moves, each segment's rivals
+    are moved by the image shift of its first frame, as its own H was."""
     segments = []
     evidence = None
-    earlier: list[tuple[DetectionSet, np.ndarray]] = []
+    earlier: list[tuple[DetectionSet, np.ndarray, np.ndarray]] = []
+    view_shift = view_shifts(camera_moves or [], det.frames)
     for segment in result.segments:
         first, last, H = segment.first_frame, segment.last_frame, segment.H
         own = [p for p in result.pairs if first <= p[0] <= last] if segment is result.segments[-1] else []
         part = det.within(first, last)
         matched = segment_pairs(part, H, config)
-        evidence = final_evidence(part, H, own or matched, config, up, hypotheses, earlier)
-        earlier.append((part, H))
+        shift = view_shift[min(first, det.frames - 1)] if det.frames else np.zeros(2)
+        rivals = [translated(other, shift) for other in hypotheses] if shift.any() else hypotheses
+        relative = [(segment_det, segment_H, offset - shift) for segment_det, segment_H, offset in earlier]
+        evidence = final_evidence(part, H, own or matched, config, up, rivals, relative)
+        earlier.append((part, H, shift))
         errors = pair_errors(part, H, matched)
         segments.append(
             {

@@ -38,6 +38,7 @@ from calibrefine_cli.geometry.homography import (
     project,
     project_in_front,
     reprojection_errors,
+    translated,
 )
 from calibrefine_cli.geometry.sampling import block_sample, match_points
 from calibrefine_cli.io.detections import DetectionSet
@@ -141,7 +142,7 @@ class _Run:
             }
         )
         self.prior = (self.H_best, self.accumulated, self.start_frame, self.adopted_frame)
-        self.H_best = _shifted(self.H_best, offset)
+        self.H_best = translated(self.H_best, offset)
         self.adopted_frame = frame + 1
         self.monitor.reset()
         self.accumulated = []
@@ -222,7 +223,7 @@ class _Run:
         if self.recovering_since is None:
             self.flag(frame - 1, shift, "image")
             return
-        self.H_best = _shifted(self.H_best, shift)
+        self.H_best = translated(self.H_best, shift)
         self.result.flags[-1].setdefault("later_moves", []).append(
             {"frame": frame, "shift_px": [round(float(shift[0]), 2), round(float(shift[1]), 2)]}
         )
@@ -295,17 +296,21 @@ def iterative_refinement(
 
     initial_pairs: (frame, camera row, lidar row) of the coarse calibration, the paper's initial
     accumulated set A (dropped, like every accumulated pair, when a decalibration is flagged); camera_moves: the
-    moves the images show (`detect.motion.camera_moves`), each a flag at its frame."""
+    moves the images show (`detect.motion.camera_moves`), each a flag at its frame. H0 is then the first view's
+    (the match and coarse stages see the detections `in_first_view`), so A keeps only the pairs before the first
+    move."""
+    moves = [move for move in camera_moves or [] if move.frame > 0]
+    first_move = min((move.frame for move in moves), default=det.frames)
     H_best = H0.copy()
     result = RefineResult(H_best)
     run = _Run(
         det,
         config,
         H_best,
-        list(initial_pairs or []),
+        [pair for pair in initial_pairs or [] if pair[0] < first_move],
         ChangeMonitor(monitor_settings(config), det.image_size),
         result,
-        camera_moves={move.frame: move.shift for move in camera_moves or [] if move.frame > 0},
+        camera_moves={move.frame: move.shift for move in moves},
     )
     for frame in range(det.frames):
         run.step(frame)
@@ -407,13 +412,6 @@ def motion_settings(config: RefineConfig) -> MotionSettings:
         min_shift_px=config.image_motion_min_shift_px,
         persist=config.image_motion_persist,
     )
-
-
-def _shifted(H: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """H (3, 3) followed by an image translation by offset (2,) px, normalized."""
-    translation = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
-    shifted = translation @ H
-    return np.asarray(shifted / abs(shifted[2, 2]))
 
 
 def _residual_entries(H: np.ndarray, det: DetectionSet, frames: range, gate: float) -> list[Entry]:

@@ -1,19 +1,29 @@
 """Camera motion from the images: the registration recovers a known image shift through moving traffic, and the step
 test finds a camera's move in a series of shifts, and nothing in noise, drift-free excursions or a short passage."""
 
+import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 
 from calibrefine_cli.config import Config, scaled_pixels
-from calibrefine_cli.detect.motion import ImageMotion, MotionSettings, camera_moves
+from calibrefine_cli.detect.motion import (
+    CameraMove,
+    ImageMotion,
+    MotionSettings,
+    camera_moves,
+    in_first_view,
+    view_shifts,
+)
 from calibrefine_cli.io.artifacts import read_table
-from calibrefine_cli.pipeline import run_detect, run_extract
+from calibrefine_cli.pipeline import run_detect, run_extract, run_match
 from calibrefine_cli.pipeline.inputs import recorded_camera_moves
 from tests.conftest import make_bag
+from tests.detections import detection_set
 
 SETTINGS = MotionSettings(frames=5, threshold=10.0, min_shift_px=3.0, persist=20)
 
@@ -88,18 +98,27 @@ def test_noise_excursions_and_short_passages_are_not_moves() -> None:
     assert camera_moves(noisy_series(10, 6), SETTINGS) == []
 
 
-def test_the_detect_stage_registers_every_frame_and_a_bumped_camera_shows_one_move(tmp_path: Path) -> None:
-    # 6 s of a 640 x 360 camera panned by 1 deg at frame 30 (about 6.7 px at this width); the truth's image motion
-    # is what the bump's homography does to the image's center
-    bag = make_bag(tmp_path, "bumped", frames=60, bump_frame=30, bump_deg=1.0, seed=3)
-    work = tmp_path / "work"
+@pytest.fixture(scope="module")
+def bumped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    """6 s of a 640 x 360 camera panned by 1 deg at frame 30 (about 6.7 px at this width), extracted and
+    detected: its work dir and truth."""
+    folder = tmp_path_factory.mktemp("bumped")
+    bag = make_bag(folder, "bumped", frames=60, bump_frame=30, bump_deg=1.0, seed=3)
+    work = folder / "work"
     run_extract(bag, work, Config())
     run_detect(work, Config())
+    return work, json.loads((folder / "bumped.truth.json").read_text())
+
+
+def test_the_detect_stage_registers_every_frame_and_a_bumped_camera_shows_one_move(
+    tmp_path: Path, bumped: tuple[Path, dict[str, Any]]
+) -> None:
+    # the truth's image motion is what the bump's homography does to the image's center
+    work, truth = bumped
     table = read_table(work / "detect" / "camera_motion.parquet")
     assert table["frame"].tolist() == list(range(60))
     moves = recorded_camera_moves(work, scaled_pixels(Config().refine, 640))
     assert [move.frame for move in moves] == [30]
-    truth = json.loads((tmp_path / "bumped.truth.json").read_text())
     before = np.array(truth["H_pixel_from_lidar_ground"])
     after = np.array(truth["bump"]["H_pixel_from_lidar_ground_after"])
     center = np.array([[[320.0, 180.0]]])
@@ -110,3 +129,73 @@ def test_the_detect_stage_registers_every_frame_and_a_bumped_camera_shows_one_mo
     run_extract(still, tmp_path / "still_work", Config())
     run_detect(tmp_path / "still_work", Config())
     assert recorded_camera_moves(tmp_path / "still_work", scaled_pixels(Config().refine, 640)) == []
+
+
+def test_boxes_after_each_move_are_moved_back_into_the_first_view() -> None:
+    moves = [CameraMove(3, np.array([5.0, -2.0])), CameraMove(5, np.array([1.0, 1.0]))]
+    assert view_shifts(moves, 7).tolist() == [[0, 0]] * 3 + [[5, -2]] * 2 + [[6, -1]] * 2
+    rng = np.random.default_rng(1)
+    centers = [rng.uniform(0, 600, (k % 3 + 1, 2)) for k in range(7)]
+    boxes = [np.column_stack([uv - 10, uv + 10]) for uv in centers]
+    det = detection_set(centers, [rng.uniform(0, 30, (2, 2)) for _ in range(7)], (640, 360), boxes)
+    registered = in_first_view(det, moves)
+    for frame, rows in enumerate(det.camera_rows):
+        expected = det.camera_uv[rows] - view_shifts(moves, 7)[frame]
+        assert np.allclose(registered.camera_uv[rows], expected)
+    assert np.array_equal(registered.camera_boxes, det.camera_boxes)  # the border's cuts are the image's own
+    assert in_first_view(det, []) is det
+
+
+def test_one_homography_explains_a_moved_camera_in_its_first_view() -> None:
+    # 40 frames of 8 objects, the camera moved by (9, -4) px at frame 20: the raw boxes are two views, no H fits
+    # both; moved back into the first view, the fit recovers the first view's H
+    H = np.array([[-40.0, -900.0, 8000.0], [-5.0, -20.0, 9000.0], [0.0, -1.0, 30.0]])
+    move = CameraMove(20, np.array([9.0, -4.0]))
+    rng = np.random.default_rng(4)
+    lidar, camera = [], []
+    for frame in range(40):
+        xy = rng.uniform([-8, 2], [8, 25], (8, 2))
+        uv = cv2.perspectiveTransform(xy[None], H)[0] + rng.normal(0, 0.5, (8, 2))
+        lidar.append(xy)
+        camera.append(uv + (move.shift if frame >= 20 else 0.0))
+    det = detection_set(camera, lidar, (1920, 1080))
+    for registered, worst in ((det, None), (in_first_view(det, [move]), 2.0)):
+        fitted, _ = cv2.findHomography(registered.lidar_xy, registered.camera_uv, 0)
+        residual = np.linalg.norm(
+            cv2.perspectiveTransform(registered.lidar_xy[None], fitted)[0] - registered.camera_uv, axis=1
+        )
+        if worst is None:
+            assert np.median(residual) > 3.0
+        else:
+            assert np.median(residual) < worst
+            ground = registered.lidar_xy[None]
+            assert (
+                np.abs(cv2.perspectiveTransform(ground, fitted) - cv2.perspectiveTransform(ground, H)).max()
+                < 2.0
+            )
+
+
+def test_the_match_stage_matches_a_moved_camera_in_the_first_view(
+    bumped: tuple[Path, dict[str, Any]],
+) -> None:
+    # its pairs after the move are the boxes less the move's shift (the coarse stage fits them), and the move is one
+    # of its inputs (another registration reruns it)
+    work, _ = bumped
+    # the truth's labels and a few training steps: the registration, not the CFD, is under test
+    match = dataclasses.replace(Config().match, labels="truth", epochs=1, max_steps=5)
+    config = dataclasses.replace(Config(), match=match)
+    run_match(work, config)
+    move = recorded_camera_moves(work, scaled_pixels(config.refine, 640))[0]
+    manifest = json.loads((work / "match" / "manifest.json").read_text())
+    assert manifest["inputs"]["camera_moves"] == [[30, *np.round(move.shift, 4).tolist()]]
+    pairs, camera = (
+        read_table(work / "match" / "pairs.parquet"),
+        read_table(work / "detect" / "camera.parquet"),
+    )
+    rows = pairs["camera_row"]
+    after = pairs["frame"] >= 30
+    assert after.any() and (~after).any()
+    shift = np.where(after[:, None], move.shift, 0.0)
+    assert np.allclose(
+        np.column_stack([pairs["u"], pairs["v"]]), np.column_stack([camera["u"], camera["v"]])[rows] - shift
+    )

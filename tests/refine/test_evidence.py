@@ -70,9 +70,11 @@ def test_the_earlier_segments_lead_counts_where_their_h_covers_the_image_at_leas
     pairs = gated_matches(H_TRUE, after, 40.0)
     alone = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival])
     assert alone.lead_blocks == (4, 4)
-    pooled = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival], [(before, H_TRUE)])
+    pooled = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival], [(before, H_TRUE, np.zeros(2))])
     assert pooled.lead_blocks == (10, 10)
     # frames the rival explains: the earlier H covers less of the image there, so its blocks do not count
     explained_by_rival = sparse_scene(rival, 180, seed=11)
-    other = final_evidence(after, H_TRUE, pairs, Config(), 1.0, [rival], [(explained_by_rival, H_TRUE)])
+    other = final_evidence(
+        after, H_TRUE, pairs, Config(), 1.0, [rival], [(explained_by_rival, H_TRUE, np.zeros(2))]
+    )
     assert other.lead_blocks == (4, 4)

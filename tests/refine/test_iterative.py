@@ -4,7 +4,7 @@ from calibrefine_cli.config import RefineConfig
 from calibrefine_cli.detect.motion import CameraMove
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.io.detections import DetectionSet
-from calibrefine_cli.refine.iterative import iterative_refinement
+from calibrefine_cli.refine.iterative import frame_matches, iterative_refinement
 from tests.detections import detection_set
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
@@ -162,3 +162,47 @@ def test_an_image_move_the_matches_do_not_bear_out_is_dismissed() -> None:
     result = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100), camera_moves=moves)
     assert len(result.flags) == 1 and result.flags[0]["dismissed"]
     assert len(result.segments) == 1 and truth_aed(result.H) < 1.5
+
+
+def test_the_coarse_pairs_after_a_camera_move_do_not_pull_the_first_views_matrix() -> None:
+    # the coarse fit saw the boxes in the first view (`detect.motion.in_first_view`); the refinement sees them as
+    # recorded, so the initial set A keeps the pairs before the move only: the first segment's refits, from a coarse
+    # matrix 7 px off, reach the first view's matrix instead of a compromise with a camera moved 20 px
+    det = synthetic(400, np.random.default_rng(3), bump_frame=150, bump_px=20.0)
+    bumped = np.array([[1, 0, 20.0], [0, 1, 0], [0, 0, 1]]) @ H_TRUE
+    coarse_pairs = []
+    for frame in range(det.frames):
+        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+        H = H_TRUE if frame < 150 else bumped
+        lidar_index, camera_index = frame_matches(
+            H, det.lidar_xy[lidar_rows], det.camera_uv[camera_rows], 30.0
+        )
+        coarse_pairs += [
+            (frame, int(camera_rows[c]), int(lidar_rows[k]))
+            for k, c in zip(lidar_index, camera_index, strict=True)
+        ]
+    moves = [CameraMove(150, np.array([19.6, 0.4]))]
+    coarse = np.array([[1, 0, 6.0], [0, 1, -4.0], [0, 0, 1]]) @ H_TRUE
+    result = iterative_refinement(
+        det, coarse, RefineConfig(interval_frames=50), initial_pairs=coarse_pairs, camera_moves=moves
+    )
+    assert [(s.first_frame, s.last_frame) for s in result.segments] == [(0, 149), (150, 399)]
+    assert truth_aed(result.segments[0].H) < 1.5
+
+
+def test_a_second_move_while_the_first_awaits_verification_moves_the_projection_along() -> None:
+    # 8 px at frame 150, then 6 px more at 160, before the first flag is verified: one flag that records the later
+    # move, and the final H follows both (14 px in all)
+    det = synthetic(400, np.random.default_rng(5), bump_frame=150, bump_px=8.0)
+    for frame in range(160, det.frames):
+        rows = det.camera_rows[frame]
+        det.camera_uv[rows] += np.array([6.0, 0.0])
+    moves = [CameraMove(150, np.array([8.2, 0.1])), CameraMove(160, np.array([5.8, -0.2]))]
+    result = iterative_refinement(det, H_TRUE, RefineConfig(interval_frames=100), camera_moves=moves)
+    assert len(result.flags) == 1 and not result.flags[0].get("dismissed")
+    assert [move["frame"] for move in result.flags[0]["later_moves"]] == [160]
+    moved = np.array([[1, 0, 14.0], [0, 1, 0], [0, 0, 1]]) @ H_TRUE
+    grid = np.stack(np.meshgrid(np.linspace(8, 45, 10), np.linspace(-20, 20, 10)), -1).reshape(-1, 2)
+    uv = project(moved, grid)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
+    assert reprojection_errors(result.H, grid[inside], uv[inside]).mean() < 1.5
