@@ -12,6 +12,8 @@
    against); the best are re-estimated from all their gated matches (RANSAC) and ranked again over all frames.
 3. The chosen H comes with its distinct alternatives (refined hypotheses that move the matched points by
    more than the gate): the evidence (match/evidence.py) of how much better H explains the detections.
+4. Where that evidence would refuse the result, every refined hypothesis first climbs on the support itself
+   (`ascended`), and the climbed result is kept where it is better evidenced (match/run.py).
 The final gated matches are pseudo-labels (same); the other pairs of those frames are negatives.
 """
 
@@ -46,6 +48,8 @@ class BootstrapResult:
     matches: int  # one-to-one matches H explains over all frames
     explained: float  # share of the camera boxes (in frames with LiDAR detections) H explains
     alternatives: list[Alternative]  # H first, then refined hypotheses distinct from every earlier one
+    # every refined hypothesis, best first (the alternatives are those distinct from every better one)
+    refined: list[Alternative] = dataclasses.field(default_factory=list)
 
 
 def _padded(det: DetectionSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -328,24 +332,67 @@ def bootstrap(
     for candidate in ranked[:12]:
         H, _ = _refine(pool[candidate], det, gate_px)
         refined.append((support_of(H), H))
-    refined.sort(key=lambda item: -item[0].score)
-    best_support, best_H = refined[0]
-    matched_xy = det.lidar_xy[[p[2] for p in best_support.pairs]] if best_support.pairs else det.lidar_xy
-    alternatives = [Alternative(best_H, best_support)]
-    for support, H in refined[1:]:
-        if distinct_from(H, [a.H for a in alternatives], matched_xy, gate_px):
-            alternatives.append(Alternative(H, support))
-    pairs = gated_matches(best_H, det, gate_px)
+    return _result([Alternative(H, support) for support, H in refined], det, gate_px, tried, candidate_count)
+
+
+def _result(
+    refined: list[Alternative], det: DetectionSet, gate_px: float, tried: int, candidate_count: int
+) -> BootstrapResult:
+    """The search's result from its refined hypotheses: the best by support, and its distinct alternatives."""
+    refined = sorted(refined, key=lambda a: -a.support.score)  # stable: ties keep their order
+    best = refined[0]
+    matched_xy = det.lidar_xy[[p[2] for p in best.support.pairs]] if best.support.pairs else det.lidar_xy
+    alternatives = [best]
+    for candidate in refined[1:]:
+        if distinct_from(candidate.H, [a.H for a in alternatives], matched_xy, gate_px):
+            alternatives.append(candidate)
     return BootstrapResult(
-        best_H,
-        pairs,
-        round(best_support.score),
+        best.H,
+        gated_matches(best.H, det, gate_px),
+        round(best.support.score),
         tried,
         candidate_count,
-        best_support.matches,
-        best_support.explained,
+        best.support.matches,
+        best.support.explained,
         alternatives,
+        refined,
     )
+
+
+def ascended(
+    result: BootstrapResult,
+    det: DetectionSet,
+    gate_px: float,
+    box_fraction: float,
+    up: float = 1.0,
+    steps: int = 20,
+) -> BootstrapResult:
+    """The search's result after an ascent of every refined hypothesis on the support itself: refit to its own
+    one-to-one matches (RANSAC at half the gate) while that raises its support, at most `steps` times.
+
+    The search refines each hypothesis from its gated matches, not from the matches the support counts, so one
+    can stop short of the support's optimum: a rival that is a partial copy of H then reads as a distinct
+    hypothesis almost as good (seed 916, 1.0 deg bump: a rival 82.5 px from H refused it; climbed, it lands on H).
+    """
+    support_of = SupportScorer(det, gate_px, box_fraction, up)
+    climbed: list[Alternative] = []
+    for candidate in result.refined or result.alternatives:
+        H, support = candidate.H, candidate.support
+        for _ in range(steps):
+            if len(support.pairs) < 8:
+                break
+            xy = det.lidar_xy[[p[2] for p in support.pairs]]
+            uv = det.camera_uv[[p[1] for p in support.pairs]]
+            try:
+                refit = fit_homography(xy, uv, threshold_px=gate_px * 0.5).H
+            except DegenerateError:
+                break
+            refit_support = support_of(refit)
+            if refit_support.score <= support.score:
+                break
+            H, support = refit, refit_support
+        climbed.append(Alternative(H, support))
+    return _result(climbed, det, gate_px, result.hypotheses, result.candidate_track_pairs)
 
 
 def _track_hypotheses(

@@ -23,6 +23,7 @@ from calibrefine_cli.geometry.homography import project_in_front, reprojection_e
 from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.bootstrap import (
     BootstrapResult,
+    ascended,
     bootstrap,
     box_gates,
     gated_matches,
@@ -184,6 +185,13 @@ def pseudo_labels(det: DetectionSet, config: MatchConfig, up: float, automatic: 
         up=up,
     )
     evidence = bootstrap_evidence(result, det)
+    if evidence.confidence < config.min_confidence:
+        # before refusing: its hypotheses climbed on the support itself (`bootstrap.ascended`), kept where that is
+        # better evidenced; only a search that would be refused changes, every answer it gives stays as it was
+        climbed = ascended(result, det, pixels.bootstrap_gate_px, config.support_box_fraction, up)
+        climbed_evidence = bootstrap_evidence(climbed, det)
+        if climbed_evidence.confidence > evidence.confidence:
+            result, evidence = climbed, climbed_evidence
     refuse_unless_confident(evidence, config.min_confidence, automatic)
     # pseudo-positives: pairs the bootstrap H puts within the size-relative pseudo-positive gate;
     # pairs within the wider uncertain gate are left out of the loss, every other pair is "differ"

@@ -8,7 +8,14 @@ from calibrefine_cli.config import MatchConfig
 from calibrefine_cli.errors import AmbiguousError, ModelError
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.io.detections import DetectionSet
-from calibrefine_cli.match.bootstrap import bootstrap, gated_matches
+from calibrefine_cli.match.bootstrap import (
+    Alternative,
+    BootstrapResult,
+    SupportScorer,
+    ascended,
+    bootstrap,
+    gated_matches,
+)
 from calibrefine_cli.match.run import prior_mask, select_pairs
 from calibrefine_cli.match.train import (
     TrainingData,
@@ -54,6 +61,27 @@ def test_label_free_bootstrap_recovers_the_true_homography() -> None:
     uv = project(H_TRUE, grid)
     inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
     assert reprojection_errors(result.H, grid[inside], uv[inside]).mean() < 5.0  # px, noise sigma 3 px
+
+
+def test_the_ascent_before_a_refusal_climbs_a_hypothesis_to_the_homography_its_matches_support() -> None:
+    # a hypothesis 20 px off (and tilted) still matches most boxes within the 40 px gate; refits to its own
+    # one-to-one matches climb it to the true H and raise its support, and it becomes the search's choice over a
+    # rival that cannot climb
+    det = moving_scene(60, seed=0)
+    support_of = SupportScorer(det, 40.0, 0.2)
+    off = np.array([[1.01, 0.0, 20.0], [0.0, 1.0, -8.0], [0.0, 0.0, 1.0]]) @ H_TRUE
+    rival = np.array([[1.0, 0.0, 300.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ H_TRUE
+    candidates = [Alternative(rival, support_of(rival)), Alternative(off, support_of(off))]
+    result = BootstrapResult(rival, [], 0, 0, 0, 0, 0.0, candidates, candidates)
+    climbed = ascended(result, det, 40.0, 0.2)
+    grid = np.stack(np.meshgrid(np.linspace(8, 45, 10), np.linspace(-20, 20, 10)), -1).reshape(-1, 2)
+    uv = project(H_TRUE, grid)
+    inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
+    assert reprojection_errors(off, grid[inside], uv[inside]).mean() > 15.0
+    assert reprojection_errors(climbed.H, grid[inside], uv[inside]).mean() < 3.0
+    assert climbed.support > support_of(off).score and np.array_equal(climbed.alternatives[0].H, climbed.H)
+    # the rival is still weighed against it
+    assert len(climbed.alternatives) == 2 and len(climbed.refined) == 2
 
 
 def test_bootstrap_with_too_few_objects_is_a_clear_error() -> None:
