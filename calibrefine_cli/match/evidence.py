@@ -1,6 +1,6 @@
 """Evidence that a homography is the calibration, readable without ground truth.
 
-Four measures, each mapped to a term in [0, 1]; the confidence is the weakest term:
+Four measures (five for the final H), each mapped to a term in [0, 1]; the confidence is the weakest term:
 - margin: how much better H explains the detections than the best hypothesis of the label-free search that
   is distinct from H (moves the matched LiDAR points by more than the gate), by the better of two measures:
   - support advantage: the difference of their supports (`search.assignment_support`, a log-likelihood-like
@@ -27,6 +27,12 @@ Four measures, each mapped to a term in [0, 1]; the confidence is the weakest te
   one; 0.1 -> 0.25, 0.4 or more -> 1 (low limits: automatic detectors make many boxes no LiDAR object
   explains; on the README's sample the true H explains 22 % of them);
 - matches: one-to-one matches; 10 -> 0.25, 40 or more -> 1;
+- camera (the final H only): 0 where no camera looking at the ground makes H (`search.camera_problem`: with the
+  principal point at the image center, no focal length maps the ground's axes to perpendicular directions of one
+  length, or the camera it implies breaks the search's own loose `CameraLimits`), else 1. Wrong matches that
+  a homography fits anyway (a short capture whose LiDAR tracks landed on other objects' boxes) can explain the
+  detections as well as any rival and still make no camera; the search keeps only hypotheses a camera could make,
+  and refinement can leave that set;
 - spread: how far H moves (pixels, 90th percentile over bootstrap resamples of the objects, median over the
   matched points) when fitted again to resampled objects (the LiDAR tracks of its pairs, each with all its
   frames); 3.75 % of the image width -> 0.25, 0 -> 1. Objects, not frames: the frames of a short capture
@@ -69,6 +75,7 @@ class Evidence:
     terms: dict[str, float]
     # (blocks of BLOCK_FRAMES in which H's support leads the closest alternative's, blocks); None: no alternative
     lead_blocks: tuple[int, int] | None = None
+    camera_problem: str | None = None  # why no camera makes H (`search.camera_problem`); None: one could
 
     def weakest(self) -> str:
         return min(self.terms, key=lambda k: self.terms[k])
@@ -93,6 +100,8 @@ class Evidence:
             )
         if weakest == "matches":
             return f"the best homography matches only {self.matches} detections"
+        if weakest == "camera":
+            return f"no camera looking at the ground makes the best homography: {self.camera_problem}"
         return f"H moves by {self.spread_px:.0f} px when objects are left out"
 
     def to_dict(self) -> dict[str, Any]:
@@ -109,6 +118,7 @@ class Evidence:
             "frames": self.frames,
             "camera_boxes": self.camera_boxes,
             "lead_blocks": list(self.lead_blocks) if self.lead_blocks is not None else None,
+            "camera_problem": self.camera_problem,
             "terms": {k: round(v, 4) for k, v in self.terms.items()},
             "weakest": self.weakest(),
         }
@@ -173,11 +183,15 @@ def combine(
     frames: int,
     camera_boxes: int,
     earlier_leads: list[tuple[int, int]] | None = None,
+    camera_checked: bool = False,
+    camera_problem: str | None = None,
 ) -> Evidence:
     """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc).
 
     earlier_leads: per alternative, the (wins, blocks) of the H of each earlier segment of the recording (the
-    frames before a verified decalibration flag) against it on that segment's frames, pooled into the lead."""
+    frames before a verified decalibration flag) against it on that segment's frames, pooled into the lead.
+    camera_checked: whether H was checked against a camera (the camera term); camera_problem: what that found
+    (`search.camera_problem`; None: a camera could make H)."""
     support_advantage = coverage_advantage = None
     lead: tuple[int, int] | None = None
     margin = advantage_term(None)
@@ -202,6 +216,8 @@ def combine(
     if spread_px is not None:
         limit = 0.05 * image_width
         terms["spread"] = _ramp(-spread_px, -limit, 0.0) if np.isfinite(spread_px) else 0.0
+    if camera_checked:
+        terms["camera"] = 0.0 if camera_problem else 1.0
     return Evidence(
         min(terms.values()),
         support_advantage,
@@ -213,6 +229,7 @@ def combine(
         camera_boxes,
         terms,
         lead,
+        camera_problem,
     )
 
 

@@ -95,26 +95,67 @@ def camera_of(H: np.ndarray, image_size: tuple[int, int], up: float = 1.0) -> Ca
     )
 
 
+def camera_violations(camera: CameraEstimate, width: float, limits: CameraLimits) -> dict[str, np.ndarray]:
+    """Per limit of `limits`, (B,) bool: the cameras (`camera_of`) of an image `width` px wide that break it
+    (an undefined value breaks it)."""
+    ratio = camera.axis_ratio
+    with np.errstate(invalid="ignore"):
+        return {
+            "focal": ~(
+                np.isfinite(camera.focal_px)
+                & (camera.focal_px >= limits.min_focal_widths * width)
+                & (camera.focal_px <= limits.max_focal_widths * width)
+            ),
+            "axes": ~(
+                (np.abs(camera.axis_cosine) <= limits.max_axis_cosine)
+                & (ratio <= limits.max_axis_ratio)
+                & (ratio >= 1.0 / limits.max_axis_ratio)
+            ),
+            "height": ~(
+                (camera.center[:, 2] >= limits.min_height_m) & (camera.center[:, 2] <= limits.max_height_m)
+            ),
+            "roll": ~(np.abs(camera.roll_sine) <= limits.max_roll_sine),
+            "down": ~(camera.down_z <= limits.max_down_z),
+        }
+
+
 def plausible_cameras(
     H: np.ndarray, image_size: tuple[int, int], limits: CameraLimits, up: float = 1.0
 ) -> np.ndarray:
     """(B,) bool: homographies H (B, 3, 3) a camera within `limits` could make (see `camera_of`)."""
-    camera = camera_of(H, image_size, up)
-    width = float(image_size[0])
-    ratio = camera.axis_ratio
-    with np.errstate(invalid="ignore"):
+    violations = camera_violations(camera_of(H, image_size, up), float(image_size[0]), limits)
+    return ~np.logical_or.reduce(list(violations.values()))
+
+
+def camera_problem(
+    H: np.ndarray, image_size: tuple[int, int], up: float = 1.0, limits: CameraLimits | None = None
+) -> str | None:
+    """Why no camera within `limits` (default: `CameraLimits()`) makes the oriented homography H (3, 3), in words
+    (the first limit it breaks); None when one could."""
+    limits = limits or CameraLimits()
+    camera = camera_of(H[None], image_size, up)
+    broken = [name for name, bad in camera_violations(camera, float(image_size[0]), limits).items() if bad[0]]
+    if not broken:
+        return None
+    focal, cosine, ratio = camera.focal_px[0], camera.axis_cosine[0], camera.axis_ratio[0]
+    if broken[0] == "focal":
+        if not np.isfinite(focal):
+            return "no focal length maps the ground's two axes to perpendicular directions of one length"
         return (
-            np.isfinite(camera.focal_px)
-            & (camera.focal_px >= limits.min_focal_widths * width)
-            & (camera.focal_px <= limits.max_focal_widths * width)
-            & (np.abs(camera.axis_cosine) <= limits.max_axis_cosine)
-            & (ratio <= limits.max_axis_ratio)
-            & (ratio >= 1.0 / limits.max_axis_ratio)
-            & (camera.center[:, 2] >= limits.min_height_m)
-            & (camera.center[:, 2] <= limits.max_height_m)
-            & (np.abs(camera.roll_sine) <= limits.max_roll_sine)
-            & (camera.down_z <= limits.max_down_z)
+            f"its focal length would be {focal / image_size[0]:.2f} image widths "
+            f"(a camera's is {limits.min_focal_widths:g}-{limits.max_focal_widths:g})"
         )
+    if broken[0] == "axes":
+        angle = float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+        return (
+            f"the ground's two axes would meet at {angle:.0f} deg with a length ratio of {ratio:.2f} "
+            "(90 deg and 1 for a camera)"
+        )
+    if broken[0] == "height":
+        return f"the camera would stand {camera.center[0, 2]:.1f} m from the ground plane"
+    if broken[0] == "roll":
+        return f"the image would be rolled {np.degrees(np.arcsin(np.clip(camera.roll_sine[0], -1, 1))):.0f} deg against the ground"
+    return "the image's down axis would point up, away from the ground"
 
 
 def _orientation(points: np.ndarray, a: int, b: int, c: int) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 The evidence of an H (`match/evidence.py`) is its support against the label-free search's distinct
 alternatives (match/hypotheses.npz, when the match stage wrote one), its one-to-one matches over all frames,
-and its spread under a bootstrap over the objects (LiDAR tracks) of its pairs."""
+its spread under a bootstrap over the objects (LiDAR tracks) of its pairs, and whether a camera looking at the
+ground could make it."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 
 from calibrefine_cli.config import Config, scaled_pixels
 from calibrefine_cli.detect.motion import CameraMove, view_shifts
-from calibrefine_cli.geometry.homography import aed, reprojection_errors, rmse, translated
+from calibrefine_cli.geometry.homography import aed, oriented, reprojection_errors, rmse, translated
 from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.evidence import Evidence
 from calibrefine_cli.refine.iterative import RefineResult, frame_matches
@@ -58,6 +59,7 @@ def final_evidence(
     over each alternative (moved by that offset) is pooled into H's."""
     from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
     from calibrefine_cli.match.evidence import bootstrap_spread, combine, lead_blocks
+    from calibrefine_cli.match.search import camera_problem
     from calibrefine_cli.match.smoothing import lidar_track_ids
 
     gate = scaled_pixels(config.match, det.image_size[0]).bootstrap_gate_px
@@ -87,6 +89,7 @@ def final_evidence(
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     # the spread resamples objects (their LiDAR tracks), not frames: a short capture's frames repeat its few objects
     pair_objects = lidar_track_ids(det)[[p[2] for p in pairs]] if pairs else np.zeros(0, np.int64)
+    facing = oriented(H, xy) if len(xy) else H  # in-view points at positive projective depth
     spread = bootstrap_spread(H, xy, uv, pair_objects, gate, seed=config.match.seed)
     return combine(
         own,
@@ -96,6 +99,8 @@ def final_evidence(
         len(det.paired_frames()),
         sum(len(r) for r in det.camera_rows),
         earlier_leads,
+        camera_checked=True,
+        camera_problem=camera_problem(facing, det.image_size, up) if len(xy) else None,
     )
 
 

@@ -145,9 +145,17 @@ def evidence_rows(metrics: dict[str, Any]) -> tuple[list[str], list[list[Any]]] 
     for key, label in (
         ("explained_fraction", "share of camera boxes explained"),
         ("matches", "one-to-one matches"),
-        ("spread", "spread when frames are resampled, px"),
+        ("spread", "spread when objects are resampled, px"),
     ):
         rows.append([label, evidence.get("spread_px" if key == "spread" else key), terms.get(key)])
+    if "camera" in terms:
+        rows.append(
+            [
+                "a camera looking at the ground makes H",
+                evidence.get("camera_problem") or "yes",
+                terms["camera"],
+            ]
+        )
     return ["measure", "value", "term"], rows
 
 

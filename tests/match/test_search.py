@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from calibrefine_cli.errors import AmbiguousError
-from calibrefine_cli.geometry.homography import project, projective_depth
+from calibrefine_cli.geometry.homography import oriented, project, projective_depth
 from calibrefine_cli.io.detections import DetectionSet
 from calibrefine_cli.match.bootstrap import SupportScorer, bootstrap
 from calibrefine_cli.match.evidence import combine, refuse_unless_confident
@@ -15,6 +15,7 @@ from calibrefine_cli.match.search import (
     CameraLimits,
     Support,
     camera_of,
+    camera_problem,
     frame_hypotheses,
     height_consistency,
     plausible_cameras,
@@ -261,3 +262,16 @@ def test_a_segment_after_a_bump_pools_the_earlier_segments_lead() -> None:
     assert pooled.lead_blocks == (9, 9) and pooled.terms["margin"] > 0.8
     # an earlier segment where the rival led once is no such evidence: 8 of 9 (p = 0.02)
     assert combine(own, [rival], 2.0, WIDTH, 128, 4167, [(4, 5)]).terms["margin"] < 0.25
+
+
+def test_camera_problem_names_the_limit_a_homography_breaks() -> None:
+    xy = np.array([[20.0, 20.0]])
+    assert camera_problem(oriented(H_TRUE, xy), (1920, 1080)) is None
+    stretched = camera_problem(oriented(H_TRUE @ np.diag([2.0, 1.0, 1.0]), xy), (1920, 1080))
+    assert stretched is not None and "no focal length" in stretched
+    # a lens of 12,000 px on a 1920 px image (a 9 deg field of view): narrower than the limits allow
+    narrow = camera_homography(12000.0, (-20.0, -15.0, 6.0), 40.0, 15.0)
+    found = camera_problem(oriented(narrow, xy), (1920, 1080))
+    assert found is not None and "focal length would be 6.25 image widths" in found
+    both = plausible_cameras(np.stack([H_TRUE, narrow]), (1920, 1080), CameraLimits())
+    assert both.tolist() == [True, False]

@@ -30,9 +30,9 @@ def test_an_h_that_agrees_with_the_search_only_on_its_own_few_matches_is_judged_
     assert right.confidence > 0.5  # the search's own H is no rival of itself
 
 
-def moving_objects(count: int, frames: int, seed: int) -> DetectionSet:
+def moving_objects(count: int, frames: int, seed: int, H: np.ndarray = H_TRUE) -> DetectionSet:
     """`count` objects driving straight across the view (10 m/s, 10 Hz) for `frames` frames, seen by both sensors
-    (3 px, 0.1 m noise), as a short capture shows them."""
+    (3 px, 0.1 m noise) as H (3, 3) relates them, as a short capture shows them."""
     rng = np.random.default_rng(seed)
     start = rng.uniform([0, 0], [25, 35], (count, 2))
     heading = rng.uniform(0, 2 * np.pi, count)
@@ -40,7 +40,7 @@ def moving_objects(count: int, frames: int, seed: int) -> DetectionSet:
     uv_all, xy_all, boxes_all = [], [], []
     for frame in range(frames):
         xy = start + frame * velocity
-        uv = project(H_TRUE, xy) + rng.normal(0, 3.0, (count, 2))
+        uv = project(H, xy) + rng.normal(0, 3.0, (count, 2))
         uv_all.append(uv)
         xy_all.append(xy + rng.normal(0, 0.1, xy.shape))
         boxes_all.append(np.column_stack([uv - 40.0, uv + 40.0]))
@@ -78,3 +78,19 @@ def test_the_earlier_segments_lead_counts_where_their_h_covers_the_image_at_leas
         after, H_TRUE, pairs, Config(), 1.0, [rival], [(explained_by_rival, H_TRUE, np.zeros(2))]
     )
     assert other.lead_blocks == (4, 4)
+
+
+def test_an_h_that_fits_every_match_but_no_camera_makes_is_refused() -> None:
+    # detections that agree with a homography stretching the ground's x axis twice as much as its y axis: the
+    # sensors agree on every match and no rival is found, but no focal length makes the two axes perpendicular
+    # and of one length, as wrong matches that a homography fits anyway do on a short capture
+    stretched = H_TRUE @ np.diag([2.0, 1.0, 1.0])
+    det = moving_objects(12, 40, seed=3, H=stretched)
+    evidence = final_evidence(det, stretched, gated_matches(stretched, det, 40.0), Config(), 1.0, [])
+    assert evidence.terms["margin"] == 1.0 and evidence.terms["matches"] == 1.0
+    assert evidence.terms["camera"] == 0.0 and evidence.confidence == 0.0
+    assert "no camera looking at the ground makes the best homography" in evidence.reason()
+    assert evidence.to_dict()["camera_problem"] == evidence.camera_problem is not None
+    right = moving_objects(12, 40, seed=3)
+    fair = final_evidence(right, H_TRUE, gated_matches(H_TRUE, right, 40.0), Config(), 1.0, [])
+    assert fair.terms["camera"] == 1.0 and fair.camera_problem is None and fair.confidence > 0.9
