@@ -410,7 +410,9 @@ def _track_hypotheses(
     lidar_tracks = build_tracks([det.lidar_xy[r] for r in det.lidar_rows], lidar_track_gate_m, min_track)
     camera_by_frame = [dict(track) for track in camera_tracks]
     lidar_by_frame = [dict(track) for track in lidar_tracks]
-    candidates = []  # (lidar track, camera track, frames, xy (K,2), uv (K,2))
+    # per candidate (a LiDAR and a camera track seen together): both track ids and _SAMPLE points spread along each
+    # (only the samples are kept: a long bag has tens of thousands of candidates)
+    candidates: list[tuple[int, int, np.ndarray, np.ndarray]] = []
     for li, lidar_track in enumerate(lidar_by_frame):
         for ci, camera_track in enumerate(camera_by_frame):
             common = sorted(set(lidar_track) & set(camera_track))
@@ -420,13 +422,15 @@ def _track_hypotheses(
             uv = np.array([det.camera_uv[det.camera_rows[f][camera_track[f]]] for f in common])
             if np.ptp(xy, axis=0).max() < 1.0 or np.ptp(uv, axis=0).max() < 10.0:
                 continue  # a still object constrains nothing
-            candidates.append((li, ci, set(common), xy, uv))
+            candidates.append((li, ci, _spread_sample(xy), _spread_sample(uv)))
     if len(candidates) < 2:
         return np.zeros((0, 3, 3)), len(candidates), 0
-    xy_samples = np.stack([_spread_sample(c[3]) for c in candidates])
-    uv_samples = np.stack([_spread_sample(c[4]) for c in candidates])
+    xy_samples = np.stack([c[2] for c in candidates])
+    uv_samples = np.stack([c[3] for c in candidates])
     lidar_ids = np.array([c[0] for c in candidates])
     camera_ids = np.array([c[1] for c in candidates])
+    candidate_count = len(candidates)
+    del candidates
     first, second = distinct_track_pairs(lidar_ids, camera_ids, hypotheses, rng)
 
     def plausible(begin: int) -> np.ndarray:
@@ -442,7 +446,7 @@ def _track_hypotheses(
 
     with ThreadPoolExecutor(2) as workers:  # independent chunks, in order: the same hypotheses as one by one
         kept = list(workers.map(plausible, range(0, len(first), _CHUNK)))
-    return (np.concatenate(kept) if kept else np.zeros((0, 3, 3))), len(candidates), len(first)
+    return (np.concatenate(kept) if kept else np.zeros((0, 3, 3))), candidate_count, len(first)
 
 
 def distinct_track_pairs(

@@ -13,6 +13,14 @@ over the final matches whose LiDAR object is seen in the sweeps before and after
 difference, m/s), by robust least squares (soft-L1, as `fit_homography`). Its standard error is clustered by LiDAR
 track: one object's matches over consecutive frames are not independent. Stationary objects carry no
 information; a bag without moving matches gets no estimate.
+
+A clock error is not the only thing that puts camera boxes ahead of or behind their LiDAR objects along the way
+they move. A low camera sees the near end of a vehicle larger than the far end, so its box center sits toward the
+near end, and where the traffic in view mostly drives one way that lead reads as an offset (a 4.5 m camera, turned
+away from the LiDAR, with exact stamps: -57 +- 7 ms on its detections and -66 ms on its true pairs). Such a lead
+does not grow with speed, a clock error does. So the offset is fitted a second time with a lead along each moving
+object's heading beside it, the same for every object whatever its speed (`lead_m`), and a warning
+(`warrants_warning`) needs both fits to agree: traffic at one speed cannot tell the two apart, and gets none.
 """
 
 from __future__ import annotations
@@ -37,6 +45,11 @@ class ClockOffset:
     standard_error_s: float  # its standard error, clustered by LiDAR track, s
     moving_pairs: int  # matches whose object moves at MIN_SPEED_MPS or more
     median_speed_mps: float  # of those matches' objects, m/s
+    # the offset fitted beside a lead of the boxes along the objects' headings that does not grow with speed (module
+    # doc): seconds, its clustered standard error, and the lead, m (positive: boxes ahead of their objects)
+    offset_with_lead_s: float
+    standard_error_with_lead_s: float
+    lead_m: float
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -44,7 +57,26 @@ class ClockOffset:
             "standard_error_s": round(self.standard_error_s, 4),
             "moving_pairs": self.moving_pairs,
             "median_speed_mps": round(self.median_speed_mps, 2),
+            "offset_with_lead_s": round(self.offset_with_lead_s, 4),
+            "standard_error_with_lead_s": round(self.standard_error_with_lead_s, 4),
+            "lead_m": round(self.lead_m, 3),
         }
+
+
+def warrants_warning(estimate: ClockOffset, warning_s: float) -> bool:
+    """Whether the image stamps are off by enough, and surely enough, to warn of: the offset is at least `warning_s`
+    and 4 standard errors, as fitted and as fitted beside a lead of the boxes (of the same sign); never when
+    `warning_s` is 0."""
+
+    def holds(offset_s: float, standard_error_s: float) -> bool:
+        return abs(offset_s) >= warning_s and abs(offset_s) >= 4 * standard_error_s
+
+    return bool(
+        warning_s > 0
+        and holds(estimate.offset_s, estimate.standard_error_s)
+        and holds(estimate.offset_with_lead_s, estimate.standard_error_with_lead_s)
+        and np.sign(estimate.offset_s) == np.sign(estimate.offset_with_lead_s)
+    )
 
 
 def pair_velocities(
@@ -81,6 +113,68 @@ def pair_velocities(
     return velocity
 
 
+def _clustered_variance(
+    design: np.ndarray, residual: np.ndarray, scale_px: float, tracks: np.ndarray
+) -> np.ndarray:
+    """The sandwich covariance of a soft-L1 fit (its weights, iteratively reweighted least squares at the
+    solution), clustered by track: design (2M, P), residual (2M,), tracks (M,); (P, P)."""
+    weight = 1.0 / np.sqrt(1.0 + (residual / scale_px) ** 2)
+    bread = np.linalg.pinv(design.T @ (design * weight[:, None]))
+    score = design * (weight * residual)[:, None]  # (2M, P)
+    _, cluster = np.unique(np.repeat(tracks, 2), return_inverse=True)
+    summed = np.zeros((cluster.max() + 1, design.shape[1]))
+    np.add.at(summed, cluster, score)
+    groups = len(summed)
+    meat = summed.T @ summed * groups / max(groups - 1, 1)
+    return np.asarray(bread @ meat @ bread)
+
+
+def _fit_offset(
+    H: np.ndarray,
+    xy: np.ndarray,
+    uv: np.ndarray,
+    velocity: np.ndarray,
+    gap_s: np.ndarray,
+    tracks: np.ndarray,
+    scale_px: float,
+    heading: np.ndarray | None,
+) -> tuple[float, float, float]:
+    """(offset s, its standard error s, lead m) of uv = H (xy + velocity (gap + offset) + lead heading), fitted
+    with H by soft-L1 least squares; heading (N, 2) unit vectors (0 for standing objects), None: no lead."""
+    from scipy.optimize import least_squares
+
+    extra = 1 if heading is None else 2
+    start = np.concatenate([(H / H[2, 2]).ravel()[:8], np.zeros(extra)])
+
+    def matrix(parameters: np.ndarray) -> np.ndarray:
+        return np.append(parameters[:8], 1.0).reshape(3, 3)
+
+    def moved(parameters: np.ndarray) -> np.ndarray:
+        points = xy + velocity * (gap_s + parameters[8])[:, None]
+        return points if heading is None else points + parameters[9] * heading
+
+    def residuals(parameters: np.ndarray) -> np.ndarray:
+        return (project(matrix(parameters), moved(parameters)) - uv).ravel()
+
+    def jacobian(parameters: np.ndarray) -> np.ndarray:
+        points = moved(parameters)
+        by_ground = ground_jacobian(matrix(parameters), points)
+        columns = [
+            projection_jacobian(parameters[:8], points),
+            np.einsum("nij,nj->ni", by_ground, velocity).ravel(),
+        ]
+        if heading is not None:
+            columns.append(np.einsum("nij,nj->ni", by_ground, heading).ravel())
+        return np.column_stack(columns)
+
+    solution = least_squares(
+        residuals, start, jac=jacobian, loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
+    )
+    variance = _clustered_variance(jacobian(solution.x), solution.fun, scale_px, tracks)
+    lead = float(solution.x[9]) if heading is not None else 0.0
+    return float(solution.x[8]), float(np.sqrt(max(float(variance[8, 8]), 0.0))), lead
+
+
 def estimate_clock_offset(
     H: np.ndarray,
     xy: np.ndarray,
@@ -91,55 +185,30 @@ def estimate_clock_offset(
     scale_px: float,
     min_pairs: int = 30,
 ) -> ClockOffset | None:
-    """The image-stamp offset fitted jointly with H over matched pairs with a measured velocity (module doc); None
-    with fewer than `min_pairs` moving pairs or fewer than 3 tracks among them.
+    """The image-stamp offset fitted jointly with H over matched pairs with a measured velocity, alone and beside a
+    lead of the boxes along the objects' headings (module doc); None with fewer than `min_pairs` moving pairs or
+    fewer than 3 tracks among them.
 
     H: (3, 3) start (the calibration); xy (N, 2) m, uv (N, 2) px; velocity (N, 2) m/s (NaN: unknown);
     gap_s (N,) image minus sweep stamp, s; tracks (N,) the LiDAR track of each pair; scale_px: the soft-L1 scale."""
-    from scipy.optimize import least_squares
-
     speed = np.linalg.norm(velocity, axis=1)
     usable = np.isfinite(speed)
     moving = usable & (speed >= MIN_SPEED_MPS)
     if moving.sum() < min_pairs or len(np.unique(tracks[moving])) < 3:
         return None
-    xy, uv, velocity, gap_s, tracks = xy[usable], uv[usable], velocity[usable], gap_s[usable], tracks[usable]
-    start = np.append((H / H[2, 2]).ravel()[:8], 0.0)
-
-    def matrix(parameters: np.ndarray) -> np.ndarray:
-        return np.append(parameters[:8], 1.0).reshape(3, 3)
-
-    def moved(parameters: np.ndarray) -> np.ndarray:
-        return xy + velocity * (gap_s + parameters[8])[:, None]
-
-    def residuals(parameters: np.ndarray) -> np.ndarray:
-        return (project(matrix(parameters), moved(parameters)) - uv).ravel()
-
-    def jacobian(parameters: np.ndarray) -> np.ndarray:
-        points = moved(parameters)
-        by_offset = np.einsum("nij,nj->ni", ground_jacobian(matrix(parameters), points), velocity)
-        return np.column_stack([projection_jacobian(parameters[:8], points), by_offset.ravel()])
-
-    solution = least_squares(
-        residuals, start, jac=jacobian, loss="soft_l1", f_scale=scale_px, x_scale="jac", max_nfev=200
-    )
-    # clustered sandwich covariance with the soft-L1 weights (iteratively reweighted least squares at the solution)
-    residual = solution.fun
-    weight = 1.0 / np.sqrt(1.0 + (residual / scale_px) ** 2)
-    design = jacobian(solution.x)
-    bread = np.linalg.pinv(design.T @ (design * weight[:, None]))
-    score = design * (weight * residual)[:, None]  # (2M, 9)
-    _, cluster = np.unique(np.repeat(tracks, 2), return_inverse=True)
-    summed = np.zeros((cluster.max() + 1, design.shape[1]))
-    np.add.at(summed, cluster, score)
-    groups = len(summed)
-    meat = summed.T @ summed * groups / max(groups - 1, 1)
-    variance = float((bread @ meat @ bread)[8, 8])
+    heading = np.zeros((len(speed), 2))
+    heading[moving] = velocity[moving] / speed[moving, None]
+    inputs = (H, xy[usable], uv[usable], velocity[usable], gap_s[usable], tracks[usable], scale_px)
+    offset, standard_error, _ = _fit_offset(*inputs, heading=None)
+    offset_with_lead, standard_error_with_lead, lead = _fit_offset(*inputs, heading=heading[usable])
     return ClockOffset(
-        offset_s=float(solution.x[8]),
-        standard_error_s=float(np.sqrt(max(variance, 0.0))),
+        offset_s=offset,
+        standard_error_s=standard_error,
         moving_pairs=int(moving.sum()),
         median_speed_mps=float(np.median(speed[moving])),
+        offset_with_lead_s=offset_with_lead,
+        standard_error_with_lead_s=standard_error_with_lead,
+        lead_m=lead,
     )
 
 
