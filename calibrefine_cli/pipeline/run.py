@@ -186,6 +186,8 @@ def _summary(
         "stage": final.stage,
         "aed_px": final.metrics["aed_px"],
         "rmse_px": final.metrics["rmse_px"],
+        # the pairs the AED is measured on: the coarse fit's inliers, the refine and attention stages' own pairs
+        "aed_pairs": final.metrics.get("inliers", final.metrics.get("pairs")),
         "pairs": scores[chosen].matched_boxes,
         "coverage": scores[chosen].coverage,
         "stage_scores": {name: score.to_dict() for name, score in scores.items()},

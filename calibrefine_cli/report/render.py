@@ -193,8 +193,18 @@ def gate_dict(
 def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
     """The lines `calib refine` prints for a `run_pipeline` summary: (results, warnings). A warning says when
     a later stage explained the frames worse than the chosen one, or when the confidence is low."""
+    evidence = summary.get("evidence") or {}
+    measured_on = (
+        f" over the {summary['aed_pairs']} matched pairs it was estimated from"
+        if summary.get("aed_pairs")
+        else ""
+    )
+    confidence = (
+        f", confidence {evidence['confidence']:.2f}" if evidence.get("confidence") is not None else ""
+    )
     lines = [
-        f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px; "
+        f"H ({summary['stage']}): AED {summary['aed_px']:.2f} px, RMSE {summary['rmse_px']:.2f} px"
+        f"{measured_on} (in-sample, not accuracy){confidence}; "
         f"saved {summary['calibration_file']}"
     ]
     warnings = []
@@ -213,7 +223,6 @@ def refine_summary(summary: dict[str, Any]) -> tuple[list[str], list[str]]:
             f"warning: the site model {site_model['model']} does not fit this bag ({site_model['reason']}); "
             "calibrated label-free instead (the camera may have moved, or the bag is of another site)"
         )
-    evidence = summary.get("evidence") or {}
     if evidence.get("confidence") is not None and evidence["confidence"] < LOW_CONFIDENCE:
         warnings.append(
             f"warning: low confidence {evidence['confidence']:.2f} (weakest: {evidence.get('weakest', '?')}): "

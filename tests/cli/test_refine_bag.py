@@ -43,6 +43,22 @@ def test_refine_bag_end_to_end_with_attention(refined_site: RefinedSite) -> None
         assert np.array_equal(pairs[column], again[column]), column
 
 
+def test_the_summary_says_its_aed_is_in_sample_and_on_which_pairs(refined_site: RefinedSite) -> None:
+    from calibrefine_cli.report.render import refine_summary
+
+    summary = refined_site.summary
+    chosen = Path(summary["calibration_file"]).parent.name
+    metrics = read_json(refined_site.work / chosen / "calibration.json")["metrics"]
+    assert summary["aed_pairs"] == metrics.get("inliers", metrics["pairs"]) > 0
+    if chosen == "refine":  # the refine stage's AED is the mean error of its own pairs table
+        errors = read_table(refined_site.work / "refine" / "pairs.parquet")["error_px"]
+        assert len(errors) == summary["aed_pairs"]
+        assert abs(float(np.mean(errors)) - summary["aed_px"]) < 1e-6
+    line = refine_summary(summary)[0][0]
+    assert f"over the {summary['aed_pairs']} matched pairs it was estimated from (in-sample" in line, line
+    assert f"confidence {summary['evidence']['confidence']:.2f}" in line, line
+
+
 def test_every_json_the_run_wrote_is_standard_json(refined_site: RefinedSite) -> None:
     # label-free training has no class labels, so the match manifest's class accuracies are undefined: null
     written = sorted(refined_site.work.rglob("*.json"))
