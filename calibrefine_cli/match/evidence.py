@@ -16,8 +16,13 @@ Four measures (five for the final H), each mapped to a term in [0, 1]; the confi
     frames (3 s at 10 Hz), while H covers at least as many blocks of the image. Where the many boxes that no
     hypothesis explains dilute both advantages (a busy intersection: 25-28 objects at 1080p left the right H
     0.11-0.13 per camera box ahead of rivals 7-290x the floor, and the run was refused), a lead that holds
-    in every part of the capture is the evidence: a sign test over the blocks, p = 0.01 -> 0.5 and 0.001 -> 1
-    (at least 7 blocks, 21 s, can reach 0.01; a short capture is judged by the two advantages alone). After a
+    in every part of the capture is the evidence: a one-sided Wilcoxon signed-rank test over the blocks' support
+    differences, p = 0.01 -> 0.5 and 0.001 -> 1 (at least 7 blocks, 21 s, can reach 0.01; a short capture is
+    judged by the two advantages alone). Ranks, not signs: a block the rival wins by a fraction of what H leads
+    by in the others is a near tie, not the rival's win a sign test counts it as (a 29-object site, 0.5 deg bump
+    benchmark seed 917: the right H led a rival 16x the floor in 9 of 10 blocks by 72-196 each and trailed it by
+    7.6 in the first; sign test p = 0.011, nothing; signed ranks p = 0.002). A rival that wins one block by more
+    than H leads any other still leaves p above 0.01 (p = 0.04 for 9 of 10). After a
     verified decalibration flag the blocks of the earlier segments count too, each under its own H (a segment
     of 150 frames alone is five blocks, too few, and a camera moved by a degree is not a rival hundreds of
     pixels away: the search's alternatives are constant matrices, which the earlier frames judge as well);
@@ -57,7 +62,7 @@ from calibrefine_cli.match.search import Support
 # match.min_confidence it is refused
 LOW_CONFIDENCE = 0.5
 # the sustained-lead measure (module doc): frames per block (3 s at a 10 Hz LiDAR; a remainder joins the last block),
-# and the sign-test p-values that map to a term of 0.5 and of 1
+# and the signed-rank test's p-values that map to a term of 0.5 and of 1
 BLOCK_FRAMES = 30
 LEAD_P_HALF, LEAD_P_FULL = 0.01, 0.001
 
@@ -138,41 +143,54 @@ def advantage_term(advantage: float | None) -> float:
     return 0.25 * _ramp(advantage, 0.0, 0.15)
 
 
-def lead_blocks(own: Support, other: Support) -> tuple[int, int]:
-    """(Blocks in which `own`'s support beats `other`'s, blocks): the frames both scored, in order, cut into blocks of
-    BLOCK_FRAMES (a remainder joins the last block; fewer frames: no block)."""
+def block_differences(own: Support, other: Support) -> np.ndarray:
+    """(B,) `own`'s support minus `other`'s, summed over each block of BLOCK_FRAMES of the frames both scored, in
+    order (a remainder joins the last block; fewer frames: no block)."""
     common, own_index, other_index = np.intersect1d(
         own.frame_scores[:, 0], other.frame_scores[:, 0], return_indices=True
     )
     blocks = len(common) // BLOCK_FRAMES
     if blocks == 0:
-        return 0, 0
+        return np.zeros(0)
     block = np.minimum(np.arange(len(common)) // BLOCK_FRAMES, blocks - 1)
     difference = own.frame_scores[own_index, 1] - other.frame_scores[other_index, 1]
-    return int((np.bincount(block, difference, minlength=blocks) > 0).sum()), blocks
+    return np.bincount(block, difference, minlength=blocks)
 
 
-def lead_term(wins: int, blocks: int) -> float:
-    """The sustained-lead term of `wins` of `blocks` (module doc): 0 above p = LEAD_P_HALF of a one-sided sign test,
-    0.5 at it, 1 at LEAD_P_FULL or below."""
-    p = sum(math.comb(blocks, k) for k in range(wins, blocks + 1)) / 2.0**blocks if blocks else 1.0
+def lead_blocks(own: Support, other: Support) -> tuple[int, int]:
+    """(Blocks in which `own`'s support beats `other`'s, blocks) (`block_differences`)."""
+    differences = block_differences(own, other)
+    return int((differences > 0).sum()), len(differences)
+
+
+def lead_term(differences: np.ndarray) -> float:
+    """The sustained-lead term of the blocks' support differences (B,) (module doc): 0 above p = LEAD_P_HALF of a
+    one-sided Wilcoxon signed-rank test (exact; blocks without a difference left out), 0.5 at it, 1 at LEAD_P_FULL
+    or below."""
+    from scipy.stats import wilcoxon
+
+    nonzero = np.asarray(differences, float)
+    nonzero = nonzero[nonzero != 0]
+    if len(nonzero) == 0:
+        return 0.0
+    p = float(wilcoxon(nonzero, alternative="greater", method="exact").pvalue)
     if p > LEAD_P_HALF:
         return 0.0
     return 0.5 + 0.5 * _ramp(-math.log10(p), -math.log10(LEAD_P_HALF), -math.log10(LEAD_P_FULL))
 
 
 def _alternative_margin(
-    own: Support, other: Support, camera_boxes: int, earlier: tuple[int, int] = (0, 0)
+    own: Support, other: Support, camera_boxes: int, earlier: np.ndarray | None = None
 ) -> tuple[float, float, float, tuple[int, int]]:
     """(Margin term, support advantage, coverage advantage, lead blocks) of H against one alternative; earlier:
-    (wins, blocks) of the earlier segments' H against it (`combine`), pooled into the lead."""
+    the block differences of the earlier segments' H against it (`combine`), pooled into the lead."""
     support = (own.score - other.score) / max(camera_boxes, 1)
     coverage = (own.coverage - other.coverage) / max(own.coverage, 1.0)
-    wins, blocks = lead_blocks(own, other)
-    wins, blocks = wins + earlier[0], blocks + earlier[1]
+    differences = np.concatenate([block_differences(own, other), np.zeros(0) if earlier is None else earlier])
     # a lead where H also covers less of the image may be static clutter, which the support is blind to
-    lead = lead_term(wins, blocks) if coverage >= 0 else 0.0
-    return max(advantage_term(support), advantage_term(coverage), lead), support, coverage, (wins, blocks)
+    lead = lead_term(differences) if coverage >= 0 else 0.0
+    wins = (int((differences > 0).sum()), len(differences))
+    return max(advantage_term(support), advantage_term(coverage), lead), support, coverage, wins
 
 
 def combine(
@@ -182,14 +200,15 @@ def combine(
     image_width: int,
     frames: int,
     camera_boxes: int,
-    earlier_leads: list[tuple[int, int]] | None = None,
+    earlier_leads: list[np.ndarray] | None = None,
     camera_checked: bool = False,
     camera_problem: str | None = None,
 ) -> Evidence:
     """The evidence terms and confidence of the supports of H and of its distinct alternatives (module doc).
 
-    earlier_leads: per alternative, the (wins, blocks) of the H of each earlier segment of the recording (the
-    frames before a verified decalibration flag) against it on that segment's frames, pooled into the lead.
+    earlier_leads: per alternative, the block differences (`block_differences`) of the H of each earlier segment of
+    the recording (the frames before a verified decalibration flag) against it on that segment's frames, pooled into
+    the lead.
     camera_checked: whether H was checked against a camera (the camera term); camera_problem: what that found
     (`search.camera_problem`; None: a camera could make H)."""
     support_advantage = coverage_advantage = None
@@ -203,7 +222,7 @@ def combine(
             (
                 _alternative_margin(own, a, camera_boxes, earlier)
                 for a, earlier in zip(
-                    alternatives, earlier_leads or [(0, 0)] * len(alternatives), strict=True
+                    alternatives, earlier_leads or [np.zeros(0)] * len(alternatives), strict=True
                 )
             ),
             key=lambda found: found[:3],

@@ -162,9 +162,18 @@ def run_match(
         for name in label_free:  # a label-free run's leftovers would describe another run
             (stage_dir / name).unlink(missing_ok=True)
     det = in_first_view(load_detections(work), moves)
-    if sum(len(r) for r in det.camera_rows) == 0 or sum(len(r) for r in det.lidar_rows) == 0:
+    empty = [
+        sensor
+        for sensor, rows in (("camera", det.camera_rows), ("LiDAR", det.lidar_rows))
+        if sum(len(r) for r in rows) == 0
+    ]
+    if empty:
+        from calibrefine_cli.match.evidence import AUTOMATIC_DETECTORS_ADVICE
+
         raise InputError(
-            f"{work}: no objects detected in one of the sensors; nothing to match (check the detect stage)"
+            f"{work}: no objects detected in one of the sensors ({' and '.join(empty)}: none in "
+            f"{det.frames} frames); nothing to match"
+            + (AUTOMATIC_DETECTORS_ADVICE if automatic_detectors(work) else " (check the detections files)")
         )
     data = training_data(work, det)
     counts: dict[str, Any] = {"camera_moves": len(moves)} if moves else {}

@@ -58,7 +58,7 @@ def final_evidence(
     detections, H (3, 3) and image offset (2,) px from this segment's view of each earlier segment, whose lead
     over each alternative (moved by that offset) is pooled into H's."""
     from calibrefine_cli.match.bootstrap import SupportScorer, distinct_from
-    from calibrefine_cli.match.evidence import bootstrap_spread, combine, lead_blocks
+    from calibrefine_cli.match.evidence import block_differences, bootstrap_spread, combine
     from calibrefine_cli.match.search import camera_problem
     from calibrefine_cli.match.smoothing import lidar_track_ids
 
@@ -75,7 +75,7 @@ def final_evidence(
         if distinct_from(other, [H], det.lidar_xy[rows] if rows else det.lidar_xy, gate):
             alternatives.append(support)
             distinct.append(other)
-    earlier_leads = [(0, 0)] * len(distinct)
+    earlier_leads = [np.zeros(0)] * len(distinct)
     for segment_det, segment_H, offset in earlier or []:
         scorer = SupportScorer(segment_det, gate, config.match.support_box_fraction, up)
         segment_own = scorer(segment_H)
@@ -83,8 +83,9 @@ def final_evidence(
             rival = scorer(translated(other, offset) if offset.any() else other)
             # as in the lead itself: not where H covers less of the image (static clutter)
             if segment_own.coverage >= rival.coverage:
-                wins, blocks = lead_blocks(segment_own, rival)
-                earlier_leads[index] = (earlier_leads[index][0] + wins, earlier_leads[index][1] + blocks)
+                earlier_leads[index] = np.concatenate(
+                    [earlier_leads[index], block_differences(segment_own, rival)]
+                )
     xy = det.lidar_xy[[p[2] for p in pairs]] if pairs else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in pairs]] if pairs else np.zeros((0, 2))
     # the spread resamples objects (their LiDAR tracks), not frames: a short capture's frames repeat its few objects

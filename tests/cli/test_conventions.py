@@ -76,6 +76,9 @@ def test_a_scene_without_objects_exits_2_saying_nothing_was_detected(tmp_path: P
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "no objects detected in one of the sensors" in lines[0]
+    # which sensor saw nothing, over how many frames, and what the automatic detectors need
+    assert "none in 24 frames" in lines[0] and "camera" in lines[0], lines[0]
+    assert "may need box files (calib detect --camera-detections FILE" in lines[0], lines[0]
     assert not (tmp_path / "empty.calib" / "match" / "manifest.json").exists()
 
 

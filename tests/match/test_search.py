@@ -227,7 +227,7 @@ def test_a_lead_in_every_part_of_a_long_capture_singles_h_out() -> None:
     # the same lead where H covers fewer image blocks than the alternative: static clutter may be what leads
     clutter = combine(own, [per_frame(runner_up.frame_scores[:, 1], 440.0)], 2.0, WIDTH, 300, 11070)
     assert clutter.terms["margin"] < 0.25
-    # a lead over six blocks (18 s) is not enough for the sign test (p = 1/64); nor a lead in 9 of 10 blocks
+    # a lead over six blocks (18 s) is not enough for the test (p = 1/64 with every block led)
     six = combine(
         per_frame(own.frame_scores[:180, 1], 428.0),
         [per_frame(runner_up.frame_scores[:180, 1], 370.0)],
@@ -237,10 +237,17 @@ def test_a_lead_in_every_part_of_a_long_capture_singles_h_out() -> None:
         6642,
     )
     assert six.lead_blocks == (6, 6) and six.terms["margin"] < 0.25
+    # nor a lead in 9 of 10 blocks where the runner-up wins the other by more than H leads any (p = 0.04) ...
     mixed = runner_up.frame_scores[:, 1].copy()
-    mixed[120:150] += 30.0  # the runner-up ahead in the fifth block
+    mixed[120:150] += 30.0  # the runner-up ahead in the fifth block, by about 780 against H's 120 a block
     nine = combine(own, [per_frame(mixed, 370.0)], 2.0, WIDTH, 300, 11070)
     assert nine.lead_blocks == (9, 10) and nine.terms["margin"] < 0.25
+    # ... but one lost by a fraction of H's lead elsewhere is a near tie (bump benchmark seed 917: -7.6 against
+    # 72-196 in the other nine blocks): signed ranks, p = 2/1024
+    near_tie = runner_up.frame_scores[:, 1].copy()
+    near_tie[120:150] = own.frame_scores[120:150, 1] + 0.3  # the runner-up ahead in the fifth block, by 9
+    close = combine(own, [per_frame(near_tie, 370.0)], 2.0, WIDTH, 300, 11070)
+    assert close.lead_blocks == (9, 10) and 0.8 < close.terms["margin"] < 0.9
 
 
 def test_frame_scores_add_up_to_the_support() -> None:
@@ -258,10 +265,11 @@ def test_a_segment_after_a_bump_pools_the_earlier_segments_lead() -> None:
     alone = combine(own, [rival], 2.0, WIDTH, 128, 4167)
     assert alone.lead_blocks == (4, 4) and alone.terms["margin"] < 0.25
     # the H before the flag led the same (constant) rival in all five blocks of its frames: 9 of 9 (p = 0.002)
-    pooled = combine(own, [rival], 2.0, WIDTH, 128, 4167, [(5, 5)])
+    pooled = combine(own, [rival], 2.0, WIDTH, 128, 4167, [np.full(5, 120.0)])
     assert pooled.lead_blocks == (9, 9) and pooled.terms["margin"] > 0.8
-    # an earlier segment where the rival led once is no such evidence: 8 of 9 (p = 0.02)
-    assert combine(own, [rival], 2.0, WIDTH, 128, 4167, [(4, 5)]).terms["margin"] < 0.25
+    # an earlier segment where the rival led once, by more than H leads any block, is no such evidence (p = 0.06)
+    once = combine(own, [rival], 2.0, WIDTH, 128, 4167, [np.array([120.0, 120.0, 120.0, 120.0, -1000.0])])
+    assert once.lead_blocks == (8, 9) and once.terms["margin"] < 0.25
 
 
 def test_camera_problem_names_the_limit_a_homography_breaks() -> None:
