@@ -265,10 +265,10 @@ def test_a_segment_after_a_bump_pools_the_earlier_segments_lead() -> None:
     alone = combine(own, [rival], 2.0, WIDTH, 128, 4167)
     assert alone.lead_blocks == (4, 4) and alone.terms["margin"] < 0.25
     # the H before the flag led the same (constant) rival in all five blocks of its frames: 9 of 9 (p = 0.002)
-    pooled = combine(own, [rival], 2.0, WIDTH, 128, 4167, [np.full(5, 120.0)])
+    pooled = combine(own, [rival], 2.0, WIDTH, 128, 4167, [np.array([118.0, 119.0, 120.0, 121.0, 122.0])])
     assert pooled.lead_blocks == (9, 9) and pooled.terms["margin"] > 0.8
     # an earlier segment where the rival led once, by more than H leads any block, is no such evidence (p = 0.06)
-    once = combine(own, [rival], 2.0, WIDTH, 128, 4167, [np.array([120.0, 120.0, 120.0, 120.0, -1000.0])])
+    once = combine(own, [rival], 2.0, WIDTH, 128, 4167, [np.array([118.0, 119.0, 120.0, 121.0, -1000.0])])
     assert once.lead_blocks == (8, 9) and once.terms["margin"] < 0.25
 
 
