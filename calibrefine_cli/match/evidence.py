@@ -157,12 +157,6 @@ def block_differences(own: Support, other: Support) -> np.ndarray:
     return np.bincount(block, difference, minlength=blocks)
 
 
-def lead_blocks(own: Support, other: Support) -> tuple[int, int]:
-    """(Blocks in which `own`'s support beats `other`'s, blocks) (`block_differences`)."""
-    differences = block_differences(own, other)
-    return int((differences > 0).sum()), len(differences)
-
-
 def lead_term(differences: np.ndarray) -> float:
     """The sustained-lead term of the blocks' support differences (B,) (module doc): 0 above p = LEAD_P_HALF of a
     one-sided Wilcoxon signed-rank test (exact; blocks without a difference left out), 0.5 at it, 1 at LEAD_P_FULL
