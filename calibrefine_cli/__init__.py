@@ -1,3 +1,3 @@
 """calibrefine: automatic targetless LiDAR-camera calibration (CalibRefine) over ROS logs."""
 
-__version__ = "0.3.8"
+__version__ = "0.3.9"

@@ -124,6 +124,10 @@ class MatchConfig:
     # -3.4 % to +0.4 % on 11 bags, docs/models.md)
     max_steps: int = 100
     batch_frames: int = 8  # frames per training batch
+    # most camera crops one forward and backward pass of training holds: a batch with more runs as consecutive
+    # groups of its frames whose gradients add up before one step, so training memory does not grow with the
+    # site's density (a frame with more crops is a group of its own; docs/models.md)
+    batch_crops: int = 48
     learning_rate: float = 1e-3  # Adam learning rate of the CFD
     weight_decay: float = 5e-4  # Adam weight decay (L2) of the CFD
     warmup_ratio: float = 0.05  # share of the training steps with a linear learning-rate warm-up
@@ -422,6 +426,7 @@ LIMITS: dict[str, Limit] = {
     "match.epochs": COUNT,
     "match.max_steps": COUNT,
     "match.batch_frames": COUNT,
+    "match.batch_crops": COUNT,
     "match.learning_rate": Limit(0.0, 1.0, low_open=True),
     "match.weight_decay": _share(),
     "match.warmup_ratio": _share(),

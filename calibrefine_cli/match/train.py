@@ -64,6 +64,7 @@ class TrainSettings:
     epochs: int = _MATCH_DEFAULTS.epochs
     max_steps: int = _MATCH_DEFAULTS.max_steps
     batch_frames: int = _MATCH_DEFAULTS.batch_frames
+    batch_crops: int = _MATCH_DEFAULTS.batch_crops
     learning_rate: float = _MATCH_DEFAULTS.learning_rate
     weight_decay: float = _MATCH_DEFAULTS.weight_decay
     warmup_ratio: float = _MATCH_DEFAULTS.warmup_ratio
@@ -198,6 +199,42 @@ def _positive_weight(data: TrainingData, training: list[int]) -> float:
     return min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1)))
 
 
+def crop_groups(frames: np.ndarray, camera_rows: list[np.ndarray], most_crops: int) -> list[np.ndarray]:
+    """`frames` (B,) cut into runs of consecutive frames with at most `most_crops` camera rows between them
+    (a frame with more is a run of its own): the passes one training batch is computed in."""
+    groups: list[np.ndarray] = []
+    start, crops = 0, 0
+    for index, frame in enumerate(frames):
+        count = len(camera_rows[int(frame)])
+        if index > start and crops + count > most_crops:
+            groups.append(frames[start:index])
+            start, crops = index, 0
+        crops += count
+    if len(frames):
+        groups.append(frames[start:])
+    return groups
+
+
+def batch_gradient(
+    model: CommonFeatureDiscriminator,
+    data: TrainingData,
+    frames: np.ndarray,
+    device: torch.device,
+    pos_weight: torch.Tensor,
+    most_crops: int,
+) -> float:
+    """Add the gradient of the loss of batch `frames` (B,) to the model's parameters and return that loss,
+    computed in the passes of `crop_groups` (each weighted by its share of the frames), so that one pass
+    holds the activations of at most `most_crops` camera crops."""
+    loss = 0.0
+    for group in crop_groups(frames, data.detections.camera_rows, most_crops):
+        part = _batch_loss(model, data, group, device, data.detections.image_size, pos_weight)
+        part = part * (len(group) / len(frames))
+        part.backward()
+        loss += float(part.detach())
+    return loss
+
+
 def _resume(
     checkpoint: Path | None,
     epochs: int,
@@ -269,12 +306,11 @@ def train_cfd(
             frames = order[batch_start : batch_start + settings.batch_frames]
             for group in optimizer.param_groups:
                 group["lr"] = settings.learning_rate * learning_rate_scale(step, warmup, total_steps)
-            loss = _batch_loss(model, data, frames, device, det.image_size, pos_weight)
             optimizer.zero_grad()
-            loss.backward()
+            batch_loss = batch_gradient(model, data, frames, device, pos_weight, settings.batch_crops)
             optimizer.step()
             ema_update(ema, model, settings.ema_decay, step)
-            epoch_loss += float(loss.detach()) * len(frames)
+            epoch_loss += batch_loss * len(frames)
             seen += len(frames)
             step += 1
         metrics = evaluate_cfd(ema, data, validation, device)

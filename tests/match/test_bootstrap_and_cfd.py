@@ -16,10 +16,13 @@ from calibrefine_cli.match.bootstrap import (
     bootstrap,
     gated_matches,
 )
+from calibrefine_cli.match.model import CFDConfig, CommonFeatureDiscriminator
 from calibrefine_cli.match.run import prior_mask, select_pairs
 from calibrefine_cli.match.train import (
     TrainingData,
     TrainSettings,
+    batch_gradient,
+    crop_groups,
     epochs_to_run,
     load_model,
     score_frames,
@@ -172,6 +175,38 @@ def test_pairs_geometry_rules_out_score_zero_and_the_rest_score_as_without_the_f
     reach = plausible_pairs(det, MatchConfig(), None, H_TRUE)
     assert reach is not None and reach(0, det.camera_rows[0], det.lidar_rows[0]).any()
     assert plausible_pairs(det, MatchConfig(), None, None) is None
+
+
+def test_a_batch_is_cut_into_runs_of_frames_within_the_crop_budget() -> None:
+    camera_rows = [np.arange(count) for count in (20, 20, 20, 60, 5, 5)]
+    groups = crop_groups(np.array([0, 1, 2, 3, 4, 5]), camera_rows, 48)
+    assert [group.tolist() for group in groups] == [[0, 1], [2], [3], [4, 5]]  # 3 has 60 crops: alone
+    assert [group.tolist() for group in crop_groups(np.array([5, 2]), camera_rows, 48)] == [[5, 2]]
+    assert crop_groups(np.array([], np.int64), camera_rows, 48) == []
+
+
+def test_a_batch_computed_in_passes_has_the_gradient_of_the_whole_batch() -> None:
+    """With BatchNorm on its running statistics (eval mode) each frame's loss stands alone, so the passes'
+    weighted gradients add up to the one-pass gradient: the crop budget bounds memory, not the step."""
+    torch.manual_seed(0)
+    data = tiny_data(0)
+    model = CommonFeatureDiscriminator(CFDConfig(crop_px=24, sample_points=32)).eval()
+    frames = np.arange(8)
+    assert sum(len(data.detections.camera_rows[f]) for f in frames) > 8
+    pos_weight = torch.tensor(3.0)
+
+    def gradient(most_crops: int) -> tuple[float, list[torch.Tensor]]:
+        model.zero_grad()
+        loss = batch_gradient(model, data, frames, torch.device("cpu"), pos_weight, most_crops)
+        return loss, [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    whole_loss, whole = gradient(10_000)
+    split_loss, split = gradient(8)  # passes of two frames (four boxes each)
+    assert len(crop_groups(frames, data.detections.camera_rows, 8)) == 4
+    assert split_loss == pytest.approx(whole_loss, rel=1e-5)
+    assert len(split) == len(whole) > 0
+    for a, b in zip(split, whole, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_long_bags_train_whole_epochs_within_the_step_cap_and_short_ones_every_epoch() -> None:
