@@ -229,6 +229,8 @@ def batch_gradient(
     loss = 0.0
     for group in crop_groups(frames, data.detections.camera_rows, most_crops):
         part = _batch_loss(model, data, group, device, data.detections.image_size, pos_weight)
+        if not part.requires_grad:  # every pair of the group ignored and no class labels: nothing to learn
+            continue
         part = part * (len(group) / len(frames))
         part.backward()
         loss += float(part.detach())

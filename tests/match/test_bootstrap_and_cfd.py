@@ -209,6 +209,29 @@ def test_a_batch_computed_in_passes_has_the_gradient_of_the_whole_batch() -> Non
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
+def test_a_pass_whose_pairs_are_all_ignored_adds_nothing_to_the_gradient() -> None:
+    """A group of frames whose every pair is ignored (uncertain pseudo-labels) has no loss to differentiate:
+    it is skipped, and the batch's gradient is the other frames' alone."""
+    import dataclasses
+
+    torch.manual_seed(0)
+    data = tiny_data(0)
+    det = data.detections
+    ignored = {(int(c), int(r)) for f in (0, 1) for c in det.camera_rows[f] for r in det.lidar_rows[f]}
+    data = dataclasses.replace(data, ignored=ignored)
+    model = CommonFeatureDiscriminator(CFDConfig(crop_px=24, sample_points=32)).eval()
+    device, pos_weight = torch.device("cpu"), torch.tensor(3.0)
+    assert batch_gradient(model, data, np.array([0, 1]), device, pos_weight, 4) == 0.0
+    assert all(p.grad is None for p in model.parameters())
+    loss = batch_gradient(model, data, np.array([0, 1, 2, 3]), device, pos_weight, 4)
+    only_rest = [p.grad.clone() for p in model.parameters() if p.grad is not None]
+    model.zero_grad()
+    rest = batch_gradient(model, data, np.array([2, 3]), device, pos_weight, 4)
+    assert loss == pytest.approx(rest / 2, rel=1e-5)  # the ignored frames add nothing but count as frames
+    for a, b in zip(only_rest, [p.grad for p in model.parameters() if p.grad is not None], strict=True):
+        torch.testing.assert_close(a, b / 2, rtol=1e-4, atol=1e-7)
+
+
 def test_long_bags_train_whole_epochs_within_the_step_cap_and_short_ones_every_epoch() -> None:
     settings = TrainSettings(epochs=12, max_steps=200, batch_frames=8)
     assert epochs_to_run(settings, 18) == 12  # a 20-frame capture: 3 batches an epoch, 36 steps
