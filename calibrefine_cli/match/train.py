@@ -228,7 +228,7 @@ def batch_gradient(
     holds the activations of at most `most_crops` camera crops."""
     loss = 0.0
     for group in crop_groups(frames, data.detections.camera_rows, most_crops):
-        part = _batch_loss(model, data, group, device, data.detections.image_size, pos_weight)
+        part = _batch_loss(model, data, group, device, pos_weight)
         if not part.requires_grad:  # every pair of the group ignored and no class labels: nothing to learn
             continue
         part = part * (len(group) / len(frames))
@@ -367,9 +367,10 @@ def _batch_loss(
     data: TrainingData,
     frames: np.ndarray,
     device: torch.device,
-    image_size: tuple[int, int],
     pos_weight: torch.Tensor,
 ) -> torch.Tensor:
+    """The training loss (a scalar tensor) of `frames` (B,): per frame the weighted pair cross-entropy and the
+    contrastive term over its pairs not ignored, their mean, plus the class terms of the rows with a known class."""
     det = data.detections
     camera_rows = np.concatenate([det.camera_rows[f] for f in frames])
     lidar_rows = np.concatenate([_lidar_rows(data, f) for f in frames])
@@ -384,7 +385,7 @@ def _batch_loss(
         index_l = torch.tensor([cache_l[int(r)] for r in rows_l], device=device)
         zc, zl = z_c[index_c], z_l[index_l]
         logits = all_pair_logits(
-            model, det, rows_c, rows_l, (zc, c_c[index_c], zl, c_l[index_l]), image_size, device
+            model, det, rows_c, rows_l, (zc, c_c[index_c], zl, c_l[index_l]), det.image_size, device
         ).reshape(-1)
         labels = torch.tensor(
             [
