@@ -150,39 +150,68 @@ def all_pair_logits(
     ).reshape(count_c, count_l)
 
 
-def frame_logits(
+def chunk_logits(
     model: CommonFeatureDiscriminator,
     data: TrainingData,
-    frame: int,
+    frames: list[int],
     device: torch.device,
-    image_size: tuple[int, int],
-    cache: EncodingCache | None = None,
-    plausible: np.ndarray | None = None,
-) -> tuple[torch.Tensor, np.ndarray, np.ndarray, dict[str, torch.Tensor]]:
-    """Logits (C, L) of all camera x LiDAR pairs of one frame, with the rows and branch outputs.
+    cache: EncodingCache,
+    masks: dict[int, np.ndarray],
+) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray]]:
+    """Per frame of `frames`, the logits (C, L) of its camera x LiDAR pairs with its camera and LiDAR rows, the
+    pairs of every frame scored in one pass of the pair head (a frame at a time, the per-call overhead of the head's
+    small tensors cost as much as its arithmetic).
 
-    plausible: (C, L) bool, the pairs worth scoring; the head sees only the rows with a plausible pair and
-    every other pair gets the logit -inf (probability 0). None: every pair."""
+    masks: per frame, the (C, L) bool pairs worth scoring (absent: every pair); the head sees only the rows with a
+    plausible pair and every other pair gets the logit -inf (probability 0)."""
     det = data.detections
-    camera_rows = det.camera_rows[frame]
-    lidar_rows = data.lidar_candidates[frame] if data.lidar_candidates else det.lidar_rows[frame]
-    keep_c = np.ones(len(camera_rows), bool) if plausible is None else plausible.any(axis=1)
-    keep_l = np.ones(len(lidar_rows), bool) if plausible is None else plausible.any(axis=0)
-    rows_c, rows_l = camera_rows[keep_c], lidar_rows[keep_l]
-    if cache is not None:
-        z_c, c_c = cache.camera.take(rows_c)
-        z_l, c_l = cache.lidar.take(rows_l)
-    else:
-        z_c, c_c = model.encode_images(_crops_tensor(data.crops[rows_c], device))
-        z_l, c_l = model.encode_points(torch.from_numpy(data.points[rows_l]).to(device))
-    logits = all_pair_logits(model, det, rows_c, rows_l, (z_c, c_c, z_l, c_l), image_size, device)
-    if plausible is not None:
-        full = torch.full((len(camera_rows), len(lidar_rows)), -torch.inf, dtype=logits.dtype, device=device)
-        index_c = torch.from_numpy(np.flatnonzero(keep_c)).to(device)
-        index_l = torch.from_numpy(np.flatnonzero(keep_l)).to(device)
-        full[index_c[:, None], index_l[None, :]] = logits
-        logits = full.masked_fill(~torch.from_numpy(plausible).to(device), -torch.inf)
-    return logits, camera_rows, lidar_rows, {"z_c": z_c, "c_c": c_c, "z_l": z_l, "c_l": c_l}
+    frame_rows, kept_c, kept_l = [], [], []
+    for frame in frames:
+        camera_rows, lidar_rows = det.camera_rows[frame], _lidar_rows(data, frame)
+        mask = masks.get(frame)
+        keep_c = np.ones(len(camera_rows), bool) if mask is None else mask.any(axis=1)
+        keep_l = np.ones(len(lidar_rows), bool) if mask is None else mask.any(axis=0)
+        frame_rows.append((camera_rows, lidar_rows, keep_c, keep_l))
+        kept_c.append(camera_rows[keep_c])
+        kept_l.append(lidar_rows[keep_l])
+    rows_c, rows_l = np.concatenate(kept_c), np.concatenate(kept_l)
+    z_c, c_c = cache.camera.take(rows_c)
+    z_l, c_l = cache.lidar.take(rows_l)
+    # pair p of a frame with C x L kept rows is (camera p // L, LiDAR p % L), as `all_pair_logits` lays them out
+    start_c, start_l = np.cumsum([0] + [len(r) for r in kept_c]), np.cumsum([0] + [len(r) for r in kept_l])
+    pair_c = np.concatenate(
+        [start_c[k] + np.repeat(np.arange(len(kept_c[k])), len(kept_l[k])) for k in range(len(frames))]
+    )
+    pair_l = np.concatenate(
+        [start_l[k] + np.tile(np.arange(len(kept_l[k])), len(kept_c[k])) for k in range(len(frames))]
+    )
+    uv = torch.from_numpy(det.camera_uv[rows_c[pair_c]]).float().to(device)
+    xy = torch.from_numpy(det.lidar_xy[rows_l[pair_l]]).float().to(device)
+    boxes, shapes = pair_geometry(det, rows_c[pair_c], rows_l[pair_l], device)
+    index_c, index_l = torch.from_numpy(pair_c).to(device), torch.from_numpy(pair_l).to(device)
+    logits = model.pair_logits(
+        model.position(uv, xy, det.image_size, boxes, shapes),
+        z_l[index_l],
+        z_c[index_c],
+        c_l[index_l],
+        c_c[index_c],
+    )
+    out, offset = [], 0
+    for (camera_rows, lidar_rows, keep_c, keep_l), frame in zip(frame_rows, frames, strict=True):
+        count_c, count_l = int(keep_c.sum()), int(keep_l.sum())
+        kept = logits[offset : offset + count_c * count_l].reshape(count_c, count_l)
+        offset += count_c * count_l
+        mask = masks.get(frame)
+        if mask is not None:
+            full = torch.full(
+                (len(camera_rows), len(lidar_rows)), -torch.inf, dtype=kept.dtype, device=device
+            )
+            into_c = torch.from_numpy(np.flatnonzero(keep_c)).to(device)
+            into_l = torch.from_numpy(np.flatnonzero(keep_l)).to(device)
+            full[into_c[:, None], into_l[None, :]] = kept
+            kept = full.masked_fill(~torch.from_numpy(mask).to(device), -torch.inf)
+        out.append((kept, camera_rows, lidar_rows))
+    return out
 
 
 def _positive_weight(data: TrainingData, training: list[int]) -> float:
@@ -516,9 +545,11 @@ def score_frames(
     frames: list[int],
     device: torch.device,
     plausible: PairFilter | None = None,
+    chunk_frames: int = 32,
 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Same-probabilities (C, L) per frame with the camera and LiDAR rows: all crops and point sets
-    encoded in large batches first, then every pair of each frame scored at once.
+    """Same-probabilities (C, L) per frame with the camera and LiDAR rows: crops and point sets encoded in
+    batches (`encoding_cache`), then the pairs of `chunk_frames` consecutive frames scored at once
+    (`chunk_logits`).
 
     plausible(frame, camera rows, LiDAR rows) -> (C, L) bool: the pairs that geometry allows (e.g. near the
     prior homography); the others get probability 0 without the network, and a detection with no plausible
@@ -535,13 +566,14 @@ def score_frames(
     lowest_camera = _suffix_minimum([data.detections.camera_rows[f] for f in scored])
     lowest_lidar = _suffix_minimum([_lidar_rows(data, f) for f in scored])
     out = {}
-    for index, frame in enumerate(scored):
-        logits, rows_c, rows_l, _ = frame_logits(
-            model, data, frame, device, data.detections.image_size, cache, masks.get(frame)
-        )
-        out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
-        cache.camera.release_below(lowest_camera[index + 1])
-        cache.lidar.release_below(lowest_lidar[index + 1])
+    for first in range(0, len(scored), chunk_frames):
+        chunk = scored[first : first + chunk_frames]
+        for frame, (logits, rows_c, rows_l) in zip(
+            chunk, chunk_logits(model, data, chunk, device, cache, masks), strict=True
+        ):
+            out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
+        cache.camera.release_below(lowest_camera[first + len(chunk)])
+        cache.lidar.release_below(lowest_lidar[first + len(chunk)])
     return out
 
 

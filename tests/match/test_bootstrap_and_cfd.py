@@ -142,6 +142,40 @@ def test_tiny_cfd_trains_and_its_checkpoint_round_trips(tmp_path: Path) -> None:
         np.testing.assert_allclose(a[frame][0], b[frame][0], atol=1e-6)
 
 
+def test_pairs_of_many_frames_scored_at_once_score_as_each_frame_alone(tmp_path: Path) -> None:
+    """`score_frames` runs the pair head on the pairs of many frames at once: each frame's (C, L) probabilities are
+    those of its own pairs laid out camera by LiDAR (`all_pair_logits` on the frame alone), with a filter too."""
+    from calibrefine_cli.match.run import plausible_pairs
+    from calibrefine_cli.match.train import all_pair_logits
+
+    torch.set_num_threads(2)
+    data = tiny_data(1)
+    model, _ = train_cfd(data, TrainSettings(epochs=2, batch_frames=6), tmp_path / "cfd.pt")
+    model.eval()
+    det = data.detections
+    frames = list(range(det.frames))
+    inside = plausible_pairs(det, MatchConfig(prior_gate_px=60.0, prior_gate_box_fraction=0.0), H_TRUE, None)
+    assert inside is not None
+    for chunk in (1, 7, 32):
+        every = score_frames(model, data, frames, torch.device("cpu"), chunk_frames=chunk)
+        filtered = score_frames(model, data, frames, torch.device("cpu"), inside, chunk_frames=chunk)
+        for frame in frames:
+            rows_c, rows_l = det.camera_rows[frame], det.lidar_rows[frame]
+            with torch.no_grad():
+                z_c, c_c = model.encode_images(
+                    torch.from_numpy(data.crops[rows_c][..., ::-1].copy()).permute(0, 3, 1, 2).float() / 255.0
+                )
+                z_l, c_l = model.encode_points(torch.from_numpy(data.points[rows_l]))
+                alone = torch.sigmoid(
+                    all_pair_logits(
+                        model, det, rows_c, rows_l, (z_c, c_c, z_l, c_l), det.image_size, torch.device("cpu")
+                    )
+                ).numpy()
+            np.testing.assert_allclose(every[frame][0], alone, atol=1e-5)
+            mask = inside(frame, rows_c, rows_l)
+            np.testing.assert_allclose(filtered[frame][0], np.where(mask, alone, 0.0), atol=1e-5)
+
+
 def test_pairs_geometry_rules_out_score_zero_and_the_rest_score_as_without_the_filter(tmp_path: Path) -> None:
     """The match stage scores only the pairs near the prior homography (`plausible_pairs`): the others get
     probability 0 without the network, the kept pairs score as they do when every pair is scored, and a
