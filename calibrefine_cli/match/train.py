@@ -159,8 +159,8 @@ def chunk_logits(
     masks: dict[int, np.ndarray],
 ) -> list[tuple[torch.Tensor, np.ndarray, np.ndarray]]:
     """Per frame of `frames`, the logits (C, L) of its camera x LiDAR pairs with its camera and LiDAR rows, the
-    pairs of every frame scored in one pass of the pair head (a frame at a time, the per-call overhead of the head's
-    small tensors cost as much as its arithmetic).
+    pairs of every frame scored in one pass of the pair head (scored a frame at a time, the head's many small
+    tensor calls took about a fifth of CFD inference at 20 objects per frame).
 
     masks: per frame, the (C, L) bool pairs worth scoring (absent: every pair); the head sees only the rows with a
     plausible pair and every other pair gets the logit -inf (probability 0)."""
@@ -228,20 +228,26 @@ def _positive_weight(data: TrainingData, training: list[int]) -> float:
     return min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1)))
 
 
+def consecutive_runs(sizes: list[int], most: int) -> list[tuple[int, int]]:
+    """(start, end) index ranges cutting items of `sizes` into runs of consecutive items whose sizes add up to at
+    most `most` (an item larger than that is a run of its own)."""
+    runs: list[tuple[int, int]] = []
+    start, total = 0, 0
+    for index, size in enumerate(sizes):
+        if index > start and total + size > most:
+            runs.append((start, index))
+            start, total = index, 0
+        total += size
+    if sizes:
+        runs.append((start, len(sizes)))
+    return runs
+
+
 def crop_groups(frames: np.ndarray, camera_rows: list[np.ndarray], most_crops: int) -> list[np.ndarray]:
     """`frames` (B,) cut into runs of consecutive frames with at most `most_crops` camera rows between them
     (a frame with more is a run of its own): the passes one training batch is computed in."""
-    groups: list[np.ndarray] = []
-    start, crops = 0, 0
-    for index, frame in enumerate(frames):
-        count = len(camera_rows[int(frame)])
-        if index > start and crops + count > most_crops:
-            groups.append(frames[start:index])
-            start, crops = index, 0
-        crops += count
-    if len(frames):
-        groups.append(frames[start:])
-    return groups
+    sizes = [len(camera_rows[int(frame)]) for frame in frames]
+    return [frames[start:end] for start, end in consecutive_runs(sizes, most_crops)]
 
 
 def batch_gradient(
@@ -545,11 +551,11 @@ def score_frames(
     frames: list[int],
     device: torch.device,
     plausible: PairFilter | None = None,
-    chunk_frames: int = 32,
+    most_pairs: int = 4096,
 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Same-probabilities (C, L) per frame with the camera and LiDAR rows: crops and point sets encoded in
-    batches (`encoding_cache`), then the pairs of `chunk_frames` consecutive frames scored at once
-    (`chunk_logits`).
+    batches (`encoding_cache`), then the pairs of consecutive frames scored at once (`chunk_logits`), at most
+    `most_pairs` of them per pass (some 20 MB of head inputs and activations; a frame with more is a pass of its own).
 
     plausible(frame, camera rows, LiDAR rows) -> (C, L) bool: the pairs that geometry allows (e.g. near the
     prior homography); the others get probability 0 without the network, and a detection with no plausible
@@ -565,15 +571,21 @@ def score_frames(
     # the lowest camera and LiDAR row any frame from here on needs: encodings below it are dropped
     lowest_camera = _suffix_minimum([data.detections.camera_rows[f] for f in scored])
     lowest_lidar = _suffix_minimum([_lidar_rows(data, f) for f in scored])
+    pairs = [
+        int(masks[f].any(axis=1).sum() * masks[f].any(axis=0).sum())
+        if f in masks
+        else len(data.detections.camera_rows[f]) * len(_lidar_rows(data, f))
+        for f in scored
+    ]
     out = {}
-    for first in range(0, len(scored), chunk_frames):
-        chunk = scored[first : first + chunk_frames]
+    for start, end in consecutive_runs(pairs, most_pairs):
+        chunk = scored[start:end]
         for frame, (logits, rows_c, rows_l) in zip(
             chunk, chunk_logits(model, data, chunk, device, cache, masks), strict=True
         ):
             out[frame] = (torch.sigmoid(logits).cpu().numpy(), rows_c, rows_l)
-        cache.camera.release_below(lowest_camera[first + len(chunk)])
-        cache.lidar.release_below(lowest_lidar[first + len(chunk)])
+        cache.camera.release_below(lowest_camera[end])
+        cache.lidar.release_below(lowest_lidar[end])
     return out
 
 

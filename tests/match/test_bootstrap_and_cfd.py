@@ -156,9 +156,9 @@ def test_pairs_of_many_frames_scored_at_once_score_as_each_frame_alone(tmp_path:
     frames = list(range(det.frames))
     inside = plausible_pairs(det, MatchConfig(prior_gate_px=60.0, prior_gate_box_fraction=0.0), H_TRUE, None)
     assert inside is not None
-    for chunk in (1, 7, 32):
-        every = score_frames(model, data, frames, torch.device("cpu"), chunk_frames=chunk)
-        filtered = score_frames(model, data, frames, torch.device("cpu"), inside, chunk_frames=chunk)
+    for most_pairs in (1, 300, 4096):  # every frame alone, a few frames per pass, all of them in one
+        every = score_frames(model, data, frames, torch.device("cpu"), most_pairs=most_pairs)
+        filtered = score_frames(model, data, frames, torch.device("cpu"), inside, most_pairs=most_pairs)
         for frame in frames:
             rows_c, rows_l = det.camera_rows[frame], det.lidar_rows[frame]
             with torch.no_grad():
