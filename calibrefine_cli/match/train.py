@@ -228,13 +228,14 @@ def _positive_weight(data: TrainingData, training: list[int]) -> float:
     return min(50.0, max(1.0, (pairs_total - positives) / max(positives, 1)))
 
 
-def consecutive_runs(sizes: list[int], most: int) -> list[tuple[int, int]]:
+def consecutive_runs(sizes: list[int], most: int, most_items: int | None = None) -> list[tuple[int, int]]:
     """(start, end) index ranges cutting items of `sizes` into runs of consecutive items whose sizes add up to at
-    most `most` (an item larger than that is a run of its own)."""
+    most `most` (an item larger than that is a run of its own), of at most `most_items` items (None: any)."""
     runs: list[tuple[int, int]] = []
     start, total = 0, 0
     for index, size in enumerate(sizes):
-        if index > start and total + size > most:
+        full = most_items is not None and index - start >= most_items
+        if index > start and (total + size > most or full):
             runs.append((start, index))
             start, total = index, 0
         total += size
@@ -551,11 +552,14 @@ def score_frames(
     frames: list[int],
     device: torch.device,
     plausible: PairFilter | None = None,
-    most_pairs: int = 4096,
+    most_frames: int = 32,
+    most_pairs: int = 16384,
 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Same-probabilities (C, L) per frame with the camera and LiDAR rows: crops and point sets encoded in
-    batches (`encoding_cache`), then the pairs of consecutive frames scored at once (`chunk_logits`), at most
-    `most_pairs` of them per pass (some 20 MB of head inputs and activations; a frame with more is a pass of its own).
+    batches (`encoding_cache`), then the pairs of up to `most_frames` consecutive frames scored at once
+    (`chunk_logits`), at most `most_pairs` pairs per pass (some 70 MB of head inputs and activations, reached only
+    where every pair of a crowded bag is scored; a frame with more is a pass of its own). Passes of 32 frames ran
+    faster than passes cut by a smaller pair budget (1,024 to 4,096) on 300-frame 20-object bags.
 
     plausible(frame, camera rows, LiDAR rows) -> (C, L) bool: the pairs that geometry allows (e.g. near the
     prior homography); the others get probability 0 without the network, and a detection with no plausible
@@ -578,7 +582,7 @@ def score_frames(
         for f in scored
     ]
     out = {}
-    for start, end in consecutive_runs(pairs, most_pairs):
+    for start, end in consecutive_runs(pairs, most_pairs, most_frames):
         chunk = scored[start:end]
         for frame, (logits, rows_c, rows_l) in zip(
             chunk, chunk_logits(model, data, chunk, device, cache, masks), strict=True

@@ -22,6 +22,7 @@ from calibrefine_cli.match.train import (
     TrainingData,
     TrainSettings,
     batch_gradient,
+    consecutive_runs,
     crop_groups,
     epochs_to_run,
     load_model,
@@ -156,9 +157,10 @@ def test_pairs_of_many_frames_scored_at_once_score_as_each_frame_alone(tmp_path:
     frames = list(range(det.frames))
     inside = plausible_pairs(det, MatchConfig(prior_gate_px=60.0, prior_gate_box_fraction=0.0), H_TRUE, None)
     assert inside is not None
-    for most_pairs in (1, 300, 4096):  # every frame alone, a few frames per pass, all of them in one
-        every = score_frames(model, data, frames, torch.device("cpu"), most_pairs=most_pairs)
-        filtered = score_frames(model, data, frames, torch.device("cpu"), inside, most_pairs=most_pairs)
+    # every frame alone, a few frames per pass (by the pair budget, then by the frame count), all of them in one
+    for most_frames, most_pairs in ((32, 1), (32, 300), (5, 4096), (32, 4096)):
+        every = score_frames(model, data, frames, torch.device("cpu"), None, most_frames, most_pairs)
+        filtered = score_frames(model, data, frames, torch.device("cpu"), inside, most_frames, most_pairs)
         for frame in frames:
             rows_c, rows_l = det.camera_rows[frame], det.lidar_rows[frame]
             with torch.no_grad():
@@ -217,6 +219,9 @@ def test_a_batch_is_cut_into_runs_of_frames_within_the_crop_budget() -> None:
     assert [group.tolist() for group in groups] == [[0, 1], [2], [3], [4, 5]]  # 3 has 60 crops: alone
     assert [group.tolist() for group in crop_groups(np.array([5, 2]), camera_rows, 48)] == [[5, 2]]
     assert crop_groups(np.array([], np.int64), camera_rows, 48) == []
+    # the scoring passes also cap the number of frames per run
+    assert consecutive_runs([3, 3, 3, 3, 3], 100, 2) == [(0, 2), (2, 4), (4, 5)]
+    assert consecutive_runs([3, 3, 9, 1], 8, 3) == [(0, 2), (2, 3), (3, 4)]
 
 
 def test_a_batch_computed_in_passes_has_the_gradient_of_the_whole_batch() -> None:
