@@ -24,6 +24,7 @@ old state restored. Re-convergence is the first frame whose window residual is b
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,7 +43,7 @@ from calibrefine_cli.geometry.homography import (
 )
 from calibrefine_cli.geometry.sampling import block_sample, match_points
 from calibrefine_cli.io.detections import DetectionSet
-from calibrefine_cli.refine.monitor import ChangeMonitor, Entry, MonitorSettings
+from calibrefine_cli.refine.monitor import ChangeMonitor, Entry, MonitorSettings, entries_from
 
 
 def frame_matches(
@@ -60,22 +61,76 @@ def frame_matches(
 
 def fair_score(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float, cap: float) -> float:
     """Truncated mean (cap px) over every camera detection of `frames` of its matched distance under H."""
-    total, count = 0.0, 0
-    for frame in frames:
-        camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
-        count += len(camera_rows)
-        if len(camera_rows) == 0:
-            continue
-        uv = det.camera_uv[camera_rows]
-        xy = det.lidar_xy[lidar_rows]
-        lidar_index, camera_index = frame_matches(H, xy, uv, gate)
-        distances = np.full(len(camera_rows), cap)
-        if len(lidar_index):
-            distances[camera_index] = np.minimum(
-                reprojection_errors(H, xy[lidar_index], uv[camera_index]), cap
-            )
-        total += float(distances.sum())
-    return total / count if count else float("inf")
+    return FrameScores(H).add(det, frames, gate, cap).fair()
+
+
+@dataclass
+class FrameScores:
+    """One H's fair-score terms and the distances of its own greedy matches, frame by frame over the frames
+    scored so far (in the order given), so that a run of frames can be continued rather than scored again."""
+
+    H: np.ndarray  # (3, 3)
+    frames: list[int] = field(default_factory=list)
+    distance_sums: list[float] = field(
+        default_factory=list
+    )  # per frame with detections: sum of min(d, cap), px
+    detections: int = 0  # camera detections of the scored frames
+    errors: list[np.ndarray] = field(default_factory=list)  # per frame with matches: (K,) distances, px
+
+    def __post_init__(self) -> None:
+        self.H = np.array(self.H, copy=True)  # the matrix scored, whatever later becomes of the caller's
+
+    def add(self, det: DetectionSet, frames: Iterable[int], gate: float, cap: float) -> FrameScores:
+        """Score `frames` too (greedy matches within `gate` px); returns self."""
+        for frame in frames:
+            self.frames.append(frame)
+            camera_rows, lidar_rows = det.camera_rows[frame], det.lidar_rows[frame]
+            self.detections += len(camera_rows)
+            if len(camera_rows) == 0:
+                continue
+            uv = det.camera_uv[camera_rows]
+            xy = det.lidar_xy[lidar_rows]
+            lidar_index, camera_index = frame_matches(self.H, xy, uv, gate)
+            distances = np.full(len(camera_rows), cap)
+            if len(lidar_index):
+                errors = reprojection_errors(self.H, xy[lidar_index], uv[camera_index])
+                self.errors.append(errors)
+                distances[camera_index] = np.minimum(errors, cap)
+            self.distance_sums.append(float(distances.sum()))
+        return self
+
+    def fair(self) -> float:
+        """The fair score (`fair_score`) of the frames scored, px."""
+        total = 0.0
+        for distance_sum in self.distance_sums:  # in frame order, as the frames were scored
+            total += distance_sum
+        return total / self.detections if self.detections else float("inf")
+
+    def own_aed(self) -> float:
+        """AED of H's own greedy matches in the frames scored, px (NaN without any)."""
+        return aed(np.concatenate(self.errors)) if self.errors else float("nan")
+
+
+def scores_through(
+    cached: FrameScores | None,
+    H: np.ndarray,
+    det: DetectionSet,
+    first: int,
+    last: int,
+    gate: float,
+    cap: float,
+) -> FrameScores:
+    """H's `FrameScores` over frames first..last: `cached` continued where it holds the same H over frames
+    first..k (k <= last), else scored from `first`. The result is the same either way."""
+    scored = len(cached.frames) if cached is not None else 0
+    if (
+        cached is None
+        or not np.array_equal(cached.H, H)
+        or cached.frames != list(range(first, first + scored))
+        or first + scored > last + 1
+    ):
+        cached, scored = FrameScores(H), 0
+    return cached.add(det, range(first + scored, last + 1), gate, cap)
 
 
 @dataclass(frozen=True)
@@ -118,6 +173,9 @@ class _Run:
     persisted: int = 0
     segment_start: int = 0  # first frame of the H in force (moves on at a verified flag)
     camera_moves: dict[int, np.ndarray] = field(default_factory=dict)  # first frame -> image shift (2,) px
+    best_scores: FrameScores | None = (
+        None  # H_best's scores of the frames since start_frame, at recalibrations
+    )
 
     def rebaseline(self, first: int, frame: int) -> None:
         """The monitor's baseline: frames first..frame re-matched under the H in force."""
@@ -245,7 +303,7 @@ class _Run:
                 (frame, int(camera_rows[camera_index[k]]), int(lidar_rows[lidar_index[k]])) for k in kept
             )
         self.residual_log.append(Entry(frame, uv[camera_index] if matched else np.zeros((0, 2)), residuals))
-        verdict = self.monitor.test([e for e in self.residual_log if e.frame >= self.adopted_frame], frame)
+        verdict = self.monitor.test(entries_from(self.residual_log, self.adopted_frame), frame)
         exceeded = (
             self.recovering_since is None and verdict.tested and verdict.statistic > config.monitor_threshold
         )
@@ -273,8 +331,15 @@ class _Run:
         )
         if (frame + 1) % config.interval_frames == 0 and self.recovering_since is None:
             previous = self.H_best
-            self.H_best = _recalibration_step(
-                det, self.H_best, self.accumulated, self.start_frame, frame, config, self.result
+            self.H_best, self.best_scores = _recalibration_step(
+                det,
+                self.H_best,
+                self.accumulated,
+                self.start_frame,
+                frame,
+                config,
+                self.result,
+                self.best_scores,
             )
             if self.H_best is not previous:
                 # re-match the recent frames under the new matrix so the monitor keeps a baseline (no blind warm-up)
@@ -318,7 +383,7 @@ def iterative_refinement(
             progress(frame + 1, det.frames)
     if run.recovering_since is None:
         run.H_best, run.accumulated = final_passes(
-            det, run.H_best, run.accumulated, run.segment_start, config, result
+            det, run.H_best, run.accumulated, run.segment_start, config, result, run.best_scores
         )
     result.H = run.H_best
     result.segments.append(Segment(run.segment_start, det.frames - 1, run.H_best))
@@ -358,22 +423,25 @@ def final_passes(
     first_frame: int,
     config: RefineConfig,
     result: RefineResult,
+    cached: FrameScores | None = None,
 ) -> tuple[np.ndarray, list[tuple[int, int, int]]]:
     """(H, accumulated pairs) after up to `config.final_passes` offline passes over frames first_frame.. : each
     re-matches every frame under the H in force and recalibrates from those pairs; a pass is kept only while it
     lowers the fair score on those frames (the acceptance rule of every recalibration). On a recording shorter than
-    `interval_frames` these are its only recalibrations. Each pass is a row of result.evolution."""
+    `interval_frames` these are its only recalibrations. Each pass is a row of result.evolution. cached: H's
+    scores of the frames from first_frame on so far, if the online pass has them (`scores_through`)."""
     frames = list(range(first_frame, det.frames))
-    score = fair_score(H, det, frames, config.gate_px, config.score_cap_px)
-    own_aed = _own_pairs_aed(H, det, frames, config.gate_px) if config.final_passes else float("nan")
+    scores = scores_through(cached, H, det, first_frame, det.frames - 1, config.gate_px, config.score_cap_px)
+    score = scores.fair()
+    own_aed = scores.own_aed() if config.final_passes else float("nan")
     for _ in range(config.final_passes):
         pairs = segment_matches(det, H, frames, config)
         try:
             candidate = recalibrate(det, pairs, config)
         except DegenerateError:
             break
-        candidate_score = fair_score(candidate, det, frames, config.gate_px, config.score_cap_px)
-        candidate_aed = _own_pairs_aed(candidate, det, frames, config.gate_px)
+        candidate_scores = FrameScores(candidate).add(det, frames, config.gate_px, config.score_cap_px)
+        candidate_score, candidate_aed = candidate_scores.fair(), candidate_scores.own_aed()
         updated = candidate_score < score
         result.evolution.append(
             {
@@ -429,7 +497,7 @@ def _residual_entries(H: np.ndarray, det: DetectionSet, frames: range, gate: flo
 
 
 def _window_median_norm(log: list[Entry], frame: int, window: int) -> float:
-    recent = [e.residuals for e in log if e.frame > frame - window]
+    recent = [e.residuals for e in entries_from(log, frame - window + 1)]
     stacked = np.vstack(recent) if recent else np.zeros((0, 2))
     return float(np.linalg.norm(np.median(stacked, axis=0))) if len(stacked) >= 5 else float("inf")
 
@@ -465,7 +533,11 @@ def _recalibration_step(
     frame: int,
     config: RefineConfig,
     result: RefineResult,
-) -> np.ndarray:
+    cached: FrameScores | None,
+) -> tuple[np.ndarray, FrameScores | None]:
+    """Recalibrate from the accumulated pairs and keep the new H only if its fair score on frames
+    start_frame..frame is lower: (the H kept, its scores of those frames). cached: H_best's scores so far
+    (`scores_through`); a row of result.evolution either way."""
     xy = det.lidar_xy[[p[2] for p in accumulated]] if accumulated else np.zeros((0, 2))
     uv = det.camera_uv[[p[1] for p in accumulated]] if accumulated else np.zeros((0, 2))
     row: dict[str, float | int | bool] = {
@@ -486,32 +558,19 @@ def _recalibration_step(
             }
         )
         result.evolution.append(row)
-        return H_best
-    frames = list(range(start_frame, frame + 1))
-    score_new = fair_score(H_new, det, frames, config.gate_px, config.score_cap_px)
-    score_best = fair_score(H_best, det, frames, config.gate_px, config.score_cap_px)
+        return H_best, cached
+    new = FrameScores(H_new).add(det, range(start_frame, frame + 1), config.gate_px, config.score_cap_px)
+    best = scores_through(cached, H_best, det, start_frame, frame, config.gate_px, config.score_cap_px)
+    score_new, score_best = new.fair(), best.fair()
     updated = score_new < score_best
-    own_new = _own_pairs_aed(H_new, det, frames, config.gate_px)
-    own_best = _own_pairs_aed(H_best, det, frames, config.gate_px)
     row.update(
         {
-            "aed_new_px": own_new,
-            "aed_best_px": own_best,
+            "aed_new_px": new.own_aed(),
+            "aed_best_px": best.own_aed(),
             "score_new_px": score_new,
             "score_best_px": score_best,
             "updated": bool(updated),
         }
     )
     result.evolution.append(row)
-    return H_new if updated else H_best
-
-
-def _own_pairs_aed(H: np.ndarray, det: DetectionSet, frames: list[int], gate: float) -> float:
-    errors = []
-    for frame in frames:
-        uv = det.camera_uv[det.camera_rows[frame]]
-        xy = det.lidar_xy[det.lidar_rows[frame]]
-        lidar_index, camera_index = frame_matches(H, xy, uv, gate)
-        if len(lidar_index):
-            errors.append(reprojection_errors(H, xy[lidar_index], uv[camera_index]))
-    return aed(np.concatenate(errors)) if errors else float("nan")
+    return (H_new, new) if updated else (H_best, best)

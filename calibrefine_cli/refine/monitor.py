@@ -25,6 +25,7 @@ tens of frames (a group of tall vehicles); a 0.25 deg pan moves the image by ~6 
 
 from __future__ import annotations
 
+from bisect import bisect_left, bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,10 +68,29 @@ class ChangeMonitor:
         self.settings = settings
         self.image_size = image_size
         self.history: dict[int, dict[int, np.ndarray]] = {}  # frame -> region -> (2,) window shift
+        # the whole image's window shifts of the history, in its order: frames (n,) and shifts (n, 2), px
+        self.whole_frames = np.zeros(0, np.int64)
+        self.whole_shifts = np.zeros((0, 2))
+        self.wholes = 0  # rows of whole_frames and whole_shifts in use (their length is the capacity)
 
     def reset(self) -> None:
         """Forget the history (the H in force changed, or its log was rebuilt)."""
         self.history = {}
+        self.wholes = 0
+
+    def remember(self, frame: int, shifts: dict[int, np.ndarray]) -> None:
+        """Add a frame's window shifts to the history (a new frame, after every frame already there)."""
+        assert frame not in self.history, frame
+        self.history[frame] = shifts
+        if -1 not in shifts:
+            return
+        if self.wholes == len(self.whole_frames):  # grow by doubling: amortized O(1) per frame
+            capacity = max(64, 2 * self.wholes)
+            self.whole_frames = np.resize(self.whole_frames, capacity)
+            self.whole_shifts = np.resize(self.whole_shifts, (capacity, 2))
+        self.whole_frames[self.wholes] = frame
+        self.whole_shifts[self.wholes] = shifts[-1]
+        self.wholes += 1
 
     def region_of(self, points: np.ndarray) -> np.ndarray:
         """(K,) region index (row-major over regions x regions cells of the image) of (K, 2) pixel points."""
@@ -81,15 +101,23 @@ class ChangeMonitor:
         return np.asarray(row * count + column, np.int64)
 
     def test(self, log: list[Entry], frame: int) -> Verdict:
-        """The verdict on the window ending at `frame`; the log holds the frames under the H in force."""
-        for earlier in sorted(e.frame for e in log if e.frame < frame and e.frame not in self.history):
-            self.history[earlier] = self.window_shifts(log, earlier)
+        """The verdict on the window ending at `frame`; the log holds the frames under the H in force, one entry
+        per frame in frame order, and is only extended between calls (`reset` when it is rebuilt): the frames it
+        gained since the last call are tested first, in order, so that each has its place in the history."""
+        untested_frames: list[int] = []
+        for entry in reversed(log):  # the frames added since the last call are at the end
+            if entry.frame in self.history:
+                break
+            if entry.frame < frame:
+                untested_frames.append(entry.frame)
+        for earlier in reversed(untested_frames):
+            self.remember(earlier, self.window_shifts(log, earlier))
         current = self.window_shifts(log, frame)
-        self.history[frame] = current
+        self.remember(frame, current)
         window = self.settings.window
         untested = Verdict(0.0, np.zeros(2), -1, False)
         whole = current.get(-1)
-        past = np.array([h[-1] for f, h in self.history.items() if f <= frame - window and -1 in h])
+        past = self.whole_shifts[: self.wholes][self.whole_frames[: self.wholes] <= frame - window]
         if whole is None or len(past) < self.settings.null_windows * window:
             return untested
         spread = np.maximum(np.median(np.abs(past), axis=0) / 0.6745, 0.25)  # px floor: identical residuals
@@ -108,12 +136,14 @@ class ChangeMonitor:
         """Per region (-1: the whole image) with enough matches, the window's mean shift (2,) in pixels: the
         frames in (frame - window, frame] against the baseline before them."""
         window = self.settings.window
-        current = [e for e in log if frame - window < e.frame <= frame and len(e.points)]
+        current = [e for e in entries_between(log, frame - window, frame) if len(e.points)]
         # the baseline ends `gap_windows` windows before the tested one (0: right before it). A gap keeps a bump's
         # shift visible longer (the shifted frames join the baseline later) but also an older baseline, against
         # which traffic excursions stand out more: with 1, a stable 300-sweep bag (seed 801) raised a flag
         end = frame - (1 + self.settings.gap_windows) * window
-        baseline = [e for e in log if end - self.settings.baseline_frames < e.frame <= end and len(e.points)]
+        baseline = [
+            e for e in entries_between(log, end - self.settings.baseline_frames, end) if len(e.points)
+        ]
         if len(current) < window // 2 or len(baseline) < 2 * window:
             return {}
         reference_points = np.vstack([e.points for e in baseline])
@@ -136,3 +166,17 @@ class ChangeMonitor:
             if len(chosen) >= window:  # the median of the window's matches: a few objects cannot move it far
                 out[r] = np.median(chosen, axis=0)
         return out
+
+
+def entries_between(log: list[Entry], after: int, through: int) -> list[Entry]:
+    """The entries of a log in frame order whose frame lies in (after, through]."""
+    return log[bisect_right(log, after, key=entry_frame) : bisect_right(log, through, key=entry_frame)]
+
+
+def entries_from(log: list[Entry], first: int) -> list[Entry]:
+    """The entries of a log in frame order from frame `first` on."""
+    return log[bisect_left(log, first, key=entry_frame) :]
+
+
+def entry_frame(entry: Entry) -> int:
+    return entry.frame

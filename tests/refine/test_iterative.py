@@ -4,7 +4,14 @@ from calibrefine_cli.config import RefineConfig
 from calibrefine_cli.detect.motion import CameraMove
 from calibrefine_cli.geometry.homography import project, reprojection_errors
 from calibrefine_cli.io.detections import DetectionSet
-from calibrefine_cli.refine.iterative import frame_matches, iterative_refinement
+from calibrefine_cli.refine.iterative import (
+    FrameScores,
+    fair_score,
+    frame_matches,
+    iterative_refinement,
+    scores_through,
+)
+from calibrefine_cli.refine.monitor import ChangeMonitor, Entry, MonitorSettings
 from tests.detections import detection_set
 
 H_TRUE = np.array([[631.4, -516.0, 1270.5], [109.4, 23.2, 4576.7], [0.52, 0.11, 1.0]])
@@ -206,3 +213,51 @@ def test_a_second_move_while_the_first_awaits_verification_moves_the_projection_
     uv = project(moved, grid)
     inside = (uv[:, 0] > 0) & (uv[:, 0] < 1920) & (uv[:, 1] > 0) & (uv[:, 1] < 1080)
     assert reprojection_errors(result.H, grid[inside], uv[inside]).mean() < 1.5
+
+
+def test_scores_continued_from_a_cache_equal_scores_from_scratch() -> None:
+    """The recalibrations continue H_best's scores rather than score every frame again: the continued scores must
+    be exactly those from scratch, and a cache of another matrix or another first frame must not be used."""
+    det = synthetic(120, np.random.default_rng(5))
+    other = H_TRUE @ np.array([[1.01, 0.0, 0.2], [0.0, 0.99, 0.1], [0.0, 0.0, 1.0]])
+    gate, cap = 60.0, 40.0
+    fresh = FrameScores(other).add(det, range(10, 120), gate, cap)
+    cached = FrameScores(other).add(det, range(10, 60), gate, cap)
+    continued = scores_through(cached, other, det, 10, 119, gate, cap)
+    assert continued.frames == list(range(10, 120))
+    assert continued.fair() == fresh.fair() == fair_score(other, det, list(range(10, 120)), gate, cap)
+    assert continued.own_aed() == fresh.own_aed()
+    assert 1.0 < fresh.own_aed() < fresh.fair() < cap  # a matrix off the truth, with unmatched detections
+    truth = scores_through(
+        FrameScores(other).add(det, range(10, 60), gate, cap), H_TRUE, det, 10, 119, gate, cap
+    )
+    assert truth.fair() == FrameScores(H_TRUE).add(det, range(10, 120), gate, cap).fair() < fresh.fair()
+    later = scores_through(
+        FrameScores(other).add(det, range(0, 60), gate, cap), other, det, 10, 119, gate, cap
+    )
+    assert later.frames == list(range(10, 120)) and later.fair() == fresh.fair()
+
+
+def test_the_monitor_catching_up_on_a_log_gives_the_verdict_of_testing_it_frame_by_frame() -> None:
+    """After a reset the monitor first tests the frames of the log it has not seen, in order: its verdict on the
+    last frame must be the one it reaches testing every frame as it comes (here, a 15 px shift from frame 150)."""
+    rng = np.random.default_rng(2)
+    log = []
+    for frame in range(220):
+        points = rng.uniform([0, 0], [1920, 1080], (8, 2))
+        residuals = rng.normal(0, 2.0, (8, 2)) + (np.array([15.0, 0.0]) if frame >= 150 else 0.0)
+        log.append(Entry(frame, points, residuals))
+    settings = MonitorSettings(
+        window=20, baseline_frames=200, threshold=5.0, min_shift_px=4.0, regions=2, persist=1
+    )
+    as_they_come = ChangeMonitor(settings, (1920, 1080))
+    verdicts = [as_they_come.test(log[: frame + 1], frame) for frame in range(len(log))]
+    assert not any(v.statistic > settings.threshold for v in verdicts[:150])
+    assert verdicts[165].statistic > settings.threshold
+    for last in (100, 165, 219):
+        catching_up = ChangeMonitor(settings, (1920, 1080))
+        verdict = catching_up.test(log[: last + 1], last)
+        assert verdict.statistic == verdicts[last].statistic and verdict.tested == verdicts[last].tested
+        assert np.array_equal(verdict.shift, verdicts[last].shift)
+    as_they_come.reset()
+    assert as_they_come.test(log, 219).statistic == verdicts[219].statistic
