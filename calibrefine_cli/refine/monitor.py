@@ -14,8 +14,9 @@ error holds. The monitor computes m_t at every frame under the H in force, exact
 values of earlier windows (those ending at least one window before the tested one) are its null sample: the
 spread per axis is their median absolute value / 0.6745 (the scale of a zero-mean normal). A window whose
 shift lies over `threshold` spreads from zero (Mahalanobis norm, per axis), at least `min_shift_px` away, and is
-shared by the image's parts (of its `regions` x `regions` parts with matches, at least two shift at least half as
-far the same way: a moved camera moves the whole image, traffic that biases one part's residuals does not), for
+shared by the image's parts (of its `regions` x `regions` parts, at least two have a window's worth of matches and
+shift at least half as far the same way: a moved camera moves the whole image, traffic that biases one part's
+residuals does not; a scene too sparse for two parts never flags here), for
 `persist` frames with matches in a row, is a change. With fewer than `null_windows` windows of history nothing
 is tested.
 
@@ -123,12 +124,14 @@ class ChangeMonitor:
         spread = np.maximum(np.median(np.abs(past), axis=0) / 0.6745, 0.25)  # px floor: identical residuals
         statistic = float(np.hypot(*(whole / spread)))
         magnitude = float(np.hypot(*whole))
-        # a moved camera moves every part of the image: the regions that have matches must agree in direction
-        # (traffic that shifts the residuals of one part of the image, a queue of trucks, does not)
+        # a moved camera moves every part of the image: two regions with a window's worth of matches must agree in
+        # direction (traffic that shifts the residuals of one part of the image, a queue of trucks, does not). Where
+        # fewer regions have them (a sparse scene: two or three vehicles make a window), the residuals cannot tell a
+        # moved camera from traffic and do not flag; the moves the images show still do (detect/motion.py)
         direction = whole / max(magnitude, 1e-9)
         parts = [shift for region, shift in current.items() if region >= 0]
         agreeing = sum(float(shift @ direction) >= 0.5 * magnitude for shift in parts)
-        if magnitude < self.settings.min_shift_px or agreeing < min(2, len(parts)):
+        if magnitude < self.settings.min_shift_px or agreeing < min(2, self.settings.regions**2):
             statistic = min(statistic, self.settings.threshold)  # too small or too local to be a moved camera
         return Verdict(statistic, whole, -1, True, whole)
 

@@ -261,3 +261,27 @@ def test_the_monitor_catching_up_on_a_log_gives_the_verdict_of_testing_it_frame_
         assert np.array_equal(verdict.shift, verdicts[last].shift)
     as_they_come.reset()
     assert as_they_come.test(log, 219).statistic == verdicts[219].statistic
+
+
+def test_a_shift_that_only_one_part_of_the_image_has_matches_for_is_not_a_flag() -> None:
+    """A sparse scene: every match lies in one quarter of the image, so a window is two or three vehicles and no
+    second part can show that the whole image moved. The same 15 px shift that flags when the matches cover the
+    image must not exceed the threshold there (a stable 3,000-sweep bag got a false flag that way)."""
+    rng = np.random.default_rng(4)
+    settings = MonitorSettings(
+        window=20, baseline_frames=200, threshold=5.0, min_shift_px=4.0, regions=2, persist=1
+    )
+
+    def largest_statistic(high: tuple[float, float]) -> float:
+        monitor = ChangeMonitor(settings, (1920, 1080))
+        log = []
+        statistics = []
+        for frame in range(220):
+            points = rng.uniform([0, 0], high, (8, 2))
+            residuals = rng.normal(0, 2.0, (8, 2)) + (np.array([15.0, 0.0]) if frame >= 150 else 0.0)
+            log.append(Entry(frame, points, residuals))
+            statistics.append(monitor.test(log, frame).statistic)
+        return max(statistics)
+
+    assert largest_statistic((1920, 1080)) > 2 * settings.threshold
+    assert largest_statistic((900, 500)) <= settings.threshold
