@@ -71,9 +71,8 @@ class FrameScores:
 
     H: np.ndarray  # (3, 3)
     frames: list[int] = field(default_factory=list)
-    distance_sums: list[float] = field(
-        default_factory=list
-    )  # per frame with detections: sum of min(d, cap), px
+    # per scored frame with camera detections: the sum over them of min(matched distance, cap), px
+    distance_sums: list[float] = field(default_factory=list)
     detections: int = 0  # camera detections of the scored frames
     errors: list[np.ndarray] = field(default_factory=list)  # per frame with matches: (K,) distances, px
 
@@ -173,9 +172,8 @@ class _Run:
     persisted: int = 0
     segment_start: int = 0  # first frame of the H in force (moves on at a verified flag)
     camera_moves: dict[int, np.ndarray] = field(default_factory=dict)  # first frame -> image shift (2,) px
-    best_scores: FrameScores | None = (
-        None  # H_best's scores of the frames since start_frame, at recalibrations
-    )
+    # H_best's scores of the frames since start_frame, as the last recalibration left them
+    best_scores: FrameScores | None = None
 
     def rebaseline(self, first: int, frame: int) -> None:
         """The monitor's baseline: frames first..frame re-matched under the H in force."""
