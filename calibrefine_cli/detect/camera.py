@@ -48,6 +48,21 @@ def temporal_median(frames: np.ndarray, bands: int = 32) -> np.ndarray:
     return np.concatenate(parts, axis=0)
 
 
+def connected_components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """8-connected components of an (H, W) uint8 mask: (count with the background, (H, W) labels, (count, 5)
+    int32 stats x, y, w, h, area), as `cv2.connectedComponentsWithStats`.
+
+    The labels are 16-bit whenever they fit (OpenCV raises past 65,534 components; then 32-bit): the same labels
+    and stats, measured 3x faster on 960 x 540 masks."""
+    import cv2
+
+    try:
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
+    except cv2.error:
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    return count, labels, stats
+
+
 def channel_max(image: np.ndarray) -> np.ndarray:
     """(H, W) uint8 largest of the three channels of an (H, W, 3) uint8 image (numpy's max over axis 2 is ~10x
     slower than OpenCV's)."""
@@ -166,10 +181,8 @@ class BackgroundModel:
     def detect(self, frame: np.ndarray) -> CameraDetections:
         """Boxes of the foreground blobs: side-by-side fragments of one object merged, blobs of two
         differently colored objects split (see `_merge_fragments` and `_split`)."""
-        import cv2
-
         mask, normalized = self._foreground(frame)
-        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        _, labels, stats = connected_components(mask)
         scale = self.config.scale
         boxes, scores = [], []
         size_factor = self.full_size[0] / 1920.0  # size limits are stated for a 1920 px wide image
@@ -221,7 +234,7 @@ class BackgroundModel:
                 assert chroma is not None
                 x, y, w, h = (int(v) for v in stats[i, :4])
                 inside = labels[y : y + h, x : x + w] == i
-                means[i] = chromaticity(chroma[y : y + h, x : x + w])[inside].mean(axis=0)
+                means[i] = inside_pixels(chromaticity(chroma[y : y + h, x : x + w]), inside).mean(axis=0)
             return means[i]
 
         parent = {i: i for i in kept}
@@ -232,20 +245,19 @@ class BackgroundModel:
                 i = parent[i]
             return i
 
-        for a_index, a in enumerate(kept):
-            ax, ay, aw, ah = (int(v) for v in stats[a, :4])
-            for b in kept[a_index + 1 :]:
-                bx, by, bw, bh = (int(v) for v in stats[b, :4])
-                rows = min(ay + ah, by + bh) - max(ay, by)
-                horizontal_gap = max(bx - (ax + aw), ax - (bx + bw))
-                if rows < 0.6 * min(ah, bh) or horizontal_gap > gap:
-                    continue
-                if (
-                    chroma is not None
-                    and float(np.linalg.norm(mean_chroma(a) - mean_chroma(b))) >= self.config.split_chroma
-                ):
-                    continue
-                parent[root(b)] = root(a)
+        # every pair of kept components at once: the rows they share, and the horizontal gap between them, pixels
+        x, y, w, h = stats[kept, :4].astype(np.int64).T
+        shared_rows = np.minimum.outer(y + h, y + h) - np.maximum.outer(y, y)
+        horizontal_gap = np.maximum(np.subtract.outer(x, x + w).T, np.subtract.outer(x, x + w))
+        beside = (shared_rows >= 0.6 * np.minimum.outer(h, h)) & (horizontal_gap <= gap)
+        for a_index, b_index in np.argwhere(np.triu(beside, 1)).tolist():  # in the order of the kept list
+            a, b = kept[a_index], kept[b_index]
+            if (
+                chroma is not None
+                and float(np.linalg.norm(mean_chroma(a) - mean_chroma(b))) >= self.config.split_chroma
+            ):
+                continue
+            parent[root(b)] = root(a)
         groups: dict[int, list[int]] = {}
         for i in kept:
             groups.setdefault(root(i), []).append(i)
@@ -263,7 +275,7 @@ class BackgroundModel:
         """
         import cv2
 
-        pixels = chroma[blob]
+        pixels = inside_pixels(chroma, blob)
         if len(pixels) < 8:
             return []
         criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
@@ -279,7 +291,7 @@ class BackgroundModel:
             region = np.zeros(blob.shape, np.uint8)
             region[blob] = (nearest == cluster).astype(np.uint8) * 255  # False/True = cluster 0/1
             opened = cv2.morphologyEx(region, cv2.MORPH_OPEN, self.open_kernel)
-            count, _, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+            count, _, stats = connected_components(opened)
             for index in range(1, count):
                 x, y, w, h, area = stats[index]
                 if (
@@ -298,6 +310,12 @@ def is_monochrome(image: np.ndarray, tolerance: int = 2) -> bool:
     sample = image[::4, ::4].astype(np.int16)
     spread = sample.max(axis=2) - sample.min(axis=2)
     return bool(np.percentile(spread, 99) <= tolerance)
+
+
+def inside_pixels(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, C) values of an (H, W, C) image at the N true pixels of an (H, W) bool mask, in row order: `image[mask]`,
+    ~10x faster on blob-sized windows."""
+    return np.compress(mask.reshape(-1), image.reshape(-1, image.shape[2]), axis=0)
 
 
 def _squared_distance(points: np.ndarray, center: np.ndarray) -> np.ndarray:

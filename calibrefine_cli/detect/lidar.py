@@ -286,12 +286,24 @@ def merge_fragments(
     xy = [points[g, :2].astype(np.float64) for g in groups]
     low = np.array([c.min(axis=0) for c in xy])
     high = np.array([c.max(axis=0) for c in xy])
-    direction = np.array([c.mean(axis=0) for c in xy])
-    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
-    distance = np.array([np.median(np.hypot(c[:, 0], c[:, 1])) for c in xy])
-    height = np.array([np.median(points[g, 2]) for g in groups])
+    gap_limit = config.fragment_gap_m
+    # bounding boxes more than the gap apart on an axis, for every pair at once: (G, G), [i, j] = low[i] - high[j]
+    apart = (low[:, None, :] - high[None, :, :] > gap_limit).any(axis=2)
+    candidates = np.argwhere(np.triu(~(apart | apart.T), 1))  # (i, j), i < j, in row order
+    if not len(candidates):
+        return groups
+    # the other summaries only of the clusters in a candidate pair (most are not)
+    direction = np.zeros((len(groups), 2))
+    distance, height = np.zeros(len(groups)), np.zeros(len(groups))
+    one_ring = np.zeros(len(groups), bool)
     rings = points[:, 4].astype(np.int64)
-    one_ring = np.array([rings[g[0]] >= 0 and bool(np.all(rings[g] == rings[g[0]])) for g in groups])
+    for k in np.unique(candidates).tolist():
+        c, g = xy[k], groups[k]
+        direction[k] = c.mean(axis=0)
+        distance[k] = middle_value(np.hypot(c[:, 0], c[:, 1]))
+        height[k] = middle_value(points[g, 2])
+        one_ring[k] = rings[g[0]] >= 0 and bool(np.all(rings[g] == rings[g[0]]))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
     parent = list(range(len(groups)))
 
     def root(index: int) -> int:
@@ -300,38 +312,51 @@ def merge_fragments(
             index = parent[index]
         return index
 
-    gap_limit = config.fragment_gap_m
-    # bounding boxes more than the gap apart on an axis, for every pair at once: (G, G), [i, j] = low[i] - high[j]
-    apart = (low[:, None, :] - high[None, :, :] > gap_limit).any(axis=2)
-    close = ~(apart | apart.T)
-    for i in range(len(groups)):
-        for j in (np.flatnonzero(close[i, i + 1 :]) + i + 1).tolist():
-            near, far = (i, j) if distance[i] <= distance[j] else (j, i)
-            least_rise = config.fragment_line_min_rise_m if one_ring[far] else config.fragment_min_rise_m
-            if height[far] - height[near] < least_rise:
-                continue
-            # azimuth spans measured from the near fragment's direction (no wrap-around)
-            reference = direction[near]
-            spans = []
-            for k in (near, far):
-                angle = np.arctan2(reference[0] * xy[k][:, 1] - reference[1] * xy[k][:, 0], xy[k] @ reference)
-                spans.append((angle.min(), angle.max()))
-            shared = min(spans[0][1], spans[1][1]) - max(spans[0][0], spans[1][0])
-            narrower = max(min(spans[0][1] - spans[0][0], spans[1][1] - spans[1][0]), 1e-4)
-            if shared / narrower < config.fragment_azimuth_overlap:
-                continue
-            gap, _ = cKDTree(xy[near]).query(xy[far], k=1)
-            if gap.min() >= gap_limit:
-                continue
-            members = np.concatenate([xy[near], xy[far]]).astype(np.float32)
-            _, (w, h), _ = cv2.minAreaRect(members)
-            if min(w, h) > config.fragment_max_width_m or max(w, h) > config.fragment_max_length_m:
-                continue
-            parent[root(i)] = root(j)
+    for i, j in candidates.tolist():
+        near, far = (i, j) if distance[i] <= distance[j] else (j, i)
+        least_rise = config.fragment_line_min_rise_m if one_ring[far] else config.fragment_min_rise_m
+        if height[far] - height[near] < least_rise:
+            continue
+        # azimuth spans measured from the near fragment's direction (no wrap-around)
+        reference = direction[near]
+        spans = []
+        for k in (near, far):
+            angle = np.arctan2(reference[0] * xy[k][:, 1] - reference[1] * xy[k][:, 0], xy[k] @ reference)
+            spans.append((angle.min(), angle.max()))
+        shared = min(spans[0][1], spans[1][1]) - max(spans[0][0], spans[1][0])
+        narrower = max(min(spans[0][1] - spans[0][0], spans[1][1] - spans[1][0]), 1e-4)
+        if shared / narrower < config.fragment_azimuth_overlap:
+            continue
+        gap, _ = cKDTree(xy[near]).query(xy[far], k=1)
+        if gap.min() >= gap_limit:
+            continue
+        members = np.concatenate([xy[near], xy[far]]).astype(np.float32)
+        _, (w, h), _ = cv2.minAreaRect(members)
+        if min(w, h) > config.fragment_max_width_m or max(w, h) > config.fragment_max_length_m:
+            continue
+        parent[root(i)] = root(j)
     joined: dict[int, list[np.ndarray]] = {}
     for index, group in enumerate(groups):
         joined.setdefault(root(index), []).append(group)
     return [np.sort(np.concatenate(parts)) for parts in joined.values()]
+
+
+def middle_value(values: np.ndarray) -> np.floating:
+    """The median of a non-empty (N,) float array without NaN, in its dtype: `np.median(values)`, to the bit, at a
+    fraction of its cost on the few hundred points of a cluster."""
+    half = len(values) // 2
+    if len(values) % 2:
+        return np.partition(values, half)[half]
+    low, high = np.partition(values, (half - 1, half))[half - 1 : half + 1]
+    return (low + high) / 2
+
+
+def point_sample(picked: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """(P, 4) float32 sample of picked (P, >= 4) points: x, y, z relative to `center` (3,), m, and intensity / 100."""
+    sample = np.empty((len(picked), 4), np.float32)
+    sample[:, :3] = picked[:, :3] - center
+    sample[:, 3] = picked[:, 3] / 100.0
+    return sample
 
 
 def weighted_dbscan(points: np.ndarray, weights: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
@@ -381,9 +406,7 @@ def summarize_clusters(
             continue
         center = cluster[:, :3].mean(axis=0)
         choice = rng.choice(len(cluster), config.sample_points, replace=len(cluster) < config.sample_points)
-        sample = np.column_stack([cluster[choice, :3] - center, cluster[choice, 3] / 100.0]).astype(
-            np.float32
-        )
+        sample = point_sample(cluster[choice], center)
         kept.append(
             (
                 center,
@@ -433,9 +456,7 @@ def clusters_from_boxes(
         if len(members):
             intensity.append((float(members[:, 3].mean()), float(members[:, 3].std())))
             choice = rng.choice(len(members), sample_points, replace=len(members) < sample_points)
-            samples.append(
-                np.column_stack([members[choice, :3] - center, members[choice, 3] / 100.0]).astype(np.float32)
-            )
+            samples.append(point_sample(members[choice], center))
         else:
             intensity.append((0.0, 0.0))
             samples.append(np.zeros((sample_points, 4), np.float32))

@@ -170,6 +170,51 @@ def test_temporal_median_matches_numpy() -> None:
     np.testing.assert_array_equal(temporal_median(frames[:, :1]), np.median(frames[:, :1], axis=0))
 
 
+def test_middle_value_is_numpys_median_to_the_bit() -> None:
+    from calibrefine_cli.detect.lidar import middle_value
+
+    rng = np.random.default_rng(6)
+    for dtype in (np.float32, np.float64):
+        for count in (1, 2, 3, 8, 9, 255, 256, 1001):
+            for _ in range(20):
+                values = (rng.standard_normal(count) * 10 ** rng.uniform(-3, 3)).astype(dtype)
+                if rng.random() < 0.3:
+                    values = np.round(values, 1)  # ties
+                median = middle_value(values)
+                assert median.dtype == dtype and median == np.median(values), (dtype, count)
+
+
+def test_connected_components_are_opencvs_32_bit_ones_however_many_there_are() -> None:
+    import cv2
+
+    from calibrefine_cli.detect.camera import connected_components
+
+    rng = np.random.default_rng(7)
+    blobs = cv2.morphologyEx(
+        ((rng.random((540, 960)) < 0.45) * 255).astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)
+    )
+    grid = np.zeros((600, 600), np.uint8)
+    grid[::2, ::2] = 255  # 90,000 single pixels: more than 16-bit labels hold
+    for mask in (blobs, grid, np.zeros((30, 40), np.uint8)):
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+        fast_count, fast_labels, fast_stats = connected_components(mask)
+        assert fast_count == count and np.array_equal(fast_stats, stats)
+        assert np.array_equal(fast_labels.astype(np.int64), labels)
+    assert connected_components(grid)[0] == 90_001
+
+
+def test_inside_pixels_are_boolean_indexing() -> None:
+    from calibrefine_cli.detect.camera import inside_pixels
+
+    rng = np.random.default_rng(8)
+    image = rng.random((37, 23, 2)).astype(np.float32)
+    for mask in (rng.random((37, 23)) < 0.4, np.zeros((37, 23), bool), np.ones((37, 23), bool)):
+        np.testing.assert_array_equal(inside_pixels(image, mask), image[mask])
+    window = rng.integers(0, 256, (50, 60, 3), dtype=np.uint8)[5:45, 7:50]  # a view, not contiguous
+    mask = rng.random((40, 43)) < 0.5
+    np.testing.assert_array_equal(inside_pixels(window, mask), window[mask])
+
+
 def test_weighted_dbscan_gives_scikit_learns_labels() -> None:
     from sklearn.cluster import DBSCAN
 
