@@ -298,11 +298,11 @@ def merge_fragments(
     one_ring = np.zeros(len(groups), bool)
     rings = points[:, 4].astype(np.int64)
     for k in np.unique(candidates).tolist():
-        c, g = xy[k], groups[k]
-        direction[k] = c.mean(axis=0)
-        distance[k] = middle_value(np.hypot(c[:, 0], c[:, 1]))
-        height[k] = middle_value(points[g, 2])
-        one_ring[k] = rings[g[0]] >= 0 and bool(np.all(rings[g] == rings[g[0]]))
+        cluster_xy, members = xy[k], groups[k]
+        direction[k] = cluster_xy.mean(axis=0)
+        distance[k] = middle_value(np.hypot(cluster_xy[:, 0], cluster_xy[:, 1]))
+        height[k] = middle_value(points[members, 2])
+        one_ring[k] = rings[members[0]] >= 0 and bool(np.all(rings[members] == rings[members[0]]))
     direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
     parent = list(range(len(groups)))
 

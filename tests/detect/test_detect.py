@@ -174,10 +174,11 @@ def test_middle_value_is_numpys_median_to_the_bit() -> None:
     from calibrefine_cli.detect.lidar import middle_value
 
     rng = np.random.default_rng(6)
-    for dtype in (np.float32, np.float64):
+    dtypes: tuple[type[np.floating], ...] = (np.float32, np.float64)
+    for dtype in dtypes:
         for count in (1, 2, 3, 8, 9, 255, 256, 1001):
             for _ in range(20):
-                values = (rng.standard_normal(count) * 10 ** rng.uniform(-3, 3)).astype(dtype)
+                values: np.ndarray = (rng.standard_normal(count) * 10 ** rng.uniform(-3, 3)).astype(dtype)
                 if rng.random() < 0.3:
                     values = np.round(values, 1)  # ties
                 median = middle_value(values)
