@@ -582,7 +582,10 @@ def refine(
 
 # the options of `calib report`
 ReportWorksOption = Annotated[
-    list[Path] | None, typer.Argument(help="With --compare: the work directories to compare.")
+    list[Path] | None,
+    typer.Argument(
+        help="The work directory of a finished run (as --work); with --compare, the ones to compare."
+    ),
 ]
 ReportWorkOption = Annotated[
     Path | None, typer.Option("--work", "-w", help="Work directory of a finished run.")
@@ -711,10 +714,14 @@ def report(
         if regressed:
             raise QualityGateError("; ".join(regressed))
     else:
-        if works:
-            raise InputError("work directories as arguments need --compare; for one run use --work DIR")
+        if works and (len(works) > 1 or work is not None):
+            raise InputError(
+                "several work directories need --compare (calib report --compare DIR ...); report one run with "
+                "calib report DIR"
+            )
+        work = work if work is not None else (works[0] if works else None)
         if work is None:
-            raise InputError("give the run to report on: calib report --work DIR")
+            raise InputError("give the run to report on: calib report DIR")
         target_out = out or WorkDir(work).report
         frames = FrameOptions.named(parent_frame, child_frame, inverse)
         runs = [build_report(work, target_out, camera_info, force, figures, frames, mcap)]
