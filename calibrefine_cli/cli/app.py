@@ -683,6 +683,7 @@ def report(
     mcap: ReportMcapOption = None,
     force: ForceOption = False,
     json_output: JsonOption = False,
+    quiet: QuietOption = False,
 ) -> None:
     """HTML report, metrics.json, Markdown summary, ROS exports and CI gates for finished runs."""
     from calibrefine_cli.cli.options import check_bounds, gate_bounds
@@ -706,6 +707,7 @@ def report(
         ("--max-regression", max_regression, 0.0, math.inf),
     )
     bounds = gate_dict(max_aed, max_rmse, min_confidence, min_pairs, min_coverage)
+    console.quiet = quiet
     if compare:
         compared, runs = compare_inputs(compare_targets(works, work, baseline, max_regression), baseline)
         console.print(compare_table(compared))

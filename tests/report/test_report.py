@@ -223,16 +223,19 @@ def test_bad_camera_info_is_an_input_error() -> None:
         camera_info_from_yaml("image_width: 640\n")
 
 
-def test_a_work_dir_given_as_the_argument_is_reported_as_with_work(
+def test_a_work_dir_given_as_the_argument_is_reported_as_with_work_and_q_silences_it(
     finished_run: Path, tmp_path: Path
 ) -> None:
     by_option = calib(
         "report", "--work", str(finished_run), "--out", str(tmp_path / "a"), "--no-figures", "--json"
     )
-    by_argument = calib("report", str(finished_run), "--out", str(tmp_path / "b"), "--no-figures", "--json")
+    by_argument = calib(
+        "report", str(finished_run), "--out", str(tmp_path / "b"), "--no-figures", "--json", "-q"
+    )
     assert by_option.returncode == 0 and by_argument.returncode == 0, by_argument.stderr
     assert json.loads(by_argument.stdout)["aed_px"] == json.loads(by_option.stdout)["aed_px"]
     assert (tmp_path / "b" / "report.html").is_file()
+    assert "report:" in by_option.stderr and by_argument.stderr.strip() == ""  # -q: no summary line
     two = calib("report", str(finished_run), str(finished_run), "--out", str(tmp_path / "c"))
     assert two.returncode == 2 and "--compare" in two.stderr and len(two.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "c").exists()
