@@ -135,14 +135,20 @@ def simulate(
     ] = 0.0,
     image_format: SimulateImageFormatOption = "jpeg",
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
-    bag_format: Annotated[str, typer.Option("--format", help="mcap | db3 | bag (ROS1).")] = "mcap",
+    bag_format: Annotated[
+        str | None,
+        typer.Option(
+            "--format",
+            help="mcap, db3 or bag (ROS1); by default the --out name says: .bag is ROS1, .db3 db3, else mcap.",
+        ),
+    ] = None,
     compress: Annotated[bool, typer.Option(help="zstd-compress messages (ROS2 bags).")] = False,
     force: ForceOption = False,
     json_output: JsonOption = False,
     quiet: QuietOption = False,
 ) -> None:
     """Simulate an intersection into a real bag with exact ground truth beside it."""
-    from calibrefine_cli.sim.simulate import SimConfig
+    from calibrefine_cli.sim.simulate import SimConfig, bag_format_for
     from calibrefine_cli.sim.simulate import simulate as run_simulation
 
     config = SimConfig(
@@ -169,7 +175,7 @@ def simulate(
         bump_tilt_deg=bump_tilt if bump_frame is not None else 0.0,
         image_format=image_format,
         jpeg_quality=jpeg_quality,
-        bag_format=bag_format,
+        bag_format=bag_format_for(out, bag_format),
         compress=compress,
     )
     console.quiet = quiet

@@ -298,6 +298,27 @@ class _BagSink:
         self.writer.close()
 
 
+SUFFIX_FORMATS = {".bag": "bag", ".mcap": "mcap", ".db3": "db3"}
+FORMAT_NAMES = {"bag": "a ROS1 bag", "mcap": "an MCAP bag", "db3": "a ROS2 SQLite bag"}
+
+
+def bag_format_for(out: Path, requested: str | None) -> str:
+    """The bag format to write at `out`: `requested` (--format), else the one its suffix names (.bag: ROS1, .db3:
+    a ROS2 SQLite bag, otherwise mcap). A suffix that names another format than the requested one is an InputError:
+    `--out site.bag --format mcap` would make an MCAP folder named like a ROS1 file."""
+    implied = SUFFIX_FORMATS.get(out.suffix)
+    if requested is None:
+        return implied or "mcap"
+    if implied is not None and implied != requested:
+        suffix = next(suffix for suffix, name in SUFFIX_FORMATS.items() if name == requested)
+        folder = "" if requested == "bag" else " or a folder"
+        raise InputError(
+            f"{out}: its name says {FORMAT_NAMES[implied]} but --format is {requested}; drop --format, or name "
+            f"the bag {out.stem}{suffix}{folder}"
+        )
+    return requested
+
+
 def _check_config(config: SimConfig, out: Path) -> None:
     """An InputError for an option outside its range (the message names the option)."""
     if config.bag_format not in FORMATS:

@@ -110,6 +110,11 @@ OPTION_CASES = [
     (["simulate", "--out", "B", "--lidar-rate", "0"], "--lidar-rate 0"),
     (["simulate", "--out", "B", "--camera-height", "nan"], "--camera-height nan"),
     (["simulate", "--out", "B", "--min-elevation", "20"], "--min-elevation"),
+    (
+        ["simulate", "--out", "B.bag", "--format", "mcap"],
+        "B.bag: its name says a ROS1 bag but --format is mcap",
+    ),
+    (["simulate", "--out", "B.mcap", "--format", "db3"], "B.mcap: its name says an MCAP bag"),
 ]
 
 
@@ -124,7 +129,8 @@ def test_an_option_outside_its_range_exits_2_naming_it(
     monkeypatch.chdir(tmp_path)
     code, stderr = calib_here(monkeypatch, capsys, *args)
     assert_one_line_error(code, stderr, named)
-    assert not (tmp_path / "W").exists() and not (tmp_path / "B").exists()  # refused before any work
+    # refused before any work
+    assert not any((tmp_path / name).exists() for name in ("W", "B", "B.bag", "B.mcap"))
 
 
 # ---------------------------------------------------------------------------------------------- config files

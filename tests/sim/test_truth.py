@@ -80,6 +80,25 @@ def test_out_ending_in_mcap_is_one_mcap_file_with_its_truth_beside_it(tmp_path: 
         assert {c.topic for c in reader.connections} >= {"/camera/image/compressed", "/lidar/points"}
 
 
+def test_calib_simulate_takes_the_bag_format_from_the_out_name(tmp_path: Path) -> None:
+    """`calib simulate --out site.bag` writes a ROS1 bag file (it used to write an MCAP folder named site.bag,
+    which no reader opens as a ROS1 bag); a folder name stays MCAP."""
+    from calibrefine_cli.io.bag import open_bag
+    from tests.conftest import run_calib
+
+    small = ["--seed", "1", "--frames", "3", "--width", "160", "--height", "120", "--channels", "8"]
+    small += ["--azimuth-steps", "180", "--objects", "2", "-q"]
+    for name in ("site.bag", "folder"):
+        result = run_calib("simulate", "--out", str(tmp_path / name), *small)
+        assert result.returncode == 0, result.stderr
+    assert (tmp_path / "site.bag").is_file() and (tmp_path / "site.truth.json").is_file()
+    assert (tmp_path / "site.bag").read_bytes()[:13] == b"#ROSBAG V2.0\n"
+    assert (tmp_path / "folder" / "folder.mcap").is_file()
+    for bag in (tmp_path / "site.bag", tmp_path / "folder"):
+        with open_bag(bag) as reader:
+            assert {c.topic for c in reader.connections} >= {"/camera/image/compressed", "/lidar/points"}
+
+
 def test_a_bump_pans_then_tilts_the_camera_about_its_own_axes() -> None:
     from calibrefine_cli.sim.simulate import _bumped
 
