@@ -6,7 +6,7 @@ import os
 import sys
 from importlib import metadata
 
-__version__ = "0.3.10"
+__version__ = "0.3.11"
 
 # numpy's dispatch targets above AVX2, by numpy release: 2.4 groups them, earlier releases name each
 AVX512_TARGETS_GROUPED = "X86_V4 AVX512_ICL AVX512_SPR"

@@ -325,7 +325,7 @@ def _clock_offset(
     implies and whether it is large and certain enough to warn of; None without enough moving matches, and for a
     joint work dir (each capture has its own clock and --time-offset: calibrate one alone to measure it)."""
     from calibrefine_cli.io.artifacts import read_table
-    from calibrefine_cli.refine.clock import clock_offset_of
+    from calibrefine_cli.refine.clock import clock_metrics, clock_offset_of
 
     frames = read_table(WorkDir(work).frames)
     stamps = np.asarray(frames["cloud_stamp_ns"], np.int64)
@@ -337,18 +337,7 @@ def _clock_offset(
     estimate = clock_offset_of(det, H, pairs, (stamps - stamps.min()) / 1e9, capture, gap, scale)
     if estimate is None:
         return None
-    applied = config.extract.time_offset_s
-    warning = config.refine.clock_warning_s
-    return {
-        **estimate.to_dict(),
-        "time_offset_applied_s": applied,
-        "suggested_time_offset_s": round(applied + estimate.offset_s, 3),
-        "significant": bool(
-            warning > 0
-            and abs(estimate.offset_s) >= warning
-            and abs(estimate.offset_s) >= 4 * estimate.standard_error_s
-        ),
-    }
+    return clock_metrics(estimate, config.extract.time_offset_s, config.refine.clock_warning_s)
 
 
 @holds_work_lock

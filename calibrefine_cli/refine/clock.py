@@ -79,6 +79,17 @@ def warrants_warning(estimate: ClockOffset, warning_s: float) -> bool:
     )
 
 
+def clock_metrics(estimate: ClockOffset, applied_s: float, warning_s: float) -> dict[str, Any]:
+    """The refine metrics' `clock_offset`: the estimate, the --time-offset already applied (s), the total one it
+    implies (`suggested_time_offset_s`) and whether to warn of it (`significant`: `warrants_warning`, both fits)."""
+    return {
+        **estimate.to_dict(),
+        "time_offset_applied_s": applied_s,
+        "suggested_time_offset_s": round(applied_s + estimate.offset_s, 3),
+        "significant": warrants_warning(estimate, warning_s),
+    }
+
+
 def pair_velocities(
     lidar_xy: np.ndarray,
     lidar_rows: list[np.ndarray],

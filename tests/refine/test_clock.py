@@ -123,6 +123,23 @@ def test_boxes_that_lead_their_objects_by_a_length_are_not_a_clock_error() -> No
     assert not warrants_warning(found, 0.05)
 
 
+def test_the_refine_metrics_warn_only_where_both_fits_agree() -> None:
+    """`clock_metrics` (what the refine stage writes) flags the offset by `warrants_warning`, not by the plain fit
+    alone: until 0.3.11 the stage read only the plain fit, and a lead of the boxes was warned of as a clock error."""
+    from calibrefine_cli.refine.clock import clock_metrics
+
+    lead = fitted(0.0, lane_speeds=MIXED_SPEEDS, lead_m=0.7)
+    clock = fitted(-0.08, lane_speeds=MIXED_SPEEDS)
+    assert lead is not None and clock is not None
+    # the plain fit alone warns of the lead
+    assert abs(lead.offset_s) > 0.05 and abs(lead.offset_s) > 4 * lead.standard_error_s
+    assert not clock_metrics(lead, 0.0, 0.05)["significant"]
+    metrics = clock_metrics(clock, 0.02, 0.05)
+    assert metrics["significant"]
+    assert metrics["suggested_time_offset_s"] == pytest.approx(0.02 + clock.offset_s, abs=1e-3)
+    assert metrics["time_offset_applied_s"] == 0.02 and metrics["lead_m"] == round(clock.lead_m, 3)
+
+
 def test_traffic_at_one_speed_cannot_tell_a_clock_error_from_a_lead_and_gets_no_warning() -> None:
     found = fitted(-0.08)  # every lane at 10 m/s: an offset is a lead of 0.8 m
     assert found is not None
