@@ -141,6 +141,7 @@ def line(name: str, row: dict[str, Any]) -> str:
     clock = row.get("clock") or {}
     if clock.get("significant"):
         text += f"; clock warning: --time-offset {clock['suggested_time_offset_s']:g}"
+        text += "" if clock.get("confirmed", True) else " (not confirmed beside a lead)"
     if row["exit"] != 0 or "moving" not in row:
         return text
     moving = row["moving"]

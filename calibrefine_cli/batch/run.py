@@ -129,13 +129,20 @@ def calibrate_bag(task: BagTask) -> BagResult:
         confidence=evidence.get("confidence"),
         H=[float(value) for row in summary["H"] for value in row],
         matcher=task.config.match.model or "label-free",
-        note=task.note,
+        note="; ".join(filter(None, [task.note, _clock_note(clock)])),
         seconds=round(time.perf_counter() - started, 2),
         report=report_path,
         truth_aed_px=truth_stage["aed_px"] if truth_stage else None,
         clock_offset_s=clock.get("offset_s"),
         suggested_time_offset_s=clock["suggested_time_offset_s"] if clock.get("significant") else None,
     )
+
+
+def _clock_note(clock: dict[str, Any]) -> str:
+    """The summary row's word on a clock warning that the fit beside a lead of the boxes does not confirm."""
+    if clock.get("significant") and not clock.get("confirmed", True):
+        return "the clock warning is not confirmed beside a lead of the boxes: check the camera's stamps"
+    return ""
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,13 @@ they move. A low camera sees the near end of a vehicle larger than the far end, 
 near end, and where the traffic in view mostly drives one way that lead reads as an offset (a 4.5 m camera, turned
 away from the LiDAR, with exact stamps: -57 +- 7 ms on its detections and -66 ms on its true pairs). Such a lead
 does not grow with speed, a clock error does. So the offset is fitted a second time with a lead along each moving
-object's heading beside it, the same for every object whatever its speed (`lead_m`), and a warning
-(`warrants_warning`) needs both fits to agree: traffic at one speed cannot tell the two apart, and gets none.
+object's heading beside it, the same for every object whatever its speed (`lead_m`). The warning is the plain
+fit's (`warrants_warning`); it is `confirmed` where the fit beside the lead says the same (`confirms`), and an
+unconfirmed one says that the boxes, not the clock, may be what it measures. Traffic at one speed cannot tell the
+two apart, and is never confirmed. Why not warn only where both agree: over 16 simulated bags with stamps 80 ms late
+or 60 ms early, the plain fit warned of 6 and both fits of 4; over about 140 without an offset, the plain fit warned
+of 2 and both fits of 1 (docs/short_captures.md). A missed offset costs more (a rerun with it took one bag from
+1.48x to 1.02x the floor) than a needless rerun (1.71x to 1.76x on the false warning both fits gave).
 """
 
 from __future__ import annotations
@@ -63,30 +68,37 @@ class ClockOffset:
         }
 
 
+def _beyond(offset_s: float, standard_error_s: float, warning_s: float) -> bool:
+    """An offset of at least `warning_s` and 4 standard errors (never when `warning_s` is 0)."""
+    return bool(warning_s > 0 and abs(offset_s) >= warning_s and abs(offset_s) >= 4 * standard_error_s)
+
+
 def warrants_warning(estimate: ClockOffset, warning_s: float) -> bool:
-    """Whether the image stamps are off by enough, and surely enough, to warn of: the offset is at least `warning_s`
-    and 4 standard errors, as fitted and as fitted beside a lead of the boxes (of the same sign); never when
-    `warning_s` is 0."""
+    """Whether the image stamps are off by enough, and surely enough, to warn of: the offset fitted with H is at
+    least `warning_s` and 4 standard errors; never when `warning_s` is 0."""
+    return _beyond(estimate.offset_s, estimate.standard_error_s, warning_s)
 
-    def holds(offset_s: float, standard_error_s: float) -> bool:
-        return abs(offset_s) >= warning_s and abs(offset_s) >= 4 * standard_error_s
 
+def confirms(estimate: ClockOffset, warning_s: float) -> bool:
+    """Whether the fit beside a lead of the boxes says the same as a warranted warning: its offset too is at least
+    `warning_s` and 4 of its standard errors, of the same sign."""
     return bool(
-        warning_s > 0
-        and holds(estimate.offset_s, estimate.standard_error_s)
-        and holds(estimate.offset_with_lead_s, estimate.standard_error_with_lead_s)
+        warrants_warning(estimate, warning_s)
+        and _beyond(estimate.offset_with_lead_s, estimate.standard_error_with_lead_s, warning_s)
         and np.sign(estimate.offset_s) == np.sign(estimate.offset_with_lead_s)
     )
 
 
 def clock_metrics(estimate: ClockOffset, applied_s: float, warning_s: float) -> dict[str, Any]:
     """The refine metrics' `clock_offset`: the estimate, the --time-offset already applied (s), the total one it
-    implies (`suggested_time_offset_s`) and whether to warn of it (`significant`: `warrants_warning`, both fits)."""
+    implies (`suggested_time_offset_s`), whether to warn of it (`significant`, `warrants_warning`) and whether the
+    fit beside a lead says the same (`confirmed`, `confirms`)."""
     return {
         **estimate.to_dict(),
         "time_offset_applied_s": applied_s,
         "suggested_time_offset_s": round(applied_s + estimate.offset_s, 3),
         "significant": warrants_warning(estimate, warning_s),
+        "confirmed": confirms(estimate, warning_s),
     }
 
 

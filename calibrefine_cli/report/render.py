@@ -246,11 +246,18 @@ def clock_warning(clock: dict[str, Any] | None) -> str | None:
     if not clock or not clock.get("significant"):
         return None
     offset_ms = 1000 * clock["offset_s"]
-    return (
+    said = (
         f"The image stamps look {abs(offset_ms):.0f} ms {'late' if offset_ms < 0 else 'early'} against the LiDAR "
         f"clock (+- {1000 * clock['standard_error_s']:.0f} ms, from {clock['moving_pairs']} matches of moving "
-        f"objects, median {clock['median_speed_mps']:.1f} m/s), which misplaces moving objects and hides in the "
-        f"AED; rerun with --time-offset {clock['suggested_time_offset_s']:g}."
+        f"objects, median {clock['median_speed_mps']:.1f} m/s), which misplaces moving objects and hides in the AED"
+    )
+    if clock.get("confirmed", True):  # metrics before 0.3.11 hold no `confirmed`
+        return f"{said}; rerun with --time-offset {clock['suggested_time_offset_s']:g}."
+    return (
+        f"{said}. Fitted beside a lead of the boxes along the traffic (a low camera sees a vehicle's near end "
+        f"larger), it reads {1000 * clock['offset_with_lead_s']:.0f} +- "
+        f"{1000 * clock['standard_error_with_lead_s']:.0f} ms, so this may be the boxes, not the clock: check the "
+        f"camera's stamps, or compare a rerun with --time-offset {clock['suggested_time_offset_s']:g}."
     )
 
 

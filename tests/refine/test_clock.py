@@ -9,7 +9,13 @@ import pytest
 
 from calibrefine_cli.geometry.homography import fit_homography, project
 from calibrefine_cli.io.detections import DetectionSet
-from calibrefine_cli.refine.clock import ClockOffset, clock_offset_of, pair_velocities, warrants_warning
+from calibrefine_cli.refine.clock import (
+    ClockOffset,
+    clock_offset_of,
+    confirms,
+    pair_velocities,
+    warrants_warning,
+)
 from calibrefine_cli.report.render import clock_warning
 from tests.detections import detection_set
 
@@ -108,8 +114,8 @@ def test_an_offset_is_warned_of_where_objects_move_at_different_speeds(offset_s:
     assert found.offset_s == pytest.approx(offset_s, abs=0.01)
     assert found.offset_with_lead_s == pytest.approx(offset_s, abs=0.015)
     assert abs(found.lead_m) < 0.1
-    assert warrants_warning(found, 0.05)
-    assert not warrants_warning(found, 0.0)  # a warning level of 0 turns the warning off
+    assert warrants_warning(found, 0.05) and confirms(found, 0.05)
+    assert not warrants_warning(found, 0.0) and not confirms(found, 0.0)  # a warning level of 0 turns it off
 
 
 def test_boxes_that_lead_their_objects_by_a_length_are_not_a_clock_error() -> None:
@@ -120,31 +126,40 @@ def test_boxes_that_lead_their_objects_by_a_length_are_not_a_clock_error() -> No
     assert found.offset_s > 0.05 and found.offset_s > 4 * found.standard_error_s  # what the plain fit says
     assert abs(found.offset_with_lead_s) < 0.01
     assert 0.5 < found.lead_m < 0.8  # the homography takes up a little of it
-    assert not warrants_warning(found, 0.05)
+    assert warrants_warning(found, 0.05) and not confirms(found, 0.05)  # warned of, as maybe the boxes
 
 
-def test_the_refine_metrics_warn_only_where_both_fits_agree() -> None:
-    """`clock_metrics` (what the refine stage writes) flags the offset by `warrants_warning`, not by the plain fit
-    alone: until 0.3.11 the stage read only the plain fit, and a lead of the boxes was warned of as a clock error."""
+def test_the_refine_metrics_warn_by_the_plain_fit_and_say_whether_the_lead_fit_confirms_it() -> None:
+    """`clock_metrics` (what the refine stage writes): `significant` by the plain fit, `confirmed` where the fit
+    beside a lead says the same; the warning of an unconfirmed offset says the boxes may be the cause."""
     from calibrefine_cli.refine.clock import clock_metrics
+    from calibrefine_cli.report.render import clock_warning
 
     lead = fitted(0.0, lane_speeds=MIXED_SPEEDS, lead_m=0.7)
     clock = fitted(-0.08, lane_speeds=MIXED_SPEEDS)
     assert lead is not None and clock is not None
-    # the plain fit alone warns of the lead
-    assert abs(lead.offset_s) > 0.05 and abs(lead.offset_s) > 4 * lead.standard_error_s
-    assert not clock_metrics(lead, 0.0, 0.05)["significant"]
-    metrics = clock_metrics(clock, 0.02, 0.05)
-    assert metrics["significant"]
-    assert metrics["suggested_time_offset_s"] == pytest.approx(0.02 + clock.offset_s, abs=1e-3)
-    assert metrics["time_offset_applied_s"] == 0.02 and metrics["lead_m"] == round(clock.lead_m, 3)
+    boxes = clock_metrics(lead, 0.0, 0.05)
+    assert boxes["significant"] and not boxes["confirmed"]
+    text = clock_warning(boxes)
+    assert (
+        text is not None and "may be the boxes, not the clock" in text and "check the camera's stamps" in text
+    )
+    late = clock_metrics(clock, 0.02, 0.05)
+    assert late["significant"] and late["confirmed"]
+    assert late["suggested_time_offset_s"] == pytest.approx(0.02 + clock.offset_s, abs=1e-3)
+    assert late["time_offset_applied_s"] == 0.02 and late["lead_m"] == round(clock.lead_m, 3)
+    text = clock_warning(late)
+    assert text is not None and text.endswith(
+        f"rerun with --time-offset {late['suggested_time_offset_s']:g}."
+    )
+    assert "boxes" not in text
 
 
 def test_traffic_at_one_speed_cannot_tell_a_clock_error_from_a_lead_and_gets_no_warning() -> None:
     found = fitted(-0.08)  # every lane at 10 m/s: an offset is a lead of 0.8 m
     assert found is not None
     assert found.offset_s == pytest.approx(-0.08, abs=0.01)
-    assert not warrants_warning(found, 0.05)
+    assert not confirms(found, 0.05)
 
 
 def test_standing_objects_give_no_estimate() -> None:

@@ -69,6 +69,7 @@ def test_report_has_every_section_and_exports(finished_run: Path, tmp_path: Path
         "offset_s": -0.07,
         "suggested_time_offset_s": -0.07,
         "significant": True,
+        "confirmed": True,
     }
     assert "rerun with --time-offset -0.07." in render_markdown({**metrics, "clock_offset": late}, {})
 
