@@ -22,8 +22,8 @@ does not grow with speed, a clock error does. So the offset is fitted a second t
 object's heading beside it, the same for every object whatever its speed (`lead_m`). The warning is the plain
 fit's (`warrants_warning`); it is `confirmed` where the fit beside the lead says the same (`confirms`), and an
 unconfirmed one says that the boxes, not the clock, may be what it measures. Traffic at one speed cannot tell the
-two apart, and is never confirmed. Why not warn only where both agree: over 16 simulated bags with stamps 80 ms late
-or 60 ms early, the plain fit warned of 6 and both fits of 4; over about 140 without an offset, the plain fit warned
+two apart, and is never confirmed. Why not warn only where both agree: over 22 simulated bags with stamps 80 ms late
+or 60 ms early, the plain fit warned of 9 and both fits of 5; over about 140 without an offset, the plain fit warned
 of 2 and both fits of 1 (docs/short_captures.md). A missed offset costs more (a rerun with it took one bag from
 1.48x to 1.02x the floor) than a needless rerun (1.71x to 1.76x on the false warning both fits gave).
 """
