@@ -23,6 +23,7 @@ from calibrefine_cli.cli.common import (
     alerts,
     console,
     emit_json,
+    print_table,
     progress_bars,
     stage_line,
 )
@@ -349,7 +350,7 @@ def evaluate(
         str(detection["lidar_required"]),
         str(detection["lidar_detections"]),
     )
-    console.print(table)
+    print_table(table)
     if "matching" in report:
         matching = report["matching"]
         console.print(
@@ -716,7 +717,7 @@ def report(
     console.quiet = quiet
     if compare:
         compared, runs = compare_inputs(compare_targets(works, work, baseline, max_regression), baseline)
-        console.print(compare_table(compared))
+        print_table(compare_table(compared))
         write_compare(compared, runs, csv_path, out, force)
         regressed = regressions(compared, max_regression) if max_regression is not None else []
         if regressed:

@@ -151,6 +151,21 @@ def progress_bars(enabled: bool = True) -> Iterator[Callable[[str], Callable[[in
         yield factory
 
 
+def print_table(table: Any) -> None:
+    """A rich Table on the stderr console: at the terminal's width, or, when stderr is a file or a pipe (a CI log),
+    at the table's own width, so that no cell wraps at 80 columns."""
+    if console.quiet:
+        return
+    if console.is_terminal:
+        console.print(table)
+        return
+    from rich.measure import Measurement
+
+    wide = Console(stderr=True, highlight=False, emoji=False, width=10_000)
+    width = Measurement.get(wide, wide.options, table).maximum
+    Console(file=console.file, highlight=False, emoji=False, width=max(width, 1)).print(table)
+
+
 def emit_json(payload: Any) -> None:
     """Write one standard JSON object to stdout (NaN as null; the only thing stdout ever carries)."""
     from calibrefine_cli.io.artifacts import json_text

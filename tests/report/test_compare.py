@@ -86,6 +86,10 @@ def test_compare_a_work_dir_against_a_baseline_metrics_file_with_a_regression_ga
     assert "+5.00 px over the baseline" in failing.stderr
     passing = run_calib(*common, "--max-regression", "10", "--json")
     assert passing.returncode == 0, passing.stderr
+    # stderr is a pipe here, as in a CI log: the table keeps each row on one line (no cell wraps at 80 columns)
+    row_lines = [line for line in passing.stderr.splitlines() if line.startswith("│")]
+    assert len(row_lines) == 1 and " Attention " in row_lines[0] and " +5.00 " in row_lines[0], passing.stderr
+    assert str(refined_site.bag) in row_lines[0]
     (row,) = json.loads(passing.stdout)["compared"]
     assert row["delta_aed_px"] == pytest.approx(5.0)
     with table.open() as stream:
