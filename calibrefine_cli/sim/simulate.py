@@ -309,7 +309,8 @@ def bag_format_for(out: Path, requested: str | None) -> str:
     implied = SUFFIX_FORMATS.get(out.suffix)
     if requested is None:
         return implied or "mcap"
-    if implied is not None and implied != requested:
+    # an unknown --format is `_check_config`'s to name
+    if implied is not None and implied != requested and requested in FORMATS:
         suffix = next(suffix for suffix, name in SUFFIX_FORMATS.items() if name == requested)
         folder = "" if requested == "bag" else " or a folder"
         raise InputError(

@@ -115,6 +115,7 @@ OPTION_CASES = [
         "B.bag: its name says a ROS1 bag but --format is mcap",
     ),
     (["simulate", "--out", "B.mcap", "--format", "db3"], "B.mcap: its name says an MCAP bag"),
+    (["simulate", "--out", "B.bag", "--format", "ros1"], "unknown --format 'ros1'"),
 ]
 
 
