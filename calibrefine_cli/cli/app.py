@@ -104,6 +104,14 @@ SimulateImageFormatOption = Annotated[
     ),
 ]
 
+SimulateFormatOption = Annotated[
+    str | None,
+    typer.Option(
+        "--format",
+        help="mcap, db3 or bag (ROS1); by default the --out name says: .bag is ROS1, .db3 db3, else mcap.",
+    ),
+]
+
 
 @app.command()
 def simulate(
@@ -136,13 +144,7 @@ def simulate(
     ] = 0.0,
     image_format: SimulateImageFormatOption = "jpeg",
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality (1-100).")] = 90,
-    bag_format: Annotated[
-        str | None,
-        typer.Option(
-            "--format",
-            help="mcap, db3 or bag (ROS1); by default the --out name says: .bag is ROS1, .db3 db3, else mcap.",
-        ),
-    ] = None,
+    bag_format: SimulateFormatOption = None,
     compress: Annotated[bool, typer.Option(help="zstd-compress messages (ROS2 bags).")] = False,
     force: ForceOption = False,
     json_output: JsonOption = False,
