@@ -159,11 +159,8 @@ def print_table(table: Any) -> None:
     if console.is_terminal:
         console.print(table)
         return
-    from rich.measure import Measurement
-
-    wide = Console(stderr=True, highlight=False, emoji=False, width=10_000)
-    width = Measurement.get(wide, wide.options, table).maximum
-    Console(file=console.file, highlight=False, emoji=False, width=max(width, 1)).print(table)
+    # a table that does not expand renders at its own width when the console is wider
+    Console(file=console.file, highlight=False, emoji=False, width=10_000).print(table)
 
 
 def emit_json(payload: Any) -> None:
