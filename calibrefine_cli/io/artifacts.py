@@ -350,9 +350,12 @@ def work_lock(work: Path) -> Iterator[None]:
     """Hold the work directory's lock (an flock on `work/.calib.lock`) for the block; re-entrant in one process.
 
     Two runs writing one work directory would mix their stages (one run returning the other's calibration),
-    so a second process is refused at once with an ArtifactError naming the holder's pid."""
+    so a second process is refused at once with an ArtifactError naming the holder's pid. A work directory
+    this lock created is removed again when the block fails before writing anything into it (a bag that
+    cannot be read leaves no empty `<bag>.calib` behind)."""
     import fcntl
 
+    created = not work.exists()
     try:
         work.mkdir(parents=True, exist_ok=True)
         key = str(work.resolve())
@@ -388,16 +391,33 @@ def work_lock(work: Path) -> Iterator[None]:
     os.ftruncate(descriptor, 0)
     os.pwrite(descriptor, f"{os.getpid()}\n".encode(), 0)
     _HELD_LOCKS[key] = (descriptor, 1)
+    failed = True
     try:
         yield
+        failed = False
     finally:
         _, depth = _HELD_LOCKS[key]
         if depth <= 1:
             del _HELD_LOCKS[key]
+            if failed and created:
+                _remove_if_unwritten(work)
             fcntl.flock(descriptor, fcntl.LOCK_UN)
             os.close(descriptor)
         else:
             _HELD_LOCKS[key] = (descriptor, depth - 1)
+
+
+def _remove_if_unwritten(work: Path) -> None:
+    """Remove `work` when it holds nothing but its lock file and empty folders; otherwise leave it as it is."""
+    entries = sorted(work.rglob("*"), key=lambda path: len(path.parts), reverse=True)
+    if any(not path.is_dir() or path.is_symlink() for path in entries if path != work / LOCK_FILE):
+        return
+    with contextlib.suppress(OSError):
+        (work / LOCK_FILE).unlink()
+        for folder in entries:
+            if folder != work / LOCK_FILE:
+                folder.rmdir()
+        work.rmdir()
 
 
 Function = TypeVar("Function", bound=Callable[..., Any])

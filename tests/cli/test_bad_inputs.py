@@ -321,6 +321,18 @@ def test_what_is_not_a_bag_exits_2(case: str, tmp_path: Path) -> None:
         path.write_bytes(np.random.default_rng(0).bytes(4096))
     result = run_calib("extract", str(path), "-w", str(tmp_path / "w"), "-q")
     assert_one_line_error(result.returncode, result.stderr, path.name)
+    assert not (tmp_path / "w").exists()  # the work dir this run made is gone again, lock and all
+
+
+def test_a_failed_run_keeps_a_work_dir_that_was_there_before(tmp_path: Path) -> None:
+    bag = tmp_path / "x.bag"
+    bag.write_bytes(np.random.default_rng(1).bytes(4096))
+    work = tmp_path / "x.calib"
+    assert run_calib("refine", str(bag), "-q").returncode == 2
+    assert not work.exists()  # the default work dir, made by this run: removed
+    (work / "notes").mkdir(parents=True)
+    assert run_calib("refine", str(bag), "-q").returncode == 2
+    assert (work / "notes").is_dir()  # the user's folder: kept as it was
 
 
 # ---------------------------------------------------------------------------------------------- work dirs
@@ -658,8 +670,7 @@ def test_a_disk_that_fills_during_extract_is_one_line_naming_the_file(
     disk, _ = tiny_disk
     result = run_calib("extract", str(small_bag), "-w", str(disk / "w"), "-q")
     assert_one_line_error(result.returncode, result.stderr, "No space left on device", "extract/")
-    assert not (disk / "w" / "extract" / "manifest.json").exists()
-    assert [p.name for p in (disk / "w" / "extract").iterdir()] == []  # no temporary file left behind
+    assert not (disk / "w").exists()  # no temporary file left behind, nor the empty work dir this run made
 
 
 def test_a_disk_that_fills_during_detect_is_one_line_naming_the_file(
