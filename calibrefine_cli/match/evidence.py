@@ -107,6 +107,8 @@ class Evidence:
             return f"the best homography matches only {self.matches} detections"
         if weakest == "camera":
             return f"no camera looking at the ground makes the best homography: {self.camera_problem}"
+        if self.spread_px is not None and not np.isfinite(self.spread_px):
+            return "too few distinct objects: H cannot be refitted from resamples of them (objects left out)"
         return f"H moves by {self.spread_px:.0f} px when objects are left out"
 
     def to_dict(self) -> dict[str, Any]:

@@ -59,6 +59,8 @@ def test_an_h_resting_on_two_objects_is_refused_however_many_frames_show_them() 
     assert bootstrap_spread(H_TRUE, xy, uv, frames, 40.0) < 0.01 * 1920
     evidence = final_evidence(two, H_TRUE, pairs, Config(), 1.0, [])
     assert evidence.terms["spread"] < 0.25 and evidence.confidence < 0.25
+    # the refusal says why in words: not "H moves by inf px"
+    assert evidence.spread_px == float("inf") and "too few distinct objects" in evidence.reason()
     many = moving_objects(12, 40, seed=3)
     assert final_evidence(many, H_TRUE, gated_matches(H_TRUE, many, 40.0), Config(), 1.0, []).confidence > 0.8
 
