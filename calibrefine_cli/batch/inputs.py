@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from calibrefine_cli.errors import InputError
+from calibrefine_cli.io.bag import bags_in, is_bag_folder
 
 MANIFEST_SUFFIXES = (".csv", ".yaml", ".yml")
 # per-bag options a manifest may set, with the configuration key each one sets
@@ -126,8 +127,15 @@ def batch_items(arguments: list[str], site: str | None = None) -> list[BatchItem
                 f"{argument}: the pattern matches no bag; check it (quote it so the shell leaves it)"
             )
         for match in matches:
-            bag = Path(match).resolve()
-            items.append(BatchItem(bag, site or _site_of(bag)))
+            path = Path(match).resolve()
+            # a folder that is not itself a bag stands for the bags under it, each of its own folder's site
+            bags = bags_in(path) if path.is_dir() and not is_bag_folder(path) else [path]
+            if not bags:
+                raise InputError(
+                    f"{match}: folder holds no bag (.bag, .mcap or a ROS2 bag folder with metadata.yaml); give "
+                    "bags, a quoted glob or a manifest"
+                )
+            items.extend(BatchItem(bag, site or _site_of(bag)) for bag in bags)
     seen: set[Path] = set()
     unique = []
     for item in items:

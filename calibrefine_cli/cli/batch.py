@@ -27,7 +27,7 @@ BatchBagsOption = Annotated[
     list[str],
     typer.Argument(
         metavar="BAGS...",
-        help="Bags, quoted globs ('logs/*.mcap') or manifest files (CSV/YAML: bag, site, time_offset_s, max_dt_s, camera_detections, lidar_detections, model).",
+        help="Bags, folders of bags (every bag under them), quoted globs ('logs/*.mcap') or manifest files (CSV/YAML: bag, site, time_offset_s, max_dt_s, camera_detections, lidar_detections, model).",
     ),
 ]
 BatchOutOption = Annotated[

@@ -31,18 +31,45 @@ def _typestore(path: Path) -> Any:
     return get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
 
 
+def is_bag_folder(path: Path) -> bool:
+    """A ROS2 bag folder: a folder with its metadata.yaml (what rosbags needs to read the .db3 or .mcap in it)."""
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
+def bags_in(folder: Path) -> list[Path]:
+    """The bags under `folder`, sorted: ROS2 bag folders (not looked into) and .bag and .mcap files, at any depth.
+    Hidden entries and work directories (`*.calib`) are skipped."""
+    found: list[Path] = []
+    for entry in sorted(folder.iterdir()):
+        if entry.name.startswith(".") or entry.name.endswith(".calib"):
+            continue
+        if is_bag_folder(entry):
+            found.append(entry)
+        elif entry.is_dir():
+            found.extend(bags_in(entry))
+        elif entry.suffix in (".bag", ".mcap") and entry.is_file():
+            found.append(entry)
+    return found
+
+
 def check_bag_path(path: Path) -> None:
     """Raise a BagError unless `path` looks like a bag file or a ROS2 bag folder."""
     if not path.exists():
         raise BagError(f"{path}: no such file or folder; pass a .bag, .db3 or .mcap log or a ROS2 bag folder")
     if path.is_dir():
-        if (
-            not (path / "metadata.yaml").exists()
-            and not any(path.glob("*.mcap"))
-            and not any(path.glob("*.db3"))
-        ):
-            raise BagError(f"{path}: folder holds no metadata.yaml, .db3 or .mcap; is it a ROS2 bag folder?")
-        return
+        if is_bag_folder(path):
+            return
+        inside = bags_in(path)
+        if not inside:
+            raise BagError(f"{path}: folder holds no metadata.yaml and no bag; is it a ROS2 bag folder?")
+        names = ", ".join(str(bag.relative_to(path)) for bag in inside[:3]) + (
+            ", ..." if len(inside) > 3 else ""
+        )
+        raise BagError(
+            f"{path}: a folder of {len(inside)} bag{'s' if len(inside) > 1 else ''} ({names}), not one ROS2 bag "
+            "folder (no metadata.yaml); "
+            f"pass one of them, or calibrate them all with `calib batch {path} --out DIR`"
+        )
     if path.suffix not in BAG_SUFFIXES:
         raise BagError(f"{path}: not a bag (expected .bag, .db3 or .mcap, or a ROS2 bag folder)")
     if path.stat().st_size == 0:

@@ -62,6 +62,27 @@ def test_globs_expand_in_order_each_bag_once_and_an_empty_glob_is_an_error(tmp_p
         batch_items([str(tmp_path / "nowhere" / "*.mcap")])
 
 
+def test_a_folder_of_bags_stands_for_the_bags_under_it_each_of_its_own_site(tmp_path: Path) -> None:
+    logs = tmp_path / "logs"
+    north_b, north_a, east, ros1 = make_bags(
+        logs, "north/b.mcap", "north/a.mcap", "east/run3/metadata.yaml", "east/old.bag"
+    )
+    make_bags(logs, "east/run3/run3.mcap", "north/a.calib/extract/x.mcap", ".trash/c.mcap", "notes.txt")
+    items = batch_items([str(logs)])
+    # ROS2 bag folders are bags (not looked into); work dirs and hidden folders are skipped
+    assert [item.bag for item in items] == [
+        ros1.resolve(),
+        east.parent.resolve(),
+        north_a.resolve(),
+        north_b.resolve(),
+    ]
+    assert [item.site for item in items] == ["east", "east", "north", "north"]
+    assert [item.bag for item in batch_items([str(east.parent)])] == [east.parent.resolve()]  # a bag itself
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="empty: folder holds no bag"):
+        batch_items([str(tmp_path / "empty")])
+
+
 def test_work_dirs_are_per_site_and_unique_for_bags_with_one_name(tmp_path: Path) -> None:
     items = [
         BatchItem(Path("/logs/day1/run.mcap"), "north"),

@@ -324,6 +324,18 @@ def test_what_is_not_a_bag_exits_2(case: str, tmp_path: Path) -> None:
     assert not (tmp_path / "w").exists()  # the work dir this run made is gone again, lock and all
 
 
+def test_a_folder_of_bags_is_not_one_bag_and_the_error_says_what_to_run(tmp_path: Path) -> None:
+    # a ROS2 bag folder needs its metadata.yaml; a folder of recordings is a batch
+    folder = tmp_path / "recordings"
+    folder.mkdir()
+    for name in ("north.mcap", "south.mcap"):
+        (folder / name).write_bytes(b"not read")
+    result = run_calib("refine", str(folder), "-w", str(tmp_path / "w"), "-q")
+    assert_one_line_error(
+        result.returncode, result.stderr, "a folder of 2 bags (north.mcap, south.mcap)", "calib batch"
+    )
+
+
 def test_a_failed_run_keeps_a_work_dir_that_was_there_before(tmp_path: Path) -> None:
     bag = tmp_path / "x.bag"
     bag.write_bytes(np.random.default_rng(1).bytes(4096))
