@@ -38,14 +38,15 @@ def is_bag_folder(path: Path) -> bool:
 
 def bags_in(folder: Path) -> list[Path]:
     """The bags under `folder`, sorted: ROS2 bag folders (not looked into) and .bag and .mcap files, at any depth.
-    Hidden entries and work directories (`*.calib`) are skipped."""
+    Hidden entries and work directories (`*.calib`) are skipped; a linked folder that is no bag is not looked into
+    (a link to a folder above would never end)."""
     found: list[Path] = []
     for entry in sorted(folder.iterdir()):
         if entry.name.startswith(".") or entry.name.endswith(".calib"):
             continue
         if is_bag_folder(entry):
             found.append(entry)
-        elif entry.is_dir():
+        elif entry.is_dir() and not entry.is_symlink():
             found.extend(bags_in(entry))
         elif entry.suffix in (".bag", ".mcap") and entry.is_file():
             found.append(entry)

@@ -68,6 +68,7 @@ def test_a_folder_of_bags_stands_for_the_bags_under_it_each_of_its_own_site(tmp_
         logs, "north/b.mcap", "north/a.mcap", "east/run3/metadata.yaml", "east/old.bag"
     )
     make_bags(logs, "east/run3/run3.mcap", "north/a.calib/extract/x.mcap", ".trash/c.mcap", "notes.txt")
+    (logs / "north" / "again").symlink_to(logs, target_is_directory=True)  # a loop is not followed
     items = batch_items([str(logs)])
     # ROS2 bag folders are bags (not looked into); work dirs and hidden folders are skipped
     assert [item.bag for item in items] == [
